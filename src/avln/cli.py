@@ -1,0 +1,42 @@
+"""The ``avln`` command. Each command group lives in ``avln.commands.<name>`` and exposes
+``register(subparsers)``; the group's heavy imports happen only when the command runs."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .graph import DataError
+
+#: Command modules, in the order ``avln --help`` lists them.
+COMMAND_MODULES = ("stats", "bench", "world", "train", "eval", "calibrate", "robustness")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="avln", description="Input-adaptive inference for VLN agents.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(f"avln.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"avln.commands.{name}":
+                continue  # command group not present in this build
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        result = args.func(args)
+    except (DataError, FileNotFoundError, ValueError) as exc:
+        print(f"avln: error: {exc}", file=sys.stderr)
+        return 2
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
