@@ -1,0 +1,263 @@
+"""A Vision Transformer with per-view early exit, in timm's parameter layout.
+
+Parameter names follow timm's ``VisionTransformer`` (``patch_embed.proj``, ``cls_token``, ``pos_embed``,
+``blocks.{i}.norm1/attn.qkv/attn.proj/norm2/mlp.fc1/mlp.fc2``, ``norm``, ``head``), so a timm
+``vit_base_patch16_224`` state dict, or a HAMT-style checkpoint of it, loads with ``load_state_dict``.
+
+Features are the CLS token after the final norm, as HAMT uses. ``forward_early_exit`` implements the MuE
+exit criterion with budgeted batching: after each block, every still-active view compares its hidden state
+(all tokens, flattened) with the state before the block; views whose cosine similarity exceeds their own
+threshold leave the batch, so later blocks run on fewer rows.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class ViTConfig:
+    img_size: int = 224
+    patch_size: int = 16
+    in_chans: int = 3
+    embed_dim: int = 768
+    depth: int = 12
+    num_heads: int = 12
+    mlp_ratio: float = 4.0
+    num_classes: int = 0  # 0: no head (features only)
+    eps: float = 1e-6
+
+    @property
+    def num_patches(self) -> int:
+        return (self.img_size // self.patch_size) ** 2
+
+    @property
+    def num_tokens(self) -> int:
+        return self.num_patches + 1
+
+
+class PatchEmbed(nn.Module):
+    def __init__(self, cfg: ViTConfig):
+        super().__init__()
+        self.proj = nn.Conv2d(cfg.in_chans, cfg.embed_dim, cfg.patch_size, cfg.patch_size)
+        self.img_size = cfg.img_size
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.shape[-2:] != (self.img_size, self.img_size):
+            raise ValueError(f"expected images of {self.img_size}x{self.img_size}, got {tuple(x.shape[-2:])}")
+        return self.proj(x).flatten(2).transpose(1, 2)
+
+
+class Attention(nn.Module):
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.qkv = nn.Linear(dim, dim * 3)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        b, n, c = x.shape
+        qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, c // self.num_heads).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])
+        return self.proj(out.transpose(1, 2).reshape(b, n, c))
+
+
+class Mlp(nn.Module):
+    def __init__(self, dim: int, hidden: int):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class Block(nn.Module):
+    def __init__(self, cfg: ViTConfig):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(cfg.embed_dim, eps=cfg.eps)
+        self.attn = Attention(cfg.embed_dim, cfg.num_heads)
+        self.norm2 = nn.LayerNorm(cfg.embed_dim, eps=cfg.eps)
+        self.mlp = Mlp(cfg.embed_dim, int(cfg.embed_dim * cfg.mlp_ratio))
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = x + self.attn(self.norm1(x))
+        return x + self.mlp(self.norm2(x))
+
+
+@dataclass
+class ExitResult:
+    """Output of an early-exit forward pass over N views."""
+
+    features: Tensor  # (N, D) CLS after final norm of each view's exit state
+    exit_layer: Tensor  # (N,) int64: number of blocks each view ran (1..depth)
+    block_rows: list[int]  # rows processed by each block (budgeted batch sizes)
+
+
+class VisionTransformer(nn.Module):
+    def __init__(self, cfg: ViTConfig = ViTConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.patch_embed = PatchEmbed(cfg)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, cfg.embed_dim))
+        self.pos_embed = nn.Parameter(torch.zeros(1, cfg.num_tokens, cfg.embed_dim))
+        self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.depth)])
+        self.norm = nn.LayerNorm(cfg.embed_dim, eps=cfg.eps)
+        self.head = nn.Linear(cfg.embed_dim, cfg.num_classes) if cfg.num_classes > 0 else nn.Identity()
+        self._init_weights()
+
+    @property
+    def embed_dim(self) -> int:
+        return self.cfg.embed_dim
+
+    @property
+    def depth(self) -> int:
+        return self.cfg.depth
+
+    def _init_weights(self) -> None:
+        nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        nn.init.normal_(self.cls_token, std=1e-6)
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.trunc_normal_(m.weight, std=0.02)
+                nn.init.zeros_(m.bias)
+
+    def embed(self, x: Tensor) -> Tensor:
+        """Patch tokens + CLS + position embedding: the state before block 1."""
+        x = self.patch_embed(x)
+        x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], dim=1)
+        return x + self.pos_embed
+
+    def cls_feature(self, hidden: Tensor) -> Tensor:
+        """Final norm applied to the CLS token of a hidden state (N, T, D) -> (N, D)."""
+        return self.norm(hidden[:, 0])
+
+    def forward_features(self, x: Tensor) -> Tensor:
+        """Full-depth features: CLS token after the final norm, (N, D)."""
+        h = self.embed(x)
+        for blk in self.blocks:
+            h = blk(h)
+        return self.cls_feature(h)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.head(self.forward_features(x))
+
+    def forward_layers(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Every exit candidate at once: per-layer CLS features (N, depth, D) and the MuE similarity of
+        each block's output to its input (N, depth). Used to build feature banks for fast sweeps."""
+        h = self.embed(x)
+        feats, sims = [], []
+        for blk in self.blocks:
+            nh = blk(h)
+            sims.append(F.cosine_similarity(nh.flatten(1), h.flatten(1), dim=1))
+            feats.append(self.cls_feature(nh))
+            h = nh
+        return torch.stack(feats, 1), torch.stack(sims, 1)
+
+    def forward_early_exit(self, x: Tensor, thresholds: Tensor, min_layers: int = 1) -> ExitResult:
+        """MuE early exit with budgeted batching.
+
+        ``thresholds`` (N,): a view exits after block l (l >= ``min_layers``) once the cosine similarity of
+        its flattened hidden state after and before that block exceeds its threshold; a threshold >= 1
+        never exits (it runs all blocks). Exited rows are removed from the batch, so each later block runs
+        only on the views still active.
+        """
+        n = x.shape[0]
+        thresholds = torch.as_tensor(thresholds, dtype=torch.float32).reshape(-1)
+        if thresholds.numel() != n:
+            raise ValueError(f"{thresholds.numel()} thresholds for {n} views")
+        features = x.new_zeros(n, self.embed_dim)
+        exit_layer = torch.full((n,), self.depth, dtype=torch.int64)
+        block_rows: list[int] = []
+        h = self.embed(x)
+        active = torch.arange(n)
+        thr = thresholds.clone()
+        never = bool((thr >= 1.0).all())
+        for li, blk in enumerate(self.blocks, start=1):
+            if active.numel() == 0:
+                break
+            block_rows.append(int(active.numel()))
+            nh = blk(h)
+            if never or li == self.depth or li < min_layers:
+                h = nh
+                continue
+            sim = F.cosine_similarity(nh.flatten(1), h.flatten(1), dim=1)
+            done = (sim > thr) & (thr < 1.0)
+            if bool(done.any()):
+                idx = active[done]
+                features[idx] = self.cls_feature(nh[done])
+                exit_layer[idx] = li
+                keep = ~done
+                nh, active, thr = nh[keep], active[keep], thr[keep]
+            h = nh
+        if active.numel():
+            features[active] = self.cls_feature(h)
+        return ExitResult(features, exit_layer, block_rows)
+
+
+def vit_tiny(img_size: int = 112, **kw) -> VisionTransformer:
+    """ViT-Tiny/16 (192 wide, 12 blocks, 3 heads): the reference agent's encoder."""
+    return VisionTransformer(ViTConfig(img_size=img_size, embed_dim=192, depth=12, num_heads=3, **kw))
+
+
+def vit_small_patch16_224(**kw) -> VisionTransformer:
+    return VisionTransformer(ViTConfig(img_size=224, embed_dim=384, depth=12, num_heads=6, **kw))
+
+
+def vit_base_patch16_224(**kw) -> VisionTransformer:
+    """ViT-B/16 at 224 px, HAMT's visual encoder."""
+    return VisionTransformer(ViTConfig(img_size=224, embed_dim=768, depth=12, num_heads=12, **kw))
+
+
+MODELS = {"vit-tiny": vit_tiny, "vit-small": vit_small_patch16_224, "vit-b16": vit_base_patch16_224}
+
+
+def create_model(name: str, **kw) -> VisionTransformer:
+    if name not in MODELS:
+        raise ValueError(f"unknown model {name!r}; choose from {sorted(MODELS)}")
+    return MODELS[name](**kw)
+
+
+def config_from_state_dict(state: dict[str, Tensor], num_heads: int | None = None) -> ViTConfig:
+    """Infer the architecture of a timm-layout ViT state dict (heads default to width/64)."""
+    w = state["patch_embed.proj.weight"]
+    dim, in_chans, patch = int(w.shape[0]), int(w.shape[1]), int(w.shape[2])
+    tokens = int(state["pos_embed"].shape[1])
+    side = int(round(math.sqrt(tokens - 1)))
+    depth = 1 + max(int(k.split(".")[1]) for k in state if k.startswith("blocks."))
+    hidden = int(state["blocks.0.mlp.fc1.weight"].shape[0])
+    classes = int(state["head.weight"].shape[0]) if "head.weight" in state else 0
+    return ViTConfig(
+        img_size=side * patch, patch_size=patch, in_chans=in_chans, embed_dim=dim, depth=depth,
+        num_heads=num_heads or max(1, dim // 64), mlp_ratio=hidden / dim, num_classes=classes,
+    )
+
+
+def load_timm_state_dict(state: dict[str, Tensor], num_heads: int | None = None, strict: bool = True) -> VisionTransformer:
+    """Build a ViT from a timm-layout state dict (e.g. ``timm.create_model('vit_base_patch16_224').state_dict()``
+    or a HAMT ``image_encoder`` checkpoint with its prefix stripped) and load it."""
+    state = {k: v for k, v in state.items() if not k.startswith(("fc_norm", "head_drop"))}
+    model = VisionTransformer(config_from_state_dict(state, num_heads))
+    model.load_state_dict(state, strict=strict)
+    return model
+
+
+def preprocess(images, mean=IMAGENET_MEAN, std=IMAGENET_STD) -> Tensor:
+    """uint8 images (N, H, W, 3) (numpy or tensor) -> normalised float tensor (N, 3, H, W)."""
+    t = torch.from_numpy(np.ascontiguousarray(images)) if isinstance(images, np.ndarray) else images
+    if t.dtype != torch.uint8 or t.ndim != 4 or t.shape[-1] != 3:
+        raise ValueError(f"expected uint8 images of shape (N, H, W, 3), got {tuple(t.shape)} {t.dtype}")
+    x = t.permute(0, 3, 1, 2).float().div_(255.0)
+    m = torch.tensor(mean).view(1, 3, 1, 1)
+    s = torch.tensor(std).view(1, 3, 1, 1)
+    return (x - m) / s
