@@ -1,0 +1,265 @@
+"""Instruction datasets: R2R, R2R-Last, R2R-Back and REVERIE, one :class:`NavItem` per instruction.
+
+The loaders read the public annotation files (``DIR/r2r/R2R_<split>.json``,
+``DIR/reverie/REVERIE_<split>.json``) and the embedded world's files, which use the same layout, so every
+experiment runs the same code on both. ``DIR/connectivity/<scan>_connectivity.json`` must exist for every
+scan an item names.
+
+Derived datasets (following HAMT's definitions):
+
+* ``r2r_last``: the instruction is reduced to its last sentence; the path is unchanged.
+* ``r2r_back``: the agent walks to the R2R goal and then back to the start. The ground-truth path is the R2R
+  path followed by its reverse without repeating the goal (``p0..pn..p0``), ``midstop`` is the R2R goal (HAMT
+  counts success only if the agent stops there first and ends within 3 m of the start), ``goal`` is the start.
+  HAMT shipped pre-generated files whose exact return sentence we do not have; we keep the original
+  instruction and append :data:`RETURN_PHRASE`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+from .graph import DataError, connectivity_path, load_graph
+
+#: Names accepted by :func:`load_dataset`.
+DATASETS = ("r2r", "r2r_last", "r2r_back", "reverie")
+#: Splits of the public files; the embedded world writes train / val_seen / val_unseen only.
+R2R_SPLITS = ("train", "val_seen", "val_unseen", "test")
+REVERIE_SPLITS = ("val_seen", "val_unseen", "test")
+#: Appended to every R2R-Back instruction (our choice; see module docstring).
+RETURN_PHRASE = "Then go back to where you started."
+#: Environment variable that overrides the default data directory.
+DATA_DIR_ENV = "AVLN_DATA_DIR"
+
+
+@dataclass(frozen=True)
+class NavItem:
+    """One instruction with its ground-truth trajectory.
+
+    ``path`` is the ground-truth viewpoint sequence (a single viewpoint on test splits, where the goal is
+    hidden, so ``goal`` is None there). ``distance`` is the annotated length of ``path`` in metres (None on
+    test). ``path_id`` identifies the annotated trajectory: the R2R ``path_id`` (int), or REVERIE's ``id``
+    string ("<path_id>_<objId>"), since REVERIE reuses one R2R path id for several target objects.
+    """
+
+    instr_id: str
+    scan: str
+    path_id: int | str
+    path: tuple[str, ...]
+    heading: float
+    instruction: str
+    distance: float | None
+    instr_index: int = 0
+    dataset: str = "r2r"
+    split: str = ""
+    goal: str | None = None
+    midstop: str | None = None  # r2r_back: where the agent must stop before returning
+    obj_id: int | None = None  # reverie: the target object
+    extra: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def start(self) -> str:
+        return self.path[0]
+
+
+def default_data_dir() -> Path:
+    """``$AVLN_DATA_DIR`` if set, else ``../shared/data`` relative to the current directory."""
+    env = os.environ.get(DATA_DIR_ENV)
+    return Path(env) if env else Path.cwd().parent / "shared" / "data"
+
+
+def annotation_path(name: str, split: str, data_dir: str | Path) -> Path:
+    """File holding the annotations of ``name``/``split`` (derived datasets read the R2R file)."""
+    _check_name(name)
+    if name == "reverie":
+        return Path(data_dir) / "reverie" / f"REVERIE_{split}.json"
+    return Path(data_dir) / "r2r" / f"R2R_{split}.json"
+
+
+def _check_name(name: str) -> None:
+    if name not in DATASETS:
+        raise ValueError(f"unknown dataset {name!r} (choose from {', '.join(DATASETS)})")
+
+
+def _read_json_list(path: Path) -> list:
+    if not path.is_file():
+        raise DataError(f"annotation file not found: {path}")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(data, list):
+        raise DataError(f"{path}: expected a JSON list of items, got {type(data).__name__}")
+    return data
+
+
+def _item_label(i: int, raw: Any) -> str:
+    if isinstance(raw, dict):
+        for key in ("id", "path_id"):
+            if raw.get(key) is not None:
+                return f"item #{i} ({key} {raw[key]})"
+    return f"item #{i}"
+
+
+def _parse_r2r(raw: dict, split: str) -> list[NavItem]:
+    path = _viewpoint_list(raw["path"])
+    instructions = _instruction_list(raw["instructions"])
+    path_id = raw["path_id"]
+    if not isinstance(path_id, (int, str)) or isinstance(path_id, bool):
+        raise TypeError(f"path_id must be int or str, got {type(path_id).__name__}")
+    distance = None if raw.get("distance") is None else float(raw["distance"])
+    goal = path[-1] if (distance is not None or len(path) > 1) else None
+    return [
+        NavItem(
+            instr_id=f"{path_id}_{k}",
+            scan=str(raw["scan"]),
+            path_id=path_id,
+            path=path,
+            heading=float(raw["heading"]),
+            instruction=text,
+            distance=distance,
+            instr_index=k,
+            dataset="r2r",
+            split=split,
+            goal=goal,
+        )
+        for k, text in enumerate(instructions)
+    ]
+
+
+def _parse_reverie(raw: dict, split: str) -> list[NavItem]:
+    path = _viewpoint_list(raw["path"])
+    instructions = _instruction_list(raw["instructions"])
+    ident = str(raw["id"])
+    distance = None if raw.get("distance") is None else float(raw["distance"])
+    obj_id = None if raw.get("objId") is None else int(raw["objId"])
+    goal = path[-1] if (distance is not None or len(path) > 1) else None
+    extra = {k: raw[k] for k in ("path_id", "ix", "instructions_l") if k in raw}
+    return [
+        NavItem(
+            instr_id=f"{ident}_{k}",
+            scan=str(raw["scan"]),
+            path_id=ident,
+            path=path,
+            heading=float(raw["heading"]),
+            instruction=text,
+            distance=distance,
+            instr_index=k,
+            dataset="reverie",
+            split=split,
+            goal=goal,
+            obj_id=obj_id,
+            extra=extra,
+        )
+        for k, text in enumerate(instructions)
+    ]
+
+
+def _viewpoint_list(value: Any) -> tuple[str, ...]:
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+        raise ValueError("'path' must be a non-empty list of viewpoint ids")
+    return tuple(value)
+
+
+def _instruction_list(value: Any) -> list[str]:
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+        raise ValueError("'instructions' must be a non-empty list of strings")
+    return value
+
+
+_SENTENCE_END = re.compile(r"(?<=[.!?])\s+")
+
+
+def last_sentence(text: str) -> str:
+    """Last sentence of ``text`` (split after . ! ?), ignoring trailing fragments without any word."""
+    parts = [p.strip() for p in _SENTENCE_END.split(text.strip())]
+    parts = [p for p in parts if re.search(r"\w", p)]
+    return parts[-1] if parts else text.strip()
+
+
+def to_last(item: NavItem) -> NavItem:
+    """R2R-Last item: same trajectory, instruction cut to its last sentence."""
+    return replace(item, instruction=last_sentence(item.instruction), dataset="r2r_last")
+
+
+def back_path(path: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """``p0..pn`` -> ``p0..pn..p0`` (the goal appears once)."""
+    path = tuple(path)
+    return path + path[-2::-1]
+
+
+def to_back(item: NavItem) -> NavItem:
+    """R2R-Back item: walk to the goal (``midstop``), then return to the start along the reversed path."""
+    if item.goal is None:
+        raise DataError(f"r2r_back needs a ground-truth goal; {item.split} item {item.instr_id} has none")
+    instruction = item.instruction.rstrip()
+    return replace(
+        item,
+        path=back_path(item.path),
+        instruction=f"{instruction} {RETURN_PHRASE}" if instruction else RETURN_PHRASE,
+        distance=None if item.distance is None else 2.0 * item.distance,
+        dataset="r2r_back",
+        goal=item.path[0],
+        midstop=item.goal,
+    )
+
+
+_PARSERS: dict[str, Callable[[dict, str], list[NavItem]]] = {"r2r": _parse_r2r, "reverie": _parse_reverie}
+_DERIVE: dict[str, Callable[[NavItem], NavItem]] = {"r2r_last": to_last, "r2r_back": to_back}
+
+
+def load_dataset(
+    name: str,
+    split: str,
+    data_dir: str | Path | None = None,
+    validate: bool = False,
+) -> list[NavItem]:
+    """All instructions of ``name``/``split``, in file order.
+
+    Every item's scan must have a connectivity file. With ``validate`` the scan graphs are loaded and every
+    path viewpoint must be in its scan's graph. Problems raise :class:`DataError` naming file and item.
+    """
+    _check_name(name)
+    data_dir = Path(data_dir) if data_dir is not None else default_data_dir()
+    src = annotation_path(name, split, data_dir)
+    raw_items = _read_json_list(src)
+    if name == "r2r_back" and split == "test":
+        raise DataError(f"{src}: r2r_back needs ground-truth goals, which split 'test' does not have")
+    parse = _PARSERS["reverie" if name == "reverie" else "r2r"]
+    derive = _DERIVE.get(name)
+    conn_dir = data_dir / "connectivity"
+    known_scans: dict[str, bool] = {}
+    items: list[NavItem] = []
+    for i, raw in enumerate(raw_items):
+        label = _item_label(i, raw)
+        try:
+            if not isinstance(raw, dict):
+                raise TypeError(f"expected an object, got {type(raw).__name__}")
+            parsed = parse(raw, split)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DataError(f"{src}: malformed {label}: {exc!r}") from exc
+        scan = parsed[0].scan
+        if scan not in known_scans:
+            known_scans[scan] = connectivity_path(conn_dir, scan).is_file()
+        if not known_scans[scan]:
+            raise DataError(f"{src}: {label}: unknown scan {scan!r} (no {connectivity_path(conn_dir, scan)})")
+        if validate:
+            graph = load_graph(conn_dir, scan)
+            missing = [vp for vp in parsed[0].path if vp not in graph]
+            if missing:
+                raise DataError(f"{src}: {label}: viewpoint {missing[0]!r} is not in the graph of scan {scan!r}")
+        if derive is not None:
+            parsed = [derive(it) for it in parsed]
+        items.extend(parsed)
+    return items
+
+
+def splits_for(name: str) -> tuple[str, ...]:
+    """Public splits of a dataset (the embedded world has train / val_seen / val_unseen of R2R)."""
+    _check_name(name)
+    return REVERIE_SPLITS if name == "reverie" else R2R_SPLITS
