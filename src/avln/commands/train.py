@@ -13,7 +13,7 @@ def _delegate(module: str, adder: str, runner: str):
         try:
             getattr(importlib.import_module(module), adder)(parser)
         except ModuleNotFoundError as exc:  # part not built yet
-            if exc.name != module:
+            if exc.name is None or not (module == exc.name or module.startswith(exc.name + ".")):
                 raise
             parser.set_defaults(func=lambda a: print(f"{module} is not available in this build") or 2)
             return
