@@ -1,0 +1,117 @@
+"""Dataset statistics that bound what spatial locality can save.
+
+Averages are over panorama visits along the ground-truth paths: each annotated trajectory counts once
+(not once per instruction), and each viewpoint of it counts once per trajectory. That is the set of
+panoramas an agent following the ground truth would encode, so ``kept_fraction`` at k is the fraction of the
+36 views k-extension would still send through the visual encoder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from .datasets import NavItem, default_data_dir, load_dataset
+from .geometry import NUM_VIEWS
+from .graph import NavGraph, load_graph
+from .mechanisms.kext import kext_keep
+
+KEXT_MODES = ("index", "angular")
+DEFAULT_KS = tuple(range(7))
+
+
+def unique_paths(items: Iterable[NavItem]) -> list[NavItem]:
+    """First item of every annotated trajectory (items sharing ``path_id`` share the path)."""
+    seen: dict[int | str, NavItem] = {}
+    for it in items:
+        seen.setdefault(it.path_id, it)
+    return list(seen.values())
+
+
+def panorama_stats(graphs: dict[str, NavGraph], visits: list[tuple[str, str]], ks: Iterable[int]) -> dict:
+    """Neighbour / navigable-view counts and k-extension kept fractions averaged over ``visits``
+    ((scan, viewpoint) pairs, repeats allowed)."""
+    ks = list(ks)
+    cache: dict[tuple[str, str], tuple[int, tuple[int, ...]]] = {}
+    kept_cache: dict[tuple[int, ...], dict[str, list[float]]] = {}
+    neighbours, nav_counts = [], []
+    kept = {mode: {k: [] for k in ks} for mode in KEXT_MODES}
+    for scan, vp in visits:
+        key = (scan, vp)
+        if key not in cache:
+            graph = graphs[scan]
+            cache[key] = (len(graph.neighbours(vp)), tuple(graph.navigable_views(vp)))
+        n_nb, nav = cache[key]
+        neighbours.append(n_nb)
+        nav_counts.append(len(nav))
+        if nav not in kept_cache:
+            kept_cache[nav] = {
+                mode: [float(kext_keep(nav, k, mode).sum()) / NUM_VIEWS for k in ks] for mode in KEXT_MODES
+            }
+        for mode in KEXT_MODES:
+            for k, frac in zip(ks, kept_cache[nav][mode]):
+                kept[mode][k].append(frac)
+    mean = lambda xs: float(np.mean(xs)) if len(xs) else float("nan")  # noqa: E731
+    return {
+        "neighbours_per_panorama": mean(neighbours),
+        "navigable_views_per_panorama": mean(nav_counts),
+        "kept_fraction": {mode: {str(k): mean(v) for k, v in kept[mode].items()} for mode in KEXT_MODES},
+    }
+
+
+def dataset_stats(
+    name: str,
+    split: str,
+    data_dir: str | Path | None = None,
+    ks: Iterable[int] = DEFAULT_KS,
+) -> dict:
+    """Statistics of ``name``/``split``: sizes, path lengths, navigable views and k-extension savings."""
+    data_dir = Path(data_dir) if data_dir is not None else default_data_dir()
+    items = load_dataset(name, split, data_dir, validate=True)
+    paths = unique_paths(items)
+    conn_dir = data_dir / "connectivity"
+    graphs = {scan: load_graph(conn_dir, scan) for scan in sorted({it.scan for it in paths})}
+    visits = [(it.scan, vp) for it in paths for vp in it.path]
+    lengths = [it.distance for it in paths if it.distance is not None]
+    out = {
+        "dataset": name,
+        "split": split,
+        "data_dir": str(data_dir),
+        "instructions": len(items),
+        "paths": len(paths),
+        "scans": len(graphs),
+        "words_per_instruction": float(np.mean([len(it.instruction.split()) for it in items])) if items else 0.0,
+        "path_length_m": float(np.mean(lengths)) if lengths else None,
+        "panoramas_per_path": float(np.mean([len(it.path) for it in paths])) if paths else 0.0,
+        "unique_panoramas": len(set(visits)),
+    }
+    out.update(panorama_stats(graphs, visits, ks))
+    return out
+
+
+def format_stats(stats: dict) -> str:
+    """Readable multi-line table of :func:`dataset_stats` output."""
+    lines = [f"{stats['dataset']} / {stats['split']}  ({stats['data_dir']})"]
+    rows = [
+        ("instructions", stats["instructions"]),
+        ("paths", stats["paths"]),
+        ("scans", stats["scans"]),
+        ("words per instruction", stats["words_per_instruction"]),
+        ("path length (m)", stats["path_length_m"]),
+        ("panoramas per path", stats["panoramas_per_path"]),
+        ("unique panoramas", stats["unique_panoramas"]),
+        ("neighbours per panorama", stats["neighbours_per_panorama"]),
+        ("navigable views per panorama", stats["navigable_views_per_panorama"]),
+    ]
+    for label, value in rows:
+        shown = "-" if value is None else (f"{value:.3f}" if isinstance(value, float) else str(value))
+        lines.append(f"  {label:<30}{shown:>10}")
+    kept = stats["kept_fraction"]
+    ks = list(next(iter(kept.values())).keys())
+    lines.append("  k-extension kept fraction of 36 views")
+    lines.append("  " + f"{'k':<10}" + "".join(f"{k:>8}" for k in ks))
+    for mode, by_k in kept.items():
+        lines.append("  " + f"{mode:<10}" + "".join(f"{by_k[k]:>8.3f}" for k in ks))
+    return "\n".join(lines)
