@@ -1,0 +1,127 @@
+"""Saving and loading the reference models (ViT + agent) as one small file.
+
+The shipped checkpoint ``avln/checkpoints/reference.pt`` stores fp16 weights (the ViT was rounded to fp16
+*before* the agent's training features were computed, so the loaded model reproduces them exactly), the
+agent's config and vocabulary, and a ``meta`` dict (training settings, SR numbers) mirrored by
+``reference.json``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from torch import Tensor
+
+from ..models.vit import VisionTransformer, ViTConfig, load_timm_state_dict
+from .model import AgentConfig, NavAgent
+from .tokenizer import Tokenizer
+
+CHECKPOINT_NAME = "reference.pt"
+CARD_NAME = "reference.json"
+FORMAT_VERSION = 1
+
+#: Prefixes that wrap a timm ViT inside HAMT-style / DataParallel checkpoints, stripped repeatedly.
+HAMT_PREFIXES = ("module.", "vln_bert.", "vision_backbone.", "image_encoder.", "img_encoder.", "backbone.",
+                 "model.", "encoder.")
+
+
+@dataclass
+class ReferenceModels:
+    vit: VisionTransformer
+    agent: NavAgent
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def default_checkpoint_path() -> Path:
+    return Path(str(resources.files("avln") / "checkpoints" / CHECKPOINT_NAME))
+
+
+def half_state(module: torch.nn.Module) -> dict[str, Tensor]:
+    """State dict with floating tensors in fp16 (halves the file; values are what the loaded model uses)."""
+    return {k: (v.half() if v.is_floating_point() else v).clone() for k, v in module.state_dict().items()}
+
+
+def round_to_fp16_(module: torch.nn.Module) -> torch.nn.Module:
+    """Round every float parameter/buffer through fp16 in place, so features match the saved weights."""
+    with torch.no_grad():
+        for t in list(module.parameters()) + list(module.buffers()):
+            if t.is_floating_point():
+                t.copy_(t.half().float())
+    return module
+
+
+def save_reference(path: str | Path, vit: VisionTransformer, agent: NavAgent, meta: Mapping[str, Any] | None = None,
+                   fp16: bool = True) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {
+        "format": FORMAT_VERSION,
+        "vit_config": asdict(vit.cfg),
+        "vit": half_state(vit) if fp16 else vit.state_dict(),
+        "agent_config": agent.cfg.to_dict(),
+        "agent": half_state(agent) if fp16 else agent.state_dict(),
+        "tokenizer": agent.tokenizer.state_dict(),
+        "meta": dict(meta or {}),
+    }
+    torch.save(state, path)
+    return path
+
+
+def _float_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    return {k: (v.float() if v.is_floating_point() else v) for k, v in state.items()}
+
+
+def load_agent_state(state: Mapping[str, Any]) -> NavAgent:
+    agent = NavAgent(AgentConfig(**state["agent_config"]), Tokenizer.from_state_dict(state["tokenizer"]))
+    agent.load_state_dict(_float_state(state["agent"]))
+    return agent.eval()
+
+
+def load_reference(path: str | Path | None = None, map_location: str | torch.device = "cpu") -> ReferenceModels:
+    """Load the shipped (or a given) reference checkpoint; both models come back in eval mode, fp32."""
+    path = Path(path) if path is not None else default_checkpoint_path()
+    if not path.is_file():
+        raise FileNotFoundError(f"reference checkpoint not found: {path} (run `avln train all`)")
+    state = torch.load(path, map_location=map_location, weights_only=True)
+    if state.get("format") != FORMAT_VERSION:
+        raise ValueError(f"{path}: unsupported checkpoint format {state.get('format')!r}")
+    vit = VisionTransformer(ViTConfig(**state["vit_config"]))
+    vit.load_state_dict(_float_state(state["vit"]))
+    return ReferenceModels(vit.eval(), load_agent_state(state), dict(state.get("meta", {})))
+
+
+def strip_hamt_prefixes(state: Mapping[str, Any], prefixes: tuple[str, ...] = HAMT_PREFIXES) -> dict[str, Tensor]:
+    """timm-layout ViT weights out of a HAMT-style checkpoint.
+
+    Unwraps a top-level ``state_dict``/``model`` entry, strips wrapper prefixes (``module.``,
+    ``vision_backbone.`` ...) until none applies, and, if the checkpoint also holds non-ViT weights (the
+    language/cross-modal BERT), keeps only the keys that sit under the ViT's prefix.
+    """
+    for key in ("state_dict", "model", "model_state_dict"):
+        if key in state and isinstance(state[key], Mapping):
+            state = state[key]
+    vit_roots = ("patch_embed.", "cls_token", "pos_embed", "blocks.", "norm.", "head.", "fc_norm.")
+    out: dict[str, Tensor] = {}
+    for k, v in state.items():
+        name = k
+        changed = True
+        while changed and not name.startswith(vit_roots):
+            changed = False
+            for p in prefixes:
+                if name.startswith(p):
+                    name, changed = name[len(p):], True
+                    break
+        if name.startswith(vit_roots):
+            out[name] = v
+    if "patch_embed.proj.weight" not in out:
+        raise ValueError("no timm ViT weights (patch_embed.proj.weight) found after stripping prefixes")
+    return out
+
+
+def load_hamt_vit(state: Mapping[str, Any], num_heads: int | None = None, strict: bool = True) -> VisionTransformer:
+    """A HAMT / DataParallel ViT checkpoint (already ``torch.load``-ed) as an avln early-exit ViT."""
+    return load_timm_state_dict(strip_hamt_prefixes(state), num_heads=num_heads, strict=strict)

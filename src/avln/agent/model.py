@@ -1,0 +1,322 @@
+"""The reference agent: a small HAMT-like cross-modal policy over 36 panorama view features.
+
+Per step the agent sees the instruction (encoded once per episode), its history (the feature and action
+angle of every view it moved through, as HAMT's temporal history) and the current panorama: 36 view
+tokens, one token per navigable candidate and a STOP token. Query tokens (history + panorama + candidates
++ STOP) run through transformer layers that self-attend and cross-attend to the language tokens; candidate
+and STOP tokens are scored by a shared head.
+
+A view whose feature is all zeros counts as *missing* (that is how avln's adaptive encoder reports views it
+did not compute) and gets a learned "missing" embedding instead of a projection of the zeros, so the agent
+can be trained to be robust to k-extension masks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..geometry import NUM_VIEWS, Candidate, angle_feature, view_angles
+from .tokenizer import PAD_ID, Tokenizer
+
+ANGLE_DIM = 4  # HAMT's (sin h, cos h, sin e, cos e)
+TYPE_HISTORY_CLS, TYPE_HISTORY, TYPE_VIEW, TYPE_CANDIDATE, TYPE_STOP = range(5)
+
+
+@dataclass
+class AgentConfig:
+    vocab_size: int = 1000
+    img_dim: int = 192  # view feature width (vit_tiny)
+    hidden: int = 128
+    heads: int = 4
+    lang_layers: int = 2
+    xmodal_layers: int = 3
+    mlp_ratio: float = 2.0
+    dropout: float = 0.1
+    max_instr_len: int = 80
+    max_history: int = 16  # history positions (HAMT's step limit is 15)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class StepBatch:
+    """One decision for each of N samples; ``episode`` maps each sample to its row of the language batch.
+
+    Candidates are padded to C per sample, history to T. Logits come back as (N, C + 1), column C = STOP.
+    """
+
+    episode: Tensor  # (N,) int64
+    pano: Tensor  # (N, 36, D) view features (zeros = missing)
+    pano_angle: Tensor  # (N, 36, 4) relative to the agent's heading/elevation
+    pano_nav: Tensor  # (N, 36) bool: the view holds a candidate
+    cand: Tensor  # (N, C, D)
+    cand_angle: Tensor  # (N, C, 4)
+    cand_mask: Tensor  # (N, C) bool: real candidate
+    hist: Tensor  # (N, T, D)
+    hist_angle: Tensor  # (N, T, 4)
+    hist_mask: Tensor  # (N, T) bool
+
+
+@dataclass
+class StepInput:
+    """Unbatched numpy inputs of one decision (see :func:`make_step_input`)."""
+
+    pano: np.ndarray  # (36, D)
+    pano_angle: np.ndarray  # (36, 4)
+    pano_nav: np.ndarray  # (36,) bool
+    cand: np.ndarray  # (C, D)
+    cand_angle: np.ndarray  # (C, 4)
+    hist: np.ndarray  # (T, D)
+    hist_angle: np.ndarray  # (T, 4)
+
+
+_VIEW_ANGLES = view_angles()
+
+
+def relative_angles(heading: float, elevation: float) -> np.ndarray:
+    """(36, 4) angle features of every view relative to the agent's heading and elevation."""
+    h = _VIEW_ANGLES[:, 0] - heading
+    e = _VIEW_ANGLES[:, 1] - elevation
+    return np.stack([np.sin(h), np.cos(h), np.sin(e), np.cos(e)], axis=1).astype(np.float32)
+
+
+def candidate_angle(c: Candidate, heading: float, elevation: float) -> np.ndarray:
+    return angle_feature(c.heading - heading, c.elevation - elevation)
+
+
+def make_step_input(
+    pano: np.ndarray,
+    candidates: Sequence[Candidate],
+    heading: float,
+    elevation: float,
+    hist: np.ndarray,
+    hist_angle: np.ndarray,
+) -> StepInput:
+    pano = np.asarray(pano, dtype=np.float32)
+    if pano.shape[0] != NUM_VIEWS or pano.ndim != 2:
+        raise ValueError(f"expected ({NUM_VIEWS}, D) panorama features, got {pano.shape}")
+    nav = np.zeros(NUM_VIEWS, dtype=bool)
+    for c in candidates:
+        nav[c.view_index] = True
+    d = pano.shape[1]
+    cand = pano[[c.view_index for c in candidates]] if candidates else np.zeros((0, d), np.float32)
+    cang = (
+        np.stack([candidate_angle(c, heading, elevation) for c in candidates])
+        if candidates
+        else np.zeros((0, ANGLE_DIM), np.float32)
+    )
+    return StepInput(pano, relative_angles(heading, elevation), nav, cand, cang,
+                     np.asarray(hist, np.float32).reshape(-1, d), np.asarray(hist_angle, np.float32).reshape(-1, ANGLE_DIM))
+
+
+def collate_steps(steps: Sequence[StepInput], episode: Sequence[int] | None = None) -> StepBatch:
+    """Pad a list of decisions into a :class:`StepBatch` (C and T at least 1 so shapes stay valid)."""
+    n = len(steps)
+    d = steps[0].pano.shape[1]
+    c_max = max(1, max(s.cand.shape[0] for s in steps))
+    t_max = max(1, max(s.hist.shape[0] for s in steps))
+    cand = np.zeros((n, c_max, d), np.float32)
+    cang = np.zeros((n, c_max, ANGLE_DIM), np.float32)
+    cmask = np.zeros((n, c_max), bool)
+    hist = np.zeros((n, t_max, d), np.float32)
+    hang = np.zeros((n, t_max, ANGLE_DIM), np.float32)
+    hmask = np.zeros((n, t_max), bool)
+    for i, s in enumerate(steps):
+        k, t = s.cand.shape[0], s.hist.shape[0]
+        cand[i, :k], cang[i, :k], cmask[i, :k] = s.cand, s.cand_angle, True
+        hist[i, :t], hang[i, :t], hmask[i, :t] = s.hist, s.hist_angle, True
+    ep = torch.arange(n) if episode is None else torch.as_tensor(list(episode), dtype=torch.int64)
+    return StepBatch(
+        ep,
+        torch.from_numpy(np.stack([s.pano for s in steps])),
+        torch.from_numpy(np.stack([s.pano_angle for s in steps])),
+        torch.from_numpy(np.stack([s.pano_nav for s in steps])),
+        torch.from_numpy(cand), torch.from_numpy(cang), torch.from_numpy(cmask),
+        torch.from_numpy(hist), torch.from_numpy(hang), torch.from_numpy(hmask),
+    )
+
+
+class FeedForward(nn.Sequential):
+    def __init__(self, dim: int, hidden: int, dropout: float):
+        super().__init__(nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, dim))
+
+
+class CrossModalLayer(nn.Module):
+    """Pre-norm block: self-attention over query tokens, cross-attention to language, feed-forward."""
+
+    def __init__(self, cfg: AgentConfig):
+        super().__init__()
+        h = cfg.hidden
+        self.norm_self = nn.LayerNorm(h)
+        self.self_attn = nn.MultiheadAttention(h, cfg.heads, dropout=cfg.dropout, batch_first=True)
+        self.norm_cross = nn.LayerNorm(h)
+        self.norm_lang = nn.LayerNorm(h)
+        self.cross_attn = nn.MultiheadAttention(h, cfg.heads, dropout=cfg.dropout, batch_first=True)
+        self.norm_ff = nn.LayerNorm(h)
+        self.ff = FeedForward(h, int(h * cfg.mlp_ratio), cfg.dropout)
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: Tensor, pad: Tensor, lang: Tensor, lang_pad: Tensor) -> Tensor:
+        q = self.norm_self(x)
+        x = x + self.drop(self.self_attn(q, q, q, key_padding_mask=pad, need_weights=False)[0])
+        kv = self.norm_lang(lang)
+        x = x + self.drop(self.cross_attn(self.norm_cross(x), kv, kv, key_padding_mask=lang_pad, need_weights=False)[0])
+        return x + self.drop(self.ff(self.norm_ff(x)))
+
+
+class ViewEmbedding(nn.Module):
+    """feature + angle (+ type) -> token; all-zero features use a learned 'missing view' vector."""
+
+    def __init__(self, cfg: AgentConfig):
+        super().__init__()
+        self.feat = nn.Sequential(nn.Linear(cfg.img_dim, cfg.hidden), nn.LayerNorm(cfg.hidden))
+        self.angle = nn.Sequential(nn.Linear(ANGLE_DIM, cfg.hidden), nn.LayerNorm(cfg.hidden))
+        self.missing = nn.Parameter(torch.zeros(cfg.hidden))
+        nn.init.normal_(self.missing, std=0.02)
+
+    def forward(self, feat: Tensor, angle: Tensor) -> Tensor:
+        missing = (feat == 0).all(dim=-1, keepdim=True)
+        return torch.where(missing, self.missing, self.feat(feat)) + self.angle(angle)
+
+
+class NavAgent(nn.Module):
+    """HAMT-like policy. Inference: :meth:`start`, then :meth:`act` once per step (greedy)."""
+
+    def __init__(self, cfg: AgentConfig, tokenizer: Tokenizer | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self.tokenizer = tokenizer or Tokenizer()
+        h = cfg.hidden
+        self.word_embed = nn.Embedding(cfg.vocab_size, h, padding_idx=PAD_ID)
+        self.word_pos = nn.Embedding(cfg.max_instr_len, h)
+        self.word_norm = nn.LayerNorm(h)
+        layer = nn.TransformerEncoderLayer(h, cfg.heads, int(h * cfg.mlp_ratio), cfg.dropout,
+                                           activation="gelu", batch_first=True, norm_first=True)
+        self.lang_encoder = nn.TransformerEncoder(layer, cfg.lang_layers, enable_nested_tensor=False)
+        self.lang_norm = nn.LayerNorm(h)
+        self.view_embed = ViewEmbedding(cfg)
+        self.type_embed = nn.Embedding(5, h)
+        self.nav_embed = nn.Embedding(2, h)  # panorama view holds a candidate or not
+        self.hist_pos = nn.Embedding(cfg.max_history + 1, h)
+        self.hist_cls = nn.Parameter(torch.zeros(h))
+        self.stop = nn.Parameter(torch.zeros(h))
+        self.embed_drop = nn.Dropout(cfg.dropout)
+        self.layers = nn.ModuleList([CrossModalLayer(cfg) for _ in range(cfg.xmodal_layers)])
+        self.out_norm = nn.LayerNorm(h)
+        self.score = nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, 1))
+        nn.init.normal_(self.hist_cls, std=0.02)
+        nn.init.normal_(self.stop, std=0.02)
+
+    # ---------------------------------------------------------------- language
+    def encode_ids(self, ids: Sequence[Sequence[int]]) -> tuple[Tensor, Tensor]:
+        """Pad token id lists -> (ids (B, L) int64, padding mask (B, L) bool, True = pad)."""
+        length = max(len(s) for s in ids)
+        out = torch.full((len(ids), length), PAD_ID, dtype=torch.int64)
+        for i, s in enumerate(ids):
+            out[i, : len(s)] = torch.as_tensor(list(s), dtype=torch.int64)
+        return out, out == PAD_ID
+
+    def encode_language(self, ids: Tensor, pad: Tensor) -> Tensor:
+        """(B, L) ids -> (B, L, H) contextual word states."""
+        pos = torch.arange(ids.shape[1], device=ids.device)
+        x = self.word_norm(self.word_embed(ids) + self.word_pos(pos))
+        return self.lang_norm(self.lang_encoder(self.embed_drop(x), src_key_padding_mask=pad))
+
+    # ---------------------------------------------------------------- decision
+    def forward(self, lang: Tensor, lang_pad: Tensor, b: StepBatch) -> Tensor:
+        """Logits (N, C + 1) over candidates and STOP (last column); padded candidates get -inf."""
+        n, t_len, c_len = b.pano.shape[0], b.hist.shape[1], b.cand.shape[1]
+        h = self.cfg.hidden
+        te = self.type_embed.weight
+        hist = self.view_embed(b.hist, b.hist_angle) + self.hist_pos(
+            torch.arange(1, t_len + 1, device=b.hist.device).clamp(max=self.cfg.max_history)) + te[TYPE_HISTORY]
+        hcls = (self.hist_cls + self.hist_pos.weight[0] + te[TYPE_HISTORY_CLS]).expand(n, 1, h)
+        pano = self.view_embed(b.pano, b.pano_angle) + self.nav_embed(b.pano_nav.long()) + te[TYPE_VIEW]
+        cand = self.view_embed(b.cand, b.cand_angle) + te[TYPE_CANDIDATE]
+        stop = (self.stop + te[TYPE_STOP]).expand(n, 1, h)
+        x = self.embed_drop(torch.cat([hcls, hist, pano, cand, stop], dim=1))
+        false = torch.zeros(n, 1, dtype=torch.bool, device=x.device)
+        pad = torch.cat([false, ~b.hist_mask, torch.zeros(n, NUM_VIEWS, dtype=torch.bool, device=x.device),
+                         ~b.cand_mask, false], dim=1)
+        lang, lang_pad = lang[b.episode], lang_pad[b.episode]
+        for layer in self.layers:
+            x = layer(x, pad, lang, lang_pad)
+        scored = self.out_norm(x[:, -(c_len + 1):])
+        logits = self.score(scored).squeeze(-1)
+        mask = torch.cat([b.cand_mask, ~false], dim=1)
+        return logits.masked_fill(~mask, -math.inf)
+
+    # ---------------------------------------------------------------- inference API
+    def start(self, instruction: str) -> "EpisodeState":
+        """Encode the instruction once; the returned state accumulates the history."""
+        ids = self.tokenizer.encode(instruction, self.cfg.max_instr_len)
+        dev = self.word_embed.weight.device
+        tok, pad = self.encode_ids([ids])
+        with torch.no_grad():
+            lang = self.encode_language(tok.to(dev), pad.to(dev))
+        return EpisodeState(instruction, lang, pad.to(dev), np.zeros((0, self.cfg.img_dim), np.float32),
+                            np.zeros((0, ANGLE_DIM), np.float32))
+
+    @torch.no_grad()
+    def logits(self, state: "EpisodeState", pano_features: Tensor | np.ndarray, candidates: Sequence[Candidate],
+               heading: float, elevation: float = 0.0) -> Tensor:
+        """(len(candidates) + 1,) logits; the last entry is STOP. Does not change ``state``."""
+        step = make_step_input(_to_numpy(pano_features), candidates, heading, elevation, state.hist, state.hist_angle)
+        batch = _batch_to(collate_steps([step], [0]), self.word_embed.weight.device)
+        out = self(state.lang, state.lang_pad, batch)[0]
+        return out[: len(candidates) + 1] if candidates else out[-1:]
+
+    @torch.no_grad()
+    def act(self, state: "EpisodeState", pano_features: Tensor | np.ndarray, candidates: Sequence[Candidate],
+            heading: float, elevation: float = 0.0) -> int:
+        """Greedy action: an index into ``candidates`` or -1 for STOP; a move is appended to the history."""
+        was_training = self.training
+        self.eval()
+        try:
+            logits = self.logits(state, pano_features, candidates, heading, elevation)
+        finally:
+            self.train(was_training)
+        choice = int(torch.argmax(logits))
+        if choice >= len(candidates):
+            state.stopped = True
+            return -1
+        state.record(_to_numpy(pano_features), candidates[choice], heading, elevation)
+        return choice
+
+
+@dataclass
+class EpisodeState:
+    """Per-episode memory: encoded instruction and the history of views moved through."""
+
+    instruction: str
+    lang: Tensor  # (1, L, H)
+    lang_pad: Tensor  # (1, L)
+    hist: np.ndarray  # (T, D)
+    hist_angle: np.ndarray  # (T, 4)
+    stopped: bool = False
+    steps: int = field(default=0)
+
+    def record(self, pano: np.ndarray, cand: Candidate, heading: float, elevation: float) -> None:
+        """Append the view moved through (its feature and the action angle) to the history."""
+        feat = np.asarray(pano[cand.view_index], np.float32)[None]
+        self.hist = np.concatenate([self.hist, feat])
+        self.hist_angle = np.concatenate([self.hist_angle, candidate_angle(cand, heading, elevation)[None]])
+        self.steps += 1
+
+
+def _to_numpy(x: Tensor | np.ndarray) -> np.ndarray:
+    if isinstance(x, Tensor):
+        return x.detach().float().cpu().numpy()
+    return np.asarray(x, dtype=np.float32)
+
+
+def _batch_to(b: StepBatch, device: torch.device) -> StepBatch:
+    return StepBatch(*(getattr(b, f).to(device) for f in b.__dataclass_fields__))
