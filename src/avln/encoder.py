@@ -1,0 +1,189 @@
+"""The adaptive panorama encoder (the paper's Algorithm 1), composing the three mechanisms.
+
+For each of the 36 views of a panorama:
+
+1. k-extension masks views far from every navigable view (their feature is zero, they cost nothing);
+2. kept non-navigable views are looked up in the episode's LSH cache (navigable views never are);
+3. the remaining views run through the backbone in one budgeted batch with per-view exit thresholds
+   (navigable views never exit), and are inserted into the cache.
+
+Every mechanism is off when its config is ``None``; with all three off the output equals the plain
+backbone on all 36 views. The encoder knows nothing of agents or worlds: it sees images and view indices.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Iterable, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .compute import Convention, ViTCost, cost_model
+from .geometry import NUM_VIEWS, view_mask
+from .mechanisms.early_exit import ExitConfig, view_thresholds
+from .mechanisms.kext import KExtConfig, kext_keep, view_rank
+from .mechanisms.lsh import LSHCache, LSHConfig
+from .models.vit import preprocess
+
+
+class ViewStatus(IntEnum):
+    FULL = 0  # ran every block
+    EXITED = 1  # left the backbone early
+    CACHED = 2  # embedding reused from the LSH cache
+    MASKED = 3  # dropped by k-extension: zero feature
+
+
+@dataclass(frozen=True)
+class AdaptiveConfig:
+    kext: KExtConfig | None = None
+    exit: ExitConfig | None = None
+    lsh: LSHConfig | None = None
+    #: run encoded views as one budgeted batch (False: one view at a time, the slow reference)
+    batched: bool = True
+    #: autocast dtype for the backbone on CPU (``torch.bfloat16``) or None for fp32
+    autocast: torch.dtype | None = None
+
+    @property
+    def name(self) -> str:
+        parts = [n for n, c in (("kext", self.kext), ("exit", self.exit), ("lsh", self.lsh)) if c is not None]
+        return "+".join(parts) or "base"
+
+
+@dataclass
+class PanoramaResult:
+    """What encoding one panorama produced and cost."""
+
+    features: Tensor  # (36, D); zeros for masked views
+    status: np.ndarray  # (36,) ViewStatus
+    layers: np.ndarray  # (36,) blocks each view ran (0 if masked or cached)
+    thresholds: np.ndarray  # (36,) exit thresholds used (1.0 = never exit)
+    overhead_macs: int  # MuE checks + hashing + cache comparisons
+    block_rows: list[int] = field(default_factory=list)  # rows per block (budgeted batch sizes)
+    seconds: float = 0.0
+
+    def macs(self, cost: ViTCost, convention: Convention = "paper") -> int:
+        """Total MACs of this panorama under a cost model (any model: e.g. ViT-B/16 equivalents)."""
+        return int(sum(cost.view_macs(int(layer), convention) for layer in self.layers)) + self.overhead_macs
+
+    def counts(self) -> dict[str, int]:
+        return {s.name.lower(): int((self.status == s).sum()) for s in ViewStatus}
+
+
+class Backbone(Protocol):
+    depth: int
+    embed_dim: int
+
+    def forward_features(self, x: Tensor) -> Tensor: ...
+
+
+class AdaptivePanoramaEncoder:
+    """Encode 36-view panoramas with the mechanisms in ``config``; keeps the episode's LSH cache."""
+
+    def __init__(self, backbone: Backbone, config: AdaptiveConfig = AdaptiveConfig()):
+        self.backbone = backbone.eval()
+        self.config = config
+        self.cost = cost_model(backbone)
+        self.cache = LSHCache(config.lsh) if config.lsh is not None else None
+        self.can_exit = hasattr(backbone, "forward_early_exit")
+        if config.exit is not None and not self.can_exit:
+            raise ValueError(f"{type(backbone).__name__} has no early exit; set exit=None")
+
+    def reset_episode(self) -> None:
+        """Call at the start of every episode: the LSH cache is scoped to one episode."""
+        if self.cache is not None:
+            self.cache.reset()
+
+    def macs(self, result: PanoramaResult, convention: Convention = "paper") -> int:
+        return result.macs(self.cost, convention)
+
+    def plan(self, navigable: Iterable[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(keep mask, navigable mask, thresholds) for a panorama before any pixel is touched."""
+        nav = view_mask(navigable)
+        cfg = self.config
+        keep = np.ones(NUM_VIEWS, bool) if cfg.kext is None else kext_keep(np.flatnonzero(nav), cfg.kext.k, cfg.kext.mode, cfg.kext.neighbour_rows)
+        thresholds = np.ones(NUM_VIEWS, np.float32)
+        if cfg.exit is not None:
+            mode = cfg.kext.mode if cfg.kext is not None else "index"
+            rows = cfg.kext.neighbour_rows if cfg.kext is not None else False
+            thresholds = view_thresholds(view_rank(np.flatnonzero(nav), mode, rows), cfg.exit)
+            if cfg.exit.mode == "rank":
+                thresholds[nav] = 1.0  # navigable views run in full
+        return keep, nav, thresholds
+
+    @torch.inference_mode()
+    def encode(self, images: np.ndarray, navigable: Iterable[int]) -> PanoramaResult:
+        """Encode one panorama: ``images`` uint8 (36, H, W, 3), ``navigable`` view indices."""
+        start = time.perf_counter()
+        if not isinstance(images, np.ndarray) or images.dtype != np.uint8 or images.ndim != 4 or images.shape[0] != NUM_VIEWS or images.shape[-1] != 3:
+            got = f"{images.shape} {images.dtype}" if isinstance(images, np.ndarray) else type(images).__name__
+            raise ValueError(f"expected a panorama of uint8 images (36, H, W, 3), got {got}")
+        keep, nav, thresholds = self.plan(navigable)
+        dim = self.backbone.embed_dim
+        features = torch.zeros(NUM_VIEWS, dim)
+        status = np.full(NUM_VIEWS, ViewStatus.MASKED, dtype=np.int64)
+        layers = np.zeros(NUM_VIEWS, dtype=np.int64)
+        overhead = 0
+
+        # 1. cache lookups for kept, non-navigable views
+        keys: dict[int, int] = {}
+        probes: dict[int, Tensor] = {}
+        if self.cache is not None:
+            before = self.cache.stats.hash_macs + self.cache.stats.compare_macs
+            kept = np.flatnonzero(keep)
+            key_list, flat = self.cache.keys_for(images[kept])
+            for j, v in enumerate(kept):
+                keys[v] = key_list[j]
+                probes[v] = self.cache.probe_for(flat[j], images.shape[1:])
+                if nav[v]:
+                    continue
+                hit = self.cache.lookup(keys[v], probes[v])
+                if hit is not None:
+                    features[v] = hit.to(features.dtype)
+                    status[v] = ViewStatus.CACHED
+            overhead += self.cache.stats.hash_macs + self.cache.stats.compare_macs - before
+
+        # 2. one budgeted batch for everything still to encode
+        todo = np.flatnonzero(keep & (status != ViewStatus.CACHED))
+        block_rows: list[int] = []
+        if len(todo):
+            feats, exit_layers, block_rows = self._run(images[todo], thresholds[todo])
+            features[todo] = feats.float()
+            layers[todo] = exit_layers
+            status[todo] = np.where(exit_layers < self.backbone.depth, ViewStatus.EXITED, ViewStatus.FULL)
+            if self.config.exit is not None:
+                # one similarity check per active view after every block but the last
+                checks = sum(block_rows[self.config.exit.min_layers - 1 : self.backbone.depth - 1])
+                overhead += checks * self.cost.exit_check_macs()
+            if self.cache is not None:
+                for j, v in enumerate(todo):
+                    self.cache.insert(keys[v], probes[v], features[v])
+        return PanoramaResult(features, status, layers, thresholds, int(overhead), block_rows, time.perf_counter() - start)
+
+    def _run(self, images: np.ndarray, thresholds: np.ndarray) -> tuple[Tensor, np.ndarray, list[int]]:
+        """Backbone over the views to encode; batched, or one by one as the reference."""
+        x = preprocess(images)
+        ctx = torch.autocast("cpu", dtype=self.config.autocast) if self.config.autocast is not None else nullcontext()
+        thr = torch.from_numpy(thresholds)
+        with ctx:
+            if not self.config.batched:
+                outs = [self._run_one(x[i : i + 1], thr[i : i + 1]) for i in range(len(x))]
+                rows = [sum(1 for _, l in outs if l >= b) for b in range(1, self.backbone.depth + 1)]
+                return torch.cat([f for f, _ in outs]), np.array([l for _, l in outs]), [r for r in rows if r]
+            return self._run_batch(x, thr)
+
+    def _run_batch(self, x: Tensor, thr: Tensor) -> tuple[Tensor, np.ndarray, list[int]]:
+        if self.config.exit is None:
+            n = len(x)
+            return self.backbone.forward_features(x), np.full(n, self.backbone.depth), [n] * self.backbone.depth
+        res = self.backbone.forward_early_exit(x, thr, self.config.exit.min_layers)
+        return res.features, res.exit_layer.numpy(), res.block_rows
+
+    def _run_one(self, x: Tensor, thr: Tensor) -> tuple[Tensor, int]:
+        feats, layers, _ = self._run_batch(x, thr)
+        return feats, int(layers[0])
+
