@@ -18,7 +18,6 @@ import pytest
 from avln.geometry import (
     CAMERA_HFOV,
     CAMERA_VFOV,
-    HEADING_STEP,
     NUM_VIEWS,
     heading_elevation,
     navigable_candidates,

@@ -30,6 +30,10 @@ def unique_paths(items: Iterable[NavItem]) -> list[NavItem]:
     return list(seen.values())
 
 
+def _mean(values: list[float] | list[int]) -> float:
+    return float(np.mean(values)) if len(values) else float("nan")
+
+
 def panorama_stats(graphs: dict[str, NavGraph], visits: list[tuple[str, str]], ks: Iterable[int]) -> dict:
     """Neighbour / navigable-view counts and k-extension kept fractions averaged over ``visits``
     ((scan, viewpoint) pairs, repeats allowed)."""
@@ -53,11 +57,10 @@ def panorama_stats(graphs: dict[str, NavGraph], visits: list[tuple[str, str]], k
         for mode in KEXT_MODES:
             for k, frac in zip(ks, kept_cache[nav][mode]):
                 kept[mode][k].append(frac)
-    mean = lambda xs: float(np.mean(xs)) if len(xs) else float("nan")  # noqa: E731
     return {
-        "neighbours_per_panorama": mean(neighbours),
-        "navigable_views_per_panorama": mean(nav_counts),
-        "kept_fraction": {mode: {str(k): mean(v) for k, v in kept[mode].items()} for mode in KEXT_MODES},
+        "neighbours_per_panorama": _mean(neighbours),
+        "navigable_views_per_panorama": _mean(nav_counts),
+        "kept_fraction": {mode: {str(k): _mean(v) for k, v in kept[mode].items()} for mode in KEXT_MODES},
     }
 
 
