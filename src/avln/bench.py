@@ -1,0 +1,167 @@
+"""Encoder micro-benchmark: does the wall time fall as much as the compute?
+
+Real-sized random panoramas are encoded with navigable-view sets drawn from real R2R graphs, by every
+method in one run and interleaved panorama by panorama, so machine noise hits all methods alike. Ratios
+(base / method) of MACs and of total wall time are the results; absolute times are only context.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .compute import ViTCost
+from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder
+from .mechanisms.early_exit import ExitConfig
+from .mechanisms.kext import KExtConfig
+from .models.vit import create_model
+
+
+@dataclass
+class BenchConfig:
+    model: str = "vit-b16"
+    k: int = 4
+    aggressiveness: float = 9e-4
+    panoramas: int = 6
+    warmup: int = 1  # untimed passes over all panoramas first (kernels for every batch shape get built)
+    repeats: int = 1  # timed passes
+    seed: int = 0
+    data_dir: str | None = None  # real connectivity graphs for navigable-view sets
+    split: str = "val_unseen"
+    bf16: bool = True
+    threads: int | None = None
+    weights: str | None = None  # optional state dict (timm layout) for realistic exit behaviour
+
+
+@dataclass
+class MethodResult:
+    name: str
+    autocast: str
+    gmacs_per_panorama: float  # paper convention
+    gflops_per_panorama: float  # true FLOPs (torch flop-counter convention)
+    views_encoded_per_panorama: float
+    seconds_per_panorama: float  # mean over the measured panoramas
+    panorama_views_per_s: float
+    encoded_views_per_s: float
+    macs_reduction: float = 1.0
+    wall_speedup: float = 1.0
+    speedup_over_reduction: float = 1.0
+
+
+@dataclass
+class BenchResult:
+    config: dict
+    navigable_views_mean: float
+    methods: list[MethodResult] = field(default_factory=list)
+
+    def to_json(self) -> str:
+        return json.dumps({"config": self.config, "navigable_views_mean": self.navigable_views_mean,
+                           "methods": [asdict(m) for m in self.methods]}, indent=2)
+
+    def table(self) -> str:
+        head = "| method | autocast | GMACs/pano | GFLOPs/pano | views enc. | s/pano | views/s | MACs red. | wall speedup | speedup/red. |"
+        rows = [head, "|" + "---|" * 10]
+        for m in self.methods:
+            rows.append(
+                f"| {m.name} | {m.autocast} | {m.gmacs_per_panorama:.2f} | {m.gflops_per_panorama:.2f} | "
+                f"{m.views_encoded_per_panorama:.1f} | {m.seconds_per_panorama:.3f} | {m.panorama_views_per_s:.1f} | "
+                f"{m.macs_reduction:.2f}x | {m.wall_speedup:.2f}x | {m.speedup_over_reduction:.2f} |"
+            )
+        return "\n".join(rows)
+
+
+def sample_navigable_sets(n: int, seed: int, data_dir: str | None, split: str) -> list[list[int]]:
+    """Navigable-view sets of panoramas on real R2R ground-truth paths (or a fallback if data is absent)."""
+    rng = random.Random(seed)
+    if data_dir is not None:
+        from .graph import load_graph
+
+        ann = Path(data_dir) / "r2r" / f"R2R_{split}.json"
+        if ann.is_file():
+            items = json.loads(ann.read_text())
+            rng.shuffle(items)
+            out: list[list[int]] = []
+            for item in items:
+                g = load_graph(Path(data_dir) / "connectivity", item["scan"])
+                vp = rng.choice(item["path"])
+                views = g.navigable_views(vp)
+                if views:
+                    out.append(views)
+                if len(out) == n:
+                    return out
+    # fallback: 2-6 random horizon-ish views
+    return [sorted(rng.sample(range(12, 24), rng.randint(2, 6))) for _ in range(n)]
+
+
+def _methods(cfg: BenchConfig) -> dict[str, AdaptiveConfig]:
+    return {
+        "base": AdaptiveConfig(),
+        f"kext(k={cfg.k})": AdaptiveConfig(kext=KExtConfig(cfg.k)),
+        f"kext(k={cfg.k})+thresholds": AdaptiveConfig(kext=KExtConfig(cfg.k), exit=ExitConfig(aggressiveness=cfg.aggressiveness)),
+    }
+
+
+def run_bench(cfg: BenchConfig, progress: bool = True) -> BenchResult:
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    model = create_model(cfg.model)
+    if cfg.weights:
+        model.load_state_dict(torch.load(cfg.weights, map_location="cpu"), strict=False)
+    model.eval()
+    cost = ViTCost.from_config(model.cfg)
+    size = model.cfg.img_size
+    rng = np.random.default_rng(cfg.seed)
+    navsets = sample_navigable_sets(cfg.panoramas, cfg.seed, cfg.data_dir, cfg.split)
+    # smooth random images (low-frequency noise upsampled) look more like photos than white noise does
+    panos = []
+    for _ in navsets:
+        low = rng.integers(0, 256, (36, size // 16, size // 16, 3)).astype(np.uint8)
+        panos.append(np.repeat(np.repeat(low, 16, 1), 16, 2))
+    variants: list[tuple[str, str, AdaptiveConfig]] = []
+    for name, mc in _methods(cfg).items():
+        variants.append((name, "fp32", mc))
+        if cfg.bf16:
+            variants.append((name, "bf16", AdaptiveConfig(mc.kext, mc.exit, mc.lsh, autocast=torch.bfloat16)))
+    encoders = [AdaptivePanoramaEncoder(model, v) for _, _, v in variants]
+    times = [[] for _ in variants]
+    macs = [[] for _ in variants]
+    flops = [[] for _ in variants]
+    encoded = [[] for _ in variants]
+    passes = cfg.warmup + cfg.repeats
+    bar = tqdm(total=passes * len(panos) * len(variants), desc=f"bench {cfg.model}", disable=not progress)
+    for rep in range(passes):
+        for pano, nav in zip(panos, navsets):
+            for i, enc in enumerate(encoders):
+                res = enc.encode(pano, nav)
+                bar.update()
+                if rep < cfg.warmup:
+                    continue
+                times[i].append(res.seconds)
+                macs[i].append(res.macs(cost, "paper"))
+                flops[i].append(sum(cost.flop_counter_flops(int(l)) for l in res.layers))
+                encoded[i].append(int((res.layers > 0).sum()))
+    bar.close()
+    out = BenchResult(asdict(cfg), float(np.mean([len(n) for n in navsets])))
+    base_by_ac: dict[str, MethodResult] = {}
+    for (name, ac, _), t, m, f, e in zip(variants, times, macs, flops, encoded):
+        med = float(np.mean(t))
+        r = MethodResult(name, ac, float(np.mean(m)) / 1e9, float(np.mean(f)) / 1e9, float(np.mean(e)), med,
+                         36 / med, float(np.mean(e)) / med)
+        if name == "base":
+            base_by_ac[ac] = r
+        out.methods.append(r)
+    for r in out.methods:
+        b = base_by_ac[r.autocast]
+        r.macs_reduction = b.gmacs_per_panorama / r.gmacs_per_panorama
+        r.wall_speedup = b.seconds_per_panorama / r.seconds_per_panorama
+        r.speedup_over_reduction = r.wall_speedup / r.macs_reduction
+    if "fp32" in base_by_ac and "bf16" in base_by_ac:
+        out.config["bf16_base_speedup_over_fp32"] = base_by_ac["fp32"].seconds_per_panorama / base_by_ac["bf16"].seconds_per_panorama
+    return out
