@@ -1,0 +1,73 @@
+"""Precomputed panorama features of every viewpoint, cached in the run directory.
+
+Agent training reads features, not pixels (as HAMT trains on pre-extracted ViT features), so the ViT runs
+once per view. Besides the full-depth feature, the bank can keep the CLS features of a few intermediate
+blocks: mixing them in during agent training imitates early-exit features at test time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import h5py
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..models.vit import VisionTransformer, preprocess
+from .data import PanoramaSource
+
+
+@dataclass
+class FeatureBank:
+    """``bank(scan, vp) -> (36, D)`` full-depth features; ``bank.layer(scan, vp, l)`` intermediate ones."""
+
+    layers: tuple[int, ...]  # stored blocks (1-based), the last one is full depth
+    index: dict[tuple[str, str], int] = field(default_factory=dict)
+    data: np.ndarray | None = None  # (N, len(layers), 36, D) float16
+
+    def __call__(self, scan: str, vp: str) -> np.ndarray:
+        return self.data[self.index[(scan, vp)], -1].astype(np.float32)
+
+    def all_layers(self, scan: str, vp: str) -> np.ndarray:
+        """(len(layers), 36, D) float32."""
+        return self.data[self.index[(scan, vp)]].astype(np.float32)
+
+    def __contains__(self, key: tuple[str, str]) -> bool:
+        return key in self.index
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def save(self, path: str | Path) -> None:
+        with h5py.File(path, "w") as f:
+            f.create_dataset("features", data=self.data)
+            f.create_dataset("keys", data=np.array([f"{s}/{v}" for s, v in self.index], dtype="S"))
+            f.attrs["layers"] = np.array(self.layers, dtype=np.int64)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "FeatureBank":
+        with h5py.File(path, "r") as f:
+            keys = [k.decode().split("/", 1) for k in f["keys"][()]]
+            bank = cls(tuple(int(l) for l in f.attrs["layers"]), {(s, v): i for i, (s, v) in enumerate(keys)},
+                       f["features"][()])
+        return bank
+
+
+@torch.no_grad()
+def extract_features(vit: VisionTransformer, store: PanoramaSource, vps: Sequence[tuple[str, str]],
+                     layers: Sequence[int] = (), desc: str = "features") -> FeatureBank:
+    """Run the ViT over all 36 views of every viewpoint; keeps ``layers`` plus the final block."""
+    vit.eval()
+    keep = tuple(sorted({int(l) for l in layers if 1 <= l < vit.depth})) + (vit.depth,)
+    data = np.zeros((len(vps), len(keep), 36, vit.embed_dim), np.float16)
+    for i, (scan, vp) in enumerate(tqdm(vps, desc=desc, unit="pano", dynamic_ncols=True)):
+        x = preprocess(np.asarray(store.panorama(scan, vp)))
+        if len(keep) == 1:
+            data[i, 0] = vit.forward_features(x).numpy()
+        else:
+            per_layer, _ = vit.forward_layers(x)  # (36, depth, D)
+            data[i] = per_layer[:, [l - 1 for l in keep]].permute(1, 0, 2).numpy()
+    return FeatureBank(keep, {key: i for i, key in enumerate(vps)}, data)

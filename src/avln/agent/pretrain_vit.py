@@ -1,0 +1,236 @@
+"""``avln train vit``: pretrain the reference ViT-Tiny from scratch on rendered views of training houses.
+
+The world labels every view for free (room type, visible object categories, mean depth ...); each label
+becomes a linear head on the CLS feature. The same heads are also applied, with a smaller weight, to the
+normed CLS token of intermediate blocks (deep supervision): MuE-style early exit reads exactly those
+features, so making them linearly compatible with the final ones keeps the agent's SR drop small.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from ..models.vit import IMAGENET_MEAN, IMAGENET_STD, VisionTransformer, vit_tiny
+from .data import LabelSpec, PanoramaSource, infer_label_specs, label_targets, load_items, open_store, scan_viewpoints
+
+
+@dataclass
+class PretrainConfig:
+    img_size: int = 112
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    warmup: int = 150
+    views_per_panorama: int = 12  # views drawn from each loaded panorama per batch
+    group_panoramas: int = 32  # panoramas loaded together (views shuffled across them)
+    deep_supervision: tuple[int, ...] = (4, 6, 8, 10)  # intermediate blocks with auxiliary losses
+    deep_weight: float = 0.3
+    seed: int = 0
+    threads: int = 2
+
+
+class LabelHeads(nn.Module):
+    """One linear head per world label on the (normed) CLS feature."""
+
+    def __init__(self, dim: int, specs: Sequence[LabelSpec]):
+        super().__init__()
+        self.specs = list(specs)
+        self.heads = nn.ModuleDict({s.name: nn.Linear(dim, s.size) for s in self.specs})
+
+    def loss(self, feat: Tensor, targets: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        total, parts = feat.new_zeros(()), {}
+        for s in self.specs:
+            out, y = self.heads[s.name](feat), targets[s.name]
+            if s.kind == "class":
+                l = F.cross_entropy(out, y)
+            elif s.kind == "multi":
+                l = F.binary_cross_entropy_with_logits(out, y) * 4.0  # BCE is small per element
+            else:
+                l = F.smooth_l1_loss(out.squeeze(-1), y)
+            total = total + l
+            parts[s.name] = float(l)
+        return total, parts
+
+
+def augment(x: Tensor, gen: torch.Generator) -> Tensor:
+    """Batched augmentation on uint8-range float images (N,3,H,W in [0,1]): random scale/shift crop,
+    horizontal flip (labels are left/right symmetric), brightness/contrast/saturation jitter."""
+    n = x.shape[0]
+    scale = torch.empty(n).uniform_(0.75, 1.0, generator=gen)
+    tx = (torch.rand(n, generator=gen) * 2 - 1) * (1 - scale)
+    ty = (torch.rand(n, generator=gen) * 2 - 1) * (1 - scale)
+    flip = torch.where(torch.rand(n, generator=gen) < 0.5, -1.0, 1.0)
+    theta = torch.zeros(n, 2, 3)
+    theta[:, 0, 0], theta[:, 0, 2] = scale * flip, tx
+    theta[:, 1, 1], theta[:, 1, 2] = scale, ty
+    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
+    b = torch.empty(n, 1, 1, 1).uniform_(0.75, 1.25, generator=gen)
+    c = torch.empty(n, 1, 1, 1).uniform_(0.75, 1.25, generator=gen)
+    s = torch.empty(n, 1, 1, 1).uniform_(0.7, 1.3, generator=gen)
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - mean) * c + mean * b
+    grey = x.mean(dim=1, keepdim=True)
+    x = (x - grey) * s + grey
+    return x.clamp(0, 1)
+
+
+def normalise(x01: Tensor) -> Tensor:
+    m = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+    s = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    return (x01 - m) / s
+
+
+def view_batches(store: PanoramaSource, vps: Sequence[tuple[str, str]], specs: Sequence[LabelSpec],
+                 cfg: PretrainConfig, rng: random.Random) -> Iterator[tuple[Tensor, dict[str, Tensor]]]:
+    """Endless (images uint8 (B,H,W,3), targets) batches: groups of panoramas, a random subset of views
+    of each, shuffled together."""
+    order: list[tuple[str, str]] = []
+    while True:
+        if len(order) < cfg.group_panoramas:
+            order += rng.sample(list(vps), len(vps))
+        group, order = order[: cfg.group_panoramas], order[cfg.group_panoramas:]
+        imgs, tgts = [], {s.name: [] for s in specs}
+        for scan, vp in group:
+            pano = np.asarray(store.panorama(scan, vp))
+            lab = label_targets(store.labels(scan, vp), specs)
+            pick = rng.sample(range(pano.shape[0]), min(cfg.views_per_panorama, pano.shape[0]))
+            imgs.append(pano[pick])
+            for s in specs:
+                tgts[s.name].append(lab[s.name][pick])
+        images = np.concatenate(imgs)
+        targets = {k: np.concatenate(v) for k, v in tgts.items()}
+        perm = rng.sample(range(len(images)), len(images))
+        for i in range(0, len(perm) - cfg.batch_size + 1, cfg.batch_size):
+            idx = perm[i: i + cfg.batch_size]
+            yield torch.from_numpy(images[idx]), {k: torch.from_numpy(v[idx]) for k, v in targets.items()}
+
+
+def lr_at(step: int, cfg: PretrainConfig) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    t = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
+
+
+def forward_with_exits(vit: VisionTransformer, x: Tensor, layers: Sequence[int]) -> dict[int, Tensor]:
+    """Normed CLS features after the given blocks (1-based) and after the last block."""
+    want = set(layers) | {vit.depth}
+    h, out = vit.embed(x), {}
+    for li, blk in enumerate(vit.blocks, start=1):
+        h = blk(h)
+        if li in want:
+            out[li] = vit.cls_feature(h)
+    return out
+
+
+def pretrain(store: PanoramaSource, vps: Sequence[tuple[str, str]], cfg: PretrainConfig,
+             specs: Sequence[LabelSpec] | None = None, log=print) -> tuple[VisionTransformer, LabelHeads, dict]:
+    """Train a ViT-Tiny on ``vps``' views; returns the model, its label heads and a summary dict."""
+    torch.manual_seed(cfg.seed)
+    rng = random.Random(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    if specs is None:
+        sample = [store.labels(*vp) for vp in rng.sample(list(vps), min(len(vps), 256))]
+        specs = infer_label_specs(sample)
+    if not specs:
+        raise ValueError("the panorama store gives no per-view numeric labels to pretrain on")
+    log("pretraining targets: " + ", ".join(f"{s.name}({s.kind},{s.size})" for s in specs))
+    vit = vit_tiny(img_size=cfg.img_size)
+    heads = LabelHeads(vit.embed_dim, specs)
+    params = list(vit.parameters()) + list(heads.parameters())
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    batches = view_batches(store, vps, specs, cfg, rng)
+    deep = [l for l in cfg.deep_supervision if 1 <= l < vit.depth]
+    t0, history, smooth = time.time(), [], None
+    vit.train()
+    bar = tqdm(range(cfg.steps), desc="pretrain vit", unit="step", dynamic_ncols=True)
+    for step in bar:
+        images, targets = next(batches)
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, cfg)
+        x = normalise(augment(images.permute(0, 3, 1, 2).float().div_(255.0), gen))
+        feats = forward_with_exits(vit, x, deep)
+        loss, parts = heads.loss(feats[vit.depth], targets)
+        for l in deep:
+            loss = loss + cfg.deep_weight / len(deep) * heads.loss(feats[l], targets)[0]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        smooth = float(loss) if smooth is None else 0.98 * smooth + 0.02 * float(loss)
+        if step % 50 == 0 or step == cfg.steps - 1:
+            history.append({"step": step, "loss": smooth, **parts})
+            bar.set_postfix(loss=f"{smooth:.3f}")
+    summary = {"config": asdict(cfg), "targets": [s.to_dict() for s in specs], "history": history,
+               "final_loss": smooth, "wall_s": time.time() - t0, "views_seen": cfg.steps * cfg.batch_size}
+    vit.eval()
+    heads.eval()
+    return vit, heads, summary
+
+
+@torch.no_grad()
+def evaluate_heads(vit: VisionTransformer, heads: LabelHeads, store: PanoramaSource,
+                   vps: Sequence[tuple[str, str]]) -> dict[str, float]:
+    """Held-out accuracy of the class heads (diagnostic only)."""
+    correct: dict[str, list[float]] = {s.name: [] for s in heads.specs if s.kind == "class"}
+    for scan, vp in vps:
+        x = normalise(torch.from_numpy(np.asarray(store.panorama(scan, vp))).permute(0, 3, 1, 2).float() / 255)
+        f = vit.forward_features(x)
+        t = label_targets(store.labels(scan, vp), heads.specs)
+        for name in correct:
+            correct[name].append(float((heads.heads[name](f).argmax(-1).numpy() == t[name]).mean()))
+    return {k: float(np.mean(v)) for k, v in correct.items()}
+
+
+# ------------------------------------------------------------------ CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--world", default="worlds/default", help="embedded world directory")
+    parser.add_argument("--out", default="runs/reference", help="run directory (vit.pt is written here)")
+    d = PretrainConfig()
+    parser.add_argument("--steps", type=int, default=d.steps)
+    parser.add_argument("--batch-size", type=int, default=d.batch_size)
+    parser.add_argument("--lr", type=float, default=d.lr)
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--threads", type=int, default=d.threads)
+
+
+def config_from_args(args: argparse.Namespace) -> PretrainConfig:
+    return PretrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+                          threads=args.threads)
+
+
+def train_scans(world_dir: str | Path) -> list[str]:
+    return sorted({it.scan for it in load_items(world_dir, "train")})
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    torch.set_num_threads(cfg.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    store = open_store(args.world)
+    vps = scan_viewpoints(args.world, train_scans(args.world))
+    print(f"pretraining on {len(vps)} train-house viewpoints ({len(vps) * 36} views)")
+    vit, heads, summary = pretrain(store, vps, cfg)
+    torch.save({"vit": vit.state_dict(), "heads": heads.state_dict(), "summary": summary}, out / "vit.pt")
+    (out / "vit_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"wrote {out / 'vit.pt'} ({summary['wall_s']:.0f} s, final loss {summary['final_loss']:.3f})")
+    return 0

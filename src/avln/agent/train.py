@@ -1,0 +1,434 @@
+"""``avln train agent`` / ``avln train all``: imitation learning of the reference agent.
+
+Phase 1, teacher forcing: the agent walks the shortest path to the goal and every step is supervised
+with the next hop (all steps of a batch of episodes run as one batch). Phase 2 adds student forcing
+(DAgger-style): the agent follows actions sampled from its own policy and is supervised, at each state
+it reaches, with the next hop of the shortest path from there (``NavGraph.shortest_path``) - so it learns
+to recover from its own mistakes.
+
+Panorama features are augmented the way avln will perturb them at test time: views outside a random
+k-extension window are zeroed, and with some probability views take intermediate-block features (what
+early exit produces). Navigable views are never perturbed, as in avln itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from ..geometry import NUM_VIEWS
+from ..graph import NavGraph, load_graph
+from ..mechanisms.kext import kext_keep, view_rank
+from .env import MAX_STEPS, STOP, NavEnv, Observation, R2RTask, summarise
+from .features import FeatureBank
+from .model import ANGLE_DIM, AgentConfig, NavAgent, StepInput, collate_steps, make_step_input
+from .tokenizer import Tokenizer
+
+
+@dataclass
+class AgentTrainConfig:
+    hidden: int = 128
+    xmodal_layers: int = 3
+    lang_layers: int = 2
+    heads: int = 4
+    dropout: float = 0.1
+    min_word_count: int = 2
+    batch_size: int = 32
+    teacher_iters: int = 600
+    mixed_iters: int = 900  # teacher + student forcing
+    lr: float = 5e-4
+    weight_decay: float = 0.01
+    warmup: int = 100
+    label_smoothing: float = 0.05
+    # feature augmentation (test-time robustness)
+    p_kext: float = 0.4  # sample zeroes views outside a random k-extension window
+    kext_max: int = 8
+    p_random_drop: float = 0.15  # sample zeroes a random fraction (<= 60%) of non-navigable views
+    p_exit: float = 0.3  # sample replaces non-navigable views by intermediate-block features
+    eval_every: int = 300
+    eval_items: int = 400  # per split during training (0 = all)
+    seed: int = 0
+    threads: int = 2
+
+
+# ------------------------------------------------------------------ feature augmentation
+def perturb_panorama(layers: np.ndarray, layer_ids: Sequence[int], navigable: Sequence[int], cfg: AgentTrainConfig,
+                     rng: np.random.Generator) -> np.ndarray:
+    """(L, 36, D) stored features -> one (36, D) panorama as avln might deliver it."""
+    pano = layers[-1].copy()
+    nav = np.zeros(NUM_VIEWS, bool)
+    nav[list(navigable)] = True
+    if len(layer_ids) > 1 and rng.random() < cfg.p_exit:
+        rank = view_rank(np.flatnonzero(nav)) if nav.any() else np.full(NUM_VIEWS, NUM_VIEWS)
+        # far views exit earlier: pick an earlier stored block with probability growing with rank
+        for v in np.flatnonzero(~nav):
+            if rng.random() < min(0.9, 0.15 * rank[v]):
+                pano[v] = layers[rng.integers(0, len(layer_ids) - 1)][v]
+    if rng.random() < cfg.p_kext and nav.any():
+        mode = "index" if rng.random() < 0.5 else "angular"
+        keep = kext_keep(np.flatnonzero(nav), int(rng.integers(0, cfg.kext_max + 1)), mode)
+        pano[~keep] = 0.0
+    elif rng.random() < cfg.p_random_drop:
+        drop = (rng.random(NUM_VIEWS) < rng.random() * 0.6) & ~nav
+        pano[drop] = 0.0
+    return pano
+
+
+# ------------------------------------------------------------------ episodes
+@dataclass
+class Episode:
+    """One rollout in progress: env, task, history and the decisions recorded for the loss."""
+
+    task: R2RTask
+    env: NavEnv
+    obs: Observation
+    hist: list[np.ndarray] = field(default_factory=list)
+    hist_angle: list[np.ndarray] = field(default_factory=list)
+
+    def step_input(self, pano: np.ndarray) -> StepInput:
+        d = pano.shape[1]
+        hist = np.stack(self.hist) if self.hist else np.zeros((0, d), np.float32)
+        hang = np.stack(self.hist_angle) if self.hist_angle else np.zeros((0, ANGLE_DIM), np.float32)
+        return make_step_input(pano, self.obs.candidates, self.obs.heading, self.obs.elevation, hist, hang)
+
+    def move(self, action: int, step: StepInput) -> None:
+        if action != STOP:
+            self.hist.append(step.cand[action])
+            self.hist_angle.append(step.cand_angle[action])
+        self.obs = self.env.step(action)
+
+
+class Trainer:
+    """Owns the data (items, graphs, feature bank) and runs teacher / student forcing iterations."""
+
+    def __init__(self, agent: NavAgent, items: Sequence, connectivity_dir: str | Path, bank: FeatureBank,
+                 cfg: AgentTrainConfig):
+        self.agent, self.items, self.bank, self.cfg = agent, list(items), bank, cfg
+        self.connectivity_dir = Path(connectivity_dir)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.order: list[int] = []
+
+    def graph(self, scan: str) -> NavGraph:
+        return load_graph(self.connectivity_dir, scan)
+
+    def sample_items(self, n: int) -> list:
+        if len(self.order) < n:
+            self.order += list(self.rng.permutation(len(self.items)))
+        picked, self.order = self.order[:n], self.order[n:]
+        return [self.items[i] for i in picked]
+
+    def observe(self, ep: Episode, augment: bool) -> StepInput:
+        key = (ep.obs.scan, ep.obs.viewpoint)
+        if augment:
+            nav = [c.view_index for c in ep.obs.candidates]
+            pano = perturb_panorama(self.bank.all_layers(*key), self.bank.layers, nav, self.cfg, self.rng)
+        else:
+            pano = self.bank(*key)
+        return ep.step_input(pano)
+
+    def new_episodes(self, items: Sequence) -> list[Episode]:
+        eps = []
+        for it in items:
+            task = R2RTask(it, self.graph(it.scan))
+            env = NavEnv(self.connectivity_dir, None, MAX_STEPS)
+            eps.append(Episode(task, env, task.reset(env)))
+        return eps
+
+    def encode_language(self, items: Sequence) -> tuple[torch.Tensor, torch.Tensor]:
+        ids = [self.agent.tokenizer.encode(it.instruction, self.agent.cfg.max_instr_len) for it in items]
+        tok, pad = self.agent.encode_ids(ids)
+        return self.agent.encode_language(tok, pad), pad
+
+    def teacher_loss(self, items: Sequence) -> torch.Tensor:
+        """Teacher forcing: every step of the shortest-path walks, as one batch."""
+        steps, targets, owner = [], [], []
+        for i, ep in enumerate(self.new_episodes(items)):
+            while not ep.env.done:
+                step = self.observe(ep, augment=True)
+                a = ep.task.teacher_action(ep.obs)
+                steps.append(step)
+                targets.append(len(ep.obs.candidates) if a == STOP else a)
+                owner.append(i)
+                if a == STOP:
+                    break
+                ep.move(a, step)
+        lang, pad = self.encode_language(items)
+        logits = self.agent(lang, pad, collate_steps(steps, owner))
+        return self._loss(logits, targets, [len(s.cand) for s in steps])
+
+    def student_loss(self, items: Sequence) -> torch.Tensor:
+        """Student forcing: follow sampled actions, supervise with the shortest-path next hop."""
+        eps = self.new_episodes(items)
+        lang, pad = self.encode_language(items)
+        losses, count = [], 0
+        for _ in range(MAX_STEPS + 1):
+            active = [i for i, ep in enumerate(eps) if not ep.env.done]
+            if not active:
+                break
+            steps = [self.observe(eps[i], augment=True) for i in active]
+            targets = []
+            for i in active:
+                a = eps[i].task.teacher_action(eps[i].obs)
+                targets.append(len(eps[i].obs.candidates) if a == STOP else a)
+            logits = self.agent(lang, pad, collate_steps(steps, active))
+            losses.append(self._loss(logits, targets, [len(s.cand) for s in steps], reduce="sum"))
+            count += len(active)
+            with torch.no_grad():
+                probs = F.softmax(logits.float(), dim=-1).numpy()
+            for row, i in enumerate(active):
+                p = np.nan_to_num(probs[row]).astype(np.float64)
+                choice = int(self.rng.choice(len(p), p=p / p.sum()))
+                n_c = len(eps[i].obs.candidates)
+                eps[i].move(STOP if choice >= n_c else choice, steps[row])
+        return torch.stack(losses).sum() / max(count, 1)
+
+    def _loss(self, logits: torch.Tensor, targets: Sequence[int], n_cands: Sequence[int],
+              reduce: str = "mean") -> torch.Tensor:
+        # STOP is the last column; map each target to its column in the padded logits
+        c_pad = logits.shape[1] - 1
+        cols = torch.tensor([c_pad if t == n else t for t, n in zip(targets, n_cands)])
+        loss = F.cross_entropy(logits, cols, reduction=reduce, label_smoothing=0.0)
+        if self.cfg.label_smoothing > 0:  # smooth only over valid columns (padded ones are -inf)
+            logp = F.log_softmax(logits, -1)
+            valid = torch.isfinite(logits)
+            smooth = -(logp.masked_fill(~valid, 0).sum(-1) / valid.sum(-1))
+            smooth = smooth.sum() if reduce == "sum" else smooth.mean()
+            loss = (1 - self.cfg.label_smoothing) * loss + self.cfg.label_smoothing * smooth
+        return loss
+
+
+# ------------------------------------------------------------------ evaluation
+@torch.no_grad()
+def evaluate(agent: NavAgent, items: Sequence, connectivity_dir: str | Path, features, batch_size: int = 64,
+             desc: str | None = None) -> dict[str, float]:
+    """Greedy rollouts with full features (batched); mean SR, SPL, NE, ... over ``items``."""
+    agent.eval()
+    metrics = []
+    chunks = range(0, len(items), batch_size)
+    for start in tqdm(chunks, desc=desc, disable=desc is None, unit="batch", dynamic_ncols=True):
+        chunk = items[start: start + batch_size]
+        eps = []
+        for it in chunk:
+            task = R2RTask(it, load_graph(connectivity_dir, it.scan))
+            env = NavEnv(connectivity_dir, None, MAX_STEPS)
+            eps.append(Episode(task, env, task.reset(env)))
+        ids = [agent.tokenizer.encode(it.instruction, agent.cfg.max_instr_len) for it in chunk]
+        tok, pad = agent.encode_ids(ids)
+        lang = agent.encode_language(tok, pad)
+        for _ in range(MAX_STEPS + 1):
+            active = [i for i, ep in enumerate(eps) if not ep.env.done]
+            if not active:
+                break
+            steps = [eps[i].step_input(features(eps[i].obs.scan, eps[i].obs.viewpoint)) for i in active]
+            choice = agent(lang, pad, collate_steps(steps, active)).argmax(-1).tolist()
+            for row, i in enumerate(active):
+                n_c = len(eps[i].obs.candidates)
+                eps[i].move(STOP if choice[row] >= n_c else choice[row], steps[row])
+        metrics += [ep.task.metrics(ep.env.trajectory) for ep in eps]
+    return summarise(metrics)
+
+
+# ------------------------------------------------------------------ training loop
+def build_agent(items: Sequence, cfg: AgentTrainConfig, img_dim: int) -> NavAgent:
+    tok = Tokenizer.build((it.instruction for it in items), min_count=cfg.min_word_count)
+    acfg = AgentConfig(vocab_size=len(tok), img_dim=img_dim, hidden=cfg.hidden, heads=cfg.heads,
+                       lang_layers=cfg.lang_layers, xmodal_layers=cfg.xmodal_layers, dropout=cfg.dropout)
+    return NavAgent(acfg, tok)
+
+
+def lr_at(it: int, total: int, cfg: AgentTrainConfig) -> float:
+    if it < cfg.warmup:
+        return cfg.lr * (it + 1) / cfg.warmup
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, (it - cfg.warmup) / max(1, total - cfg.warmup))))
+
+
+def train_agent(items: Sequence, connectivity_dir: str | Path, bank: FeatureBank, cfg: AgentTrainConfig,
+                val: dict[str, Sequence] | None = None, val_features=None) -> tuple[NavAgent, dict]:
+    """Teacher forcing, then teacher + student forcing. ``val``: split -> items, evaluated every
+    ``eval_every`` iterations with ``val_features`` (defaults to the bank)."""
+    torch.manual_seed(cfg.seed)
+    random.seed(cfg.seed)
+    img_dim = int(bank.data.shape[-1])
+    agent = build_agent(items, cfg, img_dim)
+    trainer = Trainer(agent, items, connectivity_dir, bank, cfg)
+    params = [p for p in agent.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW([{"params": [p for p in params if p.ndim >= 2], "weight_decay": cfg.weight_decay},
+                             {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}], lr=cfg.lr)
+    total = cfg.teacher_iters + cfg.mixed_iters
+    log, smooth, t0 = [], None, time.time()
+    eval_rng = random.Random(cfg.seed)
+    val_sets = {k: (eval_rng.sample(list(v), cfg.eval_items) if cfg.eval_items and len(v) > cfg.eval_items else list(v))
+                for k, v in (val or {}).items()}
+    bar = tqdm(range(total), desc="train agent", unit="it", dynamic_ncols=True)
+    for it in bar:
+        agent.train()
+        for g in opt.param_groups:
+            g["lr"] = lr_at(it, total, cfg)
+        if it < cfg.teacher_iters:
+            loss = trainer.teacher_loss(trainer.sample_items(cfg.batch_size))
+        else:
+            half = cfg.batch_size // 2
+            loss = 0.5 * trainer.teacher_loss(trainer.sample_items(half)) + \
+                0.5 * trainer.student_loss(trainer.sample_items(cfg.batch_size - half))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 2.0)
+        opt.step()
+        smooth = float(loss) if smooth is None else 0.98 * smooth + 0.02 * float(loss)
+        bar.set_postfix(loss=f"{smooth:.3f}", phase="tf" if it < cfg.teacher_iters else "tf+sf")
+        if val_sets and ((it + 1) % cfg.eval_every == 0 or it + 1 == total):
+            res = {k: evaluate(agent, v, connectivity_dir, val_features or bank) for k, v in val_sets.items()}
+            log.append({"iter": it + 1, "loss": smooth, "wall_s": time.time() - t0,
+                        **{f"{k}_sr": r["success"] for k, r in res.items()}})
+            tqdm.write(json.dumps(log[-1]))
+    agent.eval()
+    return agent, {"config": asdict(cfg), "log": log, "final_loss": smooth, "wall_s": time.time() - t0,
+                   "vocab_size": len(agent.tokenizer), "params": sum(p.numel() for p in agent.parameters())}
+
+
+# ------------------------------------------------------------------ CLI
+DEFAULT_RUN = "runs/reference"
+
+
+def _add_agent_options(parser: argparse.ArgumentParser) -> None:
+    d = AgentTrainConfig()
+    parser.add_argument("--teacher-iters", type=int, default=d.teacher_iters)
+    parser.add_argument("--mixed-iters", type=int, default=d.mixed_iters)
+    parser.add_argument("--agent-batch-size", type=int, default=d.batch_size)
+    parser.add_argument("--agent-lr", type=float, default=d.lr)
+    parser.add_argument("--hidden", type=int, default=d.hidden)
+    parser.add_argument("--xmodal-layers", type=int, default=d.xmodal_layers)
+    parser.add_argument("--eval-every", type=int, default=d.eval_every)
+    parser.add_argument("--feature-layers", default="4,6,8,10",
+                        help="intermediate ViT blocks cached for early-exit augmentation ('' = none)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--world", default="worlds/default", help="embedded world directory")
+    parser.add_argument("--out", default=DEFAULT_RUN, help="run directory holding vit.pt; features and the "
+                        "checkpoint are written here")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--install", action="store_true",
+                        help="also copy the checkpoint + card into avln/checkpoints (the shipped one)")
+    _add_agent_options(parser)
+
+
+def add_all_arguments(parser: argparse.ArgumentParser) -> None:
+    from . import pretrain_vit
+
+    pretrain_vit.add_arguments(parser)  # --world --out --steps --batch-size --lr --seed --threads
+    parser.add_argument("--install", action="store_true",
+                        help="also copy the checkpoint + card into avln/checkpoints (the shipped one)")
+    _add_agent_options(parser)
+
+
+def agent_config_from_args(args: argparse.Namespace) -> AgentTrainConfig:
+    return AgentTrainConfig(teacher_iters=args.teacher_iters, mixed_iters=args.mixed_iters,
+                            batch_size=args.agent_batch_size, lr=args.agent_lr, hidden=args.hidden,
+                            xmodal_layers=args.xmodal_layers, eval_every=args.eval_every, seed=args.seed,
+                            threads=args.threads)
+
+
+def _feature_layers(args: argparse.Namespace) -> tuple[int, ...]:
+    return tuple(int(x) for x in str(args.feature_layers).split(",") if x.strip())
+
+
+def ensure_features(vit, world: str | Path, out: Path, layers: Sequence[int]) -> FeatureBank:
+    """Feature bank of every train / val house viewpoint, cached as ``out/features.h5``."""
+    from .data import load_items, open_store, scan_viewpoints
+    from .features import extract_features
+
+    path = out / "features.h5"
+    scans = sorted({it.scan for split in ("train", "val_seen", "val_unseen") for it in load_items(world, split)})
+    vps = scan_viewpoints(world, scans)
+    if path.is_file():
+        bank = FeatureBank.load(path)
+        want = tuple(sorted({l for l in layers if 1 <= l < vit.depth})) + (vit.depth,)
+        if bank.layers == want and all(k in bank for k in vps):
+            print(f"using cached features {path} ({len(bank)} viewpoints)")
+            return bank
+    bank = extract_features(vit, open_store(world), vps, layers)
+    bank.save(path)
+    return bank
+
+
+def _load_run_vit(out: Path):
+    from ..models.vit import vit_tiny
+    from .checkpoint import round_to_fp16_
+
+    path = out / "vit.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: run `avln train vit --out {out}` first")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    vit = vit_tiny(img_size=112)
+    vit.load_state_dict(state["vit"])
+    return round_to_fp16_(vit).eval(), state.get("summary", {})
+
+
+def run(args: argparse.Namespace, vit_summary: dict | None = None) -> int:
+    from .data import load_items
+
+    cfg = agent_config_from_args(args)
+    torch.set_num_threads(cfg.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    vit, vsum = _load_run_vit(out)
+    bank = ensure_features(vit, args.world, out, _feature_layers(args))
+    t_feat = time.time() - t0
+    train_items = load_items(args.world, "train")
+    val = {s: load_items(args.world, s) for s in ("val_seen", "val_unseen")}
+    conn = Path(args.world) / "connectivity"
+    agent, summary = train_agent(train_items, conn, bank, cfg, val)
+    final = {s: evaluate(agent, v, conn, bank, desc=f"eval {s}") for s, v in val.items()}
+    print(json.dumps({s: {k: round(x, 4) for k, x in r.items()} for s, r in final.items()}, indent=1))
+    meta = {
+        "trained_with": "avln train all" if vit_summary is not None else "avln train agent",
+        "world": str(args.world),
+        "seed": cfg.seed,
+        "vit_pretraining": {k: v for k, v in (vit_summary or vsum).items() if k != "history"},
+        "features": {"layers": list(bank.layers), "viewpoints": len(bank), "wall_s": round(t_feat, 1)},
+        "agent_training": {k: v for k, v in summary.items()},
+        "eval_full_features": final,
+        "sr": {s: r["success"] for s, r in final.items()},
+    }
+    _save(out, vit, agent, meta, install=args.install)
+    return 0
+
+
+def _save(out: Path, vit, agent, meta: dict, install: bool) -> None:
+    import shutil
+
+    from .checkpoint import CARD_NAME, CHECKPOINT_NAME, default_checkpoint_path, save_reference
+
+    ckpt = save_reference(out / CHECKPOINT_NAME, vit, agent, meta)
+    (out / CARD_NAME).write_text(json.dumps(meta, indent=2) + "\n")
+    print(f"wrote {ckpt} ({ckpt.stat().st_size / 1e6:.1f} MB)")
+    if install:
+        dst = default_checkpoint_path()
+        shutil.copyfile(ckpt, dst)
+        shutil.copyfile(out / CARD_NAME, dst.with_name(CARD_NAME))
+        print(f"installed as {dst}")
+
+
+def run_all(args: argparse.Namespace) -> int:
+    from . import pretrain_vit
+
+    t0 = time.time()
+    pretrain_vit.run(args)
+    vit_state = torch.load(Path(args.out) / "vit.pt", map_location="cpu", weights_only=False)
+    rc = run(args, vit_summary=vit_state.get("summary", {}))
+    print(f"avln train all: {time.time() - t0:.0f} s")
+    return rc

@@ -1,0 +1,287 @@
+"""Reference agent: tokenizer, policy API, env teacher, training signal, checkpoints (tiny configs)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from avln.agent import (AgentConfig, NavAgent, NavEnv, R2RTask, STOP, Tokenizer, load_reference, save_reference,
+                        strip_hamt_prefixes)
+from avln.agent.checkpoint import default_checkpoint_path, load_hamt_vit
+from avln.agent.data import infer_label_specs, label_targets
+from avln.agent.features import FeatureBank, extract_features
+from avln.agent.pretrain_vit import PretrainConfig, pretrain
+from avln.agent.train import AgentTrainConfig, Trainer, build_agent, evaluate, perturb_panorama
+from avln.geometry import NUM_VIEWS
+from avln.graph import load_graph
+from avln.models.vit import VisionTransformer, ViTConfig
+
+D = 16  # feature width of the tiny synthetic problems
+
+
+# ------------------------------------------------------------------ synthetic world
+def write_grid_world(root: Path, scan: str = "grid", n: int = 3, spacing: float = 2.0) -> Path:
+    """n x n grid of viewpoints, 4-connected, in MP3D connectivity format."""
+    conn = root / "connectivity"
+    conn.mkdir(parents=True, exist_ok=True)
+    ids = [f"v{r}{c}" for r in range(n) for c in range(n)]
+    items = []
+    for i, vid in enumerate(ids):
+        r, c = divmod(i, n)
+        pose = np.eye(4)
+        pose[:3, 3] = (c * spacing, r * spacing, 1.5)
+        unob = [abs(r - j // n) + abs(c - j % n) == 1 for j in range(n * n)]
+        items.append({"image_id": vid, "pose": pose.reshape(-1).tolist(), "included": True,
+                      "visible": unob, "unobstructed": unob, "height": 1.5})
+    (conn / f"{scan}_connectivity.json").write_text(json.dumps(items))
+    (conn / "scans.txt").write_text(scan + "\n")
+    return conn
+
+
+def grid_items(n_items: int, seed: int = 0, n: int = 3) -> list:
+    """Instructions name the goal cell ('go to row r column c'); the path is a shortest path."""
+    rng = np.random.default_rng(seed)
+    items = []
+    for k in range(n_items):
+        a, b = rng.choice(n * n, 2, replace=False)
+        start, goal = f"v{a // n}{a % n}", f"v{b // n}{b % n}"
+        items.append(SimpleNamespace(instr_id=f"{k}_0", scan="grid", path=(start, goal), goal=goal,
+                                     heading=float(rng.uniform(0, 2 * np.pi)),
+                                     instruction=f"go to row {b // n} column {b % n} and stop"))
+    return items
+
+
+def grid_bank(conn: Path, seed: int = 0) -> FeatureBank:
+    """Each viewpoint's views carry a distinct random code (so the goal cell is recognisable)."""
+    g = load_graph(conn, "grid")
+    rng = np.random.default_rng(seed)
+    keys = [("grid", vp) for vp in sorted(g.viewpoints)]
+    data = np.repeat(rng.normal(size=(len(keys), 1, 1, D)), NUM_VIEWS, axis=2).astype(np.float16)
+    data = np.concatenate([data * 0.5, data], axis=1)  # layers (6, 12): "early exit" = scaled copy
+    return FeatureBank((6, 12), {k: i for i, k in enumerate(keys)}, data)
+
+
+class FakeStore:
+    """PanoramaSource with random 112 px views and per-view labels in the world's style."""
+
+    def __init__(self, seed: int = 0):
+        self.seed = seed
+
+    def _rng(self, scan: str, vp: str) -> np.random.Generator:
+        return np.random.default_rng(abs(hash((scan, vp, self.seed))) % (2**32))
+
+    def panorama(self, scan: str, vp: str) -> np.ndarray:
+        return self._rng(scan, vp).integers(0, 256, size=(NUM_VIEWS, 112, 112, 3), dtype=np.uint8)
+
+    def labels(self, scan: str, vp: str) -> dict:
+        rng = self._rng(scan, vp)
+        return {"room_type": rng.integers(0, 5, NUM_VIEWS), "objects": rng.integers(0, 2, (NUM_VIEWS, 7)),
+                "depth": rng.uniform(0.5, 6.0, NUM_VIEWS).astype(np.float32), "name": "not a label"}
+
+
+@pytest.fixture()
+def world(tmp_path: Path):
+    conn = write_grid_world(tmp_path)
+    return conn, grid_bank(conn), grid_items(40)
+
+
+def tiny_agent(items, **kw) -> NavAgent:
+    cfg = AgentTrainConfig(hidden=32, heads=2, xmodal_layers=1, lang_layers=1, dropout=0.0, min_word_count=1, **kw)
+    torch.manual_seed(0)
+    return build_agent(items, cfg, img_dim=D)
+
+
+# ------------------------------------------------------------------ tokenizer
+def test_tokenizer_round_trip_and_unknown_words():
+    tok = Tokenizer.build(["Walk past the sofa.", "walk to the kitchen, then stop", "rare"], min_count=2)
+    assert set(tok.words[4:]) == {"walk", "the"}  # only words seen twice
+    tok = Tokenizer.build(["Walk past the sofa.", "Turn left at the kitchen's door"], min_count=1)
+    ids = tok.encode("Walk past the sofa.")
+    assert ids[0] == 2 and ids[-1] == 3  # CLS ... SEP
+    assert tok.decode(ids) == "walk past the sofa ."
+    unk = tok.encode("walk past the piano")
+    assert unk[4] == 1 and tok.decode(unk) == "walk past the [UNK]"
+    assert "kitchen's" in tok.words
+    assert len(tok.encode("walk " * 100, max_len=10)) == 10
+    again = Tokenizer.from_state_dict(json.loads(json.dumps(tok.state_dict())))
+    assert again.encode("turn left at the door") == tok.encode("turn left at the door")
+
+
+# ------------------------------------------------------------------ env / task
+def test_teacher_follows_shortest_path(world):
+    conn, bank, _ = world
+    g = load_graph(conn, "grid")
+    item = SimpleNamespace(scan="grid", path=("v00", "v22"), goal="v22", heading=0.0, instruction="x")
+    task, env = R2RTask(item, g), NavEnv(conn, bank)
+    obs = task.reset(env)
+    visited = [obs.viewpoint]
+    while True:
+        a = task.teacher_action(obs)
+        if a == STOP:
+            break
+        cand = obs.candidates[a]
+        assert g.distance(cand.viewpoint, "v22") < g.distance(obs.viewpoint, "v22")
+        obs = env.step(a)
+        assert obs.heading == pytest.approx(cand.heading)
+        visited.append(obs.viewpoint)
+    assert visited[-1] == "v22" and len(visited) == len(g.shortest_path("v00", "v22"))
+    m = task.metrics(env.trajectory)
+    assert m["success"] == 1.0 and m["spl"] == pytest.approx(1.0) and m["nav_error"] == 0.0
+    assert obs.features.shape == (NUM_VIEWS, D)
+
+
+def test_env_step_limit_and_bad_actions(world):
+    conn, bank, _ = world
+    env = NavEnv(conn, bank, max_steps=2)
+    obs = env.reset("grid", "v00", 0.0)
+    with pytest.raises(IndexError):
+        env.step(len(obs.candidates))
+    env.step(0)
+    env.step(0)
+    assert env.done
+    with pytest.raises(RuntimeError):
+        env.step(0)
+
+
+# ------------------------------------------------------------------ agent API
+def test_act_returns_valid_index_or_stop_and_tolerates_zero_views(world):
+    conn, bank, items = world
+    agent = tiny_agent(items)
+    env = NavEnv(conn, bank)
+    obs = env.reset("grid", "v11", 0.3)
+    state = agent.start(items[0].instruction)
+    feats = obs.features.copy()
+    feats[:30] = 0.0  # as k-extension delivers non-kept views
+    a = agent.act(state, feats, obs.candidates, obs.heading, obs.elevation)
+    assert a == STOP or 0 <= a < len(obs.candidates)
+    assert state.hist.shape == ((0 if a == STOP else 1), D)
+    assert agent.act(agent.start("go"), np.zeros((NUM_VIEWS, D), np.float32), obs.candidates, 0.0) in \
+        range(-1, len(obs.candidates))
+    assert agent.act(agent.start("go"), feats, [], 0.0) == STOP  # no candidates: only STOP is valid
+    logits = agent.logits(agent.start("go"), torch.from_numpy(feats), obs.candidates, 0.0)
+    assert logits.shape == (len(obs.candidates) + 1,) and torch.isfinite(logits).all()
+    with pytest.raises(ValueError):
+        agent.act(agent.start("go"), feats[:10], obs.candidates, 0.0)
+
+
+def test_missing_views_use_learned_embedding(world):
+    _, _, items = world
+    agent = tiny_agent(items)
+    emb = agent.view_embed
+    feat = torch.zeros(2, D)
+    feat[1, 3] = 1.0
+    out = emb(feat, torch.zeros(2, 4))
+    assert torch.allclose(out[0], emb.missing + emb.angle(torch.zeros(4)))
+    assert not torch.allclose(out[1], out[0])
+
+
+def test_perturbation_keeps_navigable_views(world):
+    _, bank, _ = world
+    layers = bank.all_layers("grid", "v11")
+    cfg = AgentTrainConfig(p_kext=1.0, p_exit=1.0)
+    rng = np.random.default_rng(0)
+    zeroed = 0
+    for _ in range(20):
+        pano = perturb_panorama(layers, bank.layers, [13, 16], cfg, rng)
+        np.testing.assert_array_equal(pano[[13, 16]], layers[-1][[13, 16]])
+        zeroed += int((pano == 0).all(1).sum())
+    assert zeroed > 0
+
+
+def test_training_steps_reduce_loss(world):
+    conn, bank, items = world
+    agent = tiny_agent(items)
+    cfg = AgentTrainConfig(p_kext=0.0, p_exit=0.0, p_random_drop=0.0, label_smoothing=0.0, batch_size=8)
+    trainer = Trainer(agent, items, conn, bank, cfg)
+    batch = items[:8]
+    opt = torch.optim.Adam(agent.parameters(), lr=3e-3)
+    agent.train()
+    first = float(trainer.teacher_loss(batch).detach())
+    for _ in range(25):
+        loss = trainer.teacher_loss(batch) + trainer.student_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(trainer.teacher_loss(batch).detach()) < 0.5 * first
+    res = evaluate(agent, batch, conn, bank)
+    assert 0.0 <= res["success"] <= 1.0 and res["n"] == 8
+
+
+# ------------------------------------------------------------------ checkpoints
+def tiny_vit() -> VisionTransformer:
+    torch.manual_seed(0)
+    return VisionTransformer(ViTConfig(img_size=32, patch_size=16, embed_dim=D, depth=3, num_heads=2))
+
+
+def test_checkpoint_round_trip_identical_outputs(world, tmp_path):
+    conn, bank, items = world
+    agent, vit = tiny_agent(items), tiny_vit()
+    from avln.agent.checkpoint import round_to_fp16_
+    round_to_fp16_(agent), round_to_fp16_(vit)  # saved weights are fp16; rounding first makes them exact
+    path = save_reference(tmp_path / "ref.pt", vit, agent, {"sr": {"val_unseen": 0.5}})
+    ref = load_reference(path)
+    assert ref.meta["sr"]["val_unseen"] == 0.5
+    assert ref.agent.tokenizer.words == agent.tokenizer.words
+    x = torch.randn(4, 3, 32, 32)
+    vit.eval()
+    torch.testing.assert_close(ref.vit.forward_features(x), vit.forward_features(x), rtol=0, atol=0)
+    obs = NavEnv(conn, bank).reset("grid", "v11", 0.0)
+    agent.eval()
+    a = agent.logits(agent.start(items[0].instruction), obs.features, obs.candidates, 0.0)
+    b = ref.agent.logits(ref.agent.start(items[0].instruction), obs.features, obs.candidates, 0.0)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="avln train all"):
+        load_reference(tmp_path / "none.pt")
+
+
+def test_strip_hamt_prefixes_loads_timm_layout():
+    vit = tiny_vit()
+    wrapped = {"state_dict": {**{f"module.vision_backbone.{k}": v for k, v in vit.state_dict().items()},
+                              "module.vln_bert.encoder.layer.0.weight": torch.zeros(3)}}
+    state = strip_hamt_prefixes(wrapped)
+    assert set(state) == set(vit.state_dict())
+    loaded = load_hamt_vit(wrapped, num_heads=2)
+    x = torch.randn(2, 3, 32, 32)
+    vit.eval()
+    torch.testing.assert_close(loaded.eval().forward_features(x), vit.forward_features(x))
+    with pytest.raises(ValueError, match="patch_embed"):
+        strip_hamt_prefixes({"module.bert.weight": torch.zeros(1)})
+
+
+def test_shipped_checkpoint_loads():
+    path = default_checkpoint_path()
+    if not path.is_file():
+        pytest.skip("no shipped checkpoint yet")
+    ref = load_reference()
+    assert ref.vit.depth == 12 and ref.vit.cfg.img_size == 112
+    with torch.no_grad():
+        f = ref.vit.forward_features(torch.zeros(2, 3, 112, 112))
+    assert f.shape == (2, ref.agent.cfg.img_dim) and torch.isfinite(f).all()
+    st = ref.agent.start("walk past the table and stop at the door")
+    a = ref.agent.act(st, np.zeros((NUM_VIEWS, ref.agent.cfg.img_dim), np.float32), [], 0.0)
+    assert a == STOP
+    assert "sr" in ref.meta
+
+
+# ------------------------------------------------------------------ pretraining plumbing
+def test_label_specs_and_pretrain_steps():
+    store = FakeStore()
+    specs = infer_label_specs([store.labels("s", f"v{i}") for i in range(4)])
+    kinds = {s.name: (s.kind, s.size) for s in specs}
+    assert kinds == {"room_type": ("class", 5), "objects": ("multi", 7), "depth": ("scalar", 1)}
+    t = label_targets(store.labels("s", "v0"), specs)
+    assert t["room_type"].dtype == np.int64 and t["objects"].shape == (NUM_VIEWS, 7)
+    cfg = PretrainConfig(steps=2, batch_size=8, views_per_panorama=4, group_panoramas=2, warmup=1)
+    vit, heads, summary = pretrain(store, [("s", "a"), ("s", "b")], cfg, specs, log=lambda *_: None)
+    assert vit.depth == 12 and np.isfinite(summary["final_loss"])
+    bank = extract_features(vit, store, [("s", "a")], layers=(6,))
+    assert bank.data.shape == (1, 2, NUM_VIEWS, 192) and bank.layers == (6, 12)
+    assert bank("s", "a").shape == (NUM_VIEWS, 192)
