@@ -1,0 +1,86 @@
+"""``avln world {build,show,map}``: build the embedded world and look at it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def _build(args: argparse.Namespace) -> int:
+    from avln.world.build import WorldConfig, build_world
+
+    cfg = WorldConfig.from_preset(args.preset, seed=args.seed, image_size=args.image_size,
+                                  workers=args.workers)
+    if args.houses is not None:
+        cfg = cfg.with_houses(args.houses)
+    t0 = time.perf_counter()
+    meta = build_world(cfg, args.out, progress=not args.quiet)
+    c = meta["counts"]
+    print(f"built {c['houses']} houses, {c['viewpoints']} viewpoints, instructions {c['instructions']} "
+          f"in {time.perf_counter() - t0:.1f} s ({meta['render_seconds_per_panorama']:.3f} s per panorama) -> {args.out}")
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    from avln.world.store import PanoramaStore
+    from avln.world.viz import panorama_montage, save_png
+
+    with PanoramaStore(args.dir) as store:
+        pano = store.panorama(args.scan, args.viewpoint)
+    save_png(panorama_montage(pano), args.out)
+    print(f"wrote {args.out} (3 rows x 12 views; top row +30 deg, columns heading 0..330 deg clockwise from +y)")
+    return 0
+
+
+def _map(args: argparse.Namespace) -> int:
+    from avln.graph import DataError, load_graph
+    from avln.world.house import load_house
+    from avln.world.viz import draw_map
+
+    root = Path(args.dir)
+    graph = load_graph(root / "connectivity", args.scan)
+    house = load_house(root / "houses" / f"{args.scan}.json")
+    path, title = [], args.scan
+    if args.path_id is not None:
+        for split in ("train", "val_seen", "val_unseen"):
+            f = root / "r2r" / f"R2R_{split}.json"
+            for item in json.loads(f.read_text()) if f.is_file() else []:
+                if item["path_id"] == args.path_id:
+                    if item["scan"] != args.scan:
+                        raise DataError(f"path {args.path_id} is in scan {item['scan']!r}, not {args.scan!r}")
+                    path, title = item["path"], f"{args.scan} path {args.path_id}: {item['instructions'][0]}"
+        if not path:
+            raise DataError(f"no path with path_id {args.path_id} in {root / 'r2r'}")
+    positions = {v: graph.position(v) for v in graph.viewpoints}
+    edges = [(a, b) for a in graph.viewpoints for b in graph.neighbours(a) if a < b]
+    draw_map(house, positions, edges, path, args.out, title=title[:140])
+    print(f"wrote {args.out}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("world", help="build / inspect the embedded MuJoCo world")
+    wsub = parser.add_subparsers(dest="world_command", required=True)
+    b = wsub.add_parser("build", help="build houses, graphs, panoramas and R2R tasks")
+    b.add_argument("--out", required=True, help="output directory")
+    b.add_argument("--preset", default="default", choices=["default", "tiny"])
+    b.add_argument("--houses", type=int, default=None, help="number of houses (a quarter held out as val_unseen)")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--image-size", type=int, default=None, help="view size in pixels (preset: default 112, tiny 32)")
+    b.add_argument("--workers", type=int, default=None, help="render processes (default: min(2, cores))")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.set_defaults(func=_build)
+    s = wsub.add_parser("show", help="write one panorama as a 3x12 image")
+    s.add_argument("dir")
+    s.add_argument("--scan", required=True)
+    s.add_argument("--viewpoint", required=True)
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=_show)
+    m = wsub.add_parser("map", help="top-down map of a house with its graph and a path")
+    m.add_argument("dir")
+    m.add_argument("--scan", required=True)
+    m.add_argument("--path-id", type=int, default=None)
+    m.add_argument("--out", required=True)
+    m.set_defaults(func=_map)

@@ -1,0 +1,170 @@
+"""Build an embedded world directory: houses, graphs, panoramas + labels, R2R tasks and world.json.
+
+Houses are built in worker processes (spawned, so each gets its own GL context); tasks are sampled in the
+main process afterwards from the saved graphs, so the result depends only on the config, not on scheduling.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field, replace
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from .furniture import COLOURS, OBJECT_CATEGORIES, ROOM_TYPES
+
+PRESETS: dict[str, dict] = {
+    # 112 px is the reference agent's ViT input: 224 px would make CPU training/evaluation ~4x slower.
+    "default": dict(train_houses=18, val_unseen_houses=6, image_size=112, label_size=32, house_size=(10.0, 8.5),
+                    rooms=(5, 7), train_paths=22, val_seen_paths=4, val_unseen_paths=14),
+    "tiny": dict(train_houses=2, val_unseen_houses=1, image_size=32, label_size=16, house_size=(7.0, 6.0),
+                 rooms=(3, 4), train_paths=6, val_seen_paths=2, val_unseen_paths=6),
+}
+
+
+@dataclass
+class WorldConfig:
+    """Everything a build depends on; ``WorldConfig.preset('tiny', seed=3)`` starts from a preset."""
+
+    preset: str = "default"
+    seed: int = 0
+    train_houses: int = 18
+    val_unseen_houses: int = 6
+    image_size: int = 112
+    label_size: int = 32
+    house_size: tuple[float, float] = (10.0, 8.5)
+    rooms: tuple[int, int] = (5, 7)
+    train_paths: int = 22  # per train house
+    val_seen_paths: int = 4  # per train house, different (start, goal) pairs
+    val_unseen_paths: int = 14  # per held-out house
+    workers: int = field(default_factory=lambda: min(2, os.cpu_count() or 1))
+
+    @staticmethod
+    def from_preset(name: str, **overrides) -> "WorldConfig":
+        if name not in PRESETS:
+            raise ValueError(f"unknown world preset {name!r} (choose from {', '.join(PRESETS)})")
+        values = {**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}}
+        return WorldConfig(preset=name, **values)
+
+    def with_houses(self, n: int) -> "WorldConfig":
+        """Split ``n`` houses into train / held-out like the preset does (a quarter held out, at least one)."""
+        if n < 2:
+            raise ValueError("a world needs at least 2 houses (train and val_unseen)")
+        unseen = max(1, round(n / 4))
+        return replace(self, train_houses=n - unseen, val_unseen_houses=unseen)
+
+    def scans(self) -> tuple[list[str], list[str]]:
+        n = self.train_houses + self.val_unseen_houses
+        names = [f"house{i:02d}" for i in range(n)]
+        return names[: self.train_houses], names[self.train_houses:]
+
+    def house_seed(self, index: int) -> int:
+        return int(np.random.SeedSequence([self.seed, index]).generate_state(1)[0])
+
+
+def _build_house(cfg: WorldConfig, scan: str, index: int, out_dir: str, progress_queue=None) -> dict:
+    """Generate, render and store one house (runs in a worker); returns its summary."""
+    from .house import generate_house, save_house
+    from .navgraph import build_navgraph, write_connectivity
+    from .render import Scene
+    from .store import StoreWriter
+
+    out = Path(out_dir)
+    seed = cfg.house_seed(index)
+    house = generate_house(scan, seed, cfg.house_size, cfg.rooms)
+    scene = Scene(house)
+    nav = build_navgraph(house, scene, np.random.default_rng(seed + 1))
+    write_connectivity(nav, out / "connectivity")
+    layout = house.to_json()
+    layout["viewpoints"] = [asdict(v) for v in nav.viewpoints]
+    (out / "houses").mkdir(parents=True, exist_ok=True)
+    (out / "houses" / f"{scan}.json").write_text(json.dumps(layout, indent=1))
+    t0 = time.perf_counter()
+    writer = StoreWriter(out / "panoramas" / f"{scan}.h5", scan, [v.id for v in nav.viewpoints], cfg.image_size)
+    for i, vp in enumerate(nav.viewpoints):
+        rgb = scene.panorama(vp.position, (cfg.image_size, cfg.image_size))
+        lab = scene.labels(vp.position, cfg.label_size)
+        writer.write(i, rgb, lab.room, lab.objects, lab.depth)
+        if progress_queue is not None:
+            progress_queue.put(1)
+    writer.close()
+    render_s = time.perf_counter() - t0
+    scene.close()
+    return {"scan": scan, "seed": seed, "viewpoints": len(nav.viewpoints), "edges": len(nav.edges),
+            "rooms": len(house.rooms), "objects": len(house.objects), "render_s": render_s}
+
+
+def build_world(config: WorldConfig, out_dir: str | Path, progress: bool = True) -> dict:
+    """Build the world into ``out_dir`` and return its metadata (also written to ``out_dir/world.json``)."""
+    from tqdm import tqdm
+
+    from .house import load_house
+    from .navgraph import NavData, NavViewpoint
+    from .tasks import sample_tasks, write_r2r
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    train, unseen = config.scans()
+    jobs = [(scan, i) for i, scan in enumerate(train + unseen)]
+    summaries: dict[str, dict] = {}
+    bar = tqdm(total=len(jobs), desc="houses", unit="house", disable=not progress)
+    if config.workers <= 1:
+        for scan, i in jobs:
+            summaries[scan] = _build_house(config, scan, i, str(out))
+            bar.update(1)
+    else:
+        with ProcessPoolExecutor(max_workers=config.workers, mp_context=get_context("spawn")) as pool:
+            futures = {pool.submit(_build_house, config, scan, i, str(out)): scan for scan, i in jobs}
+            for fut in as_completed(futures):
+                summaries[futures[fut]] = fut.result()
+                bar.update(1)
+    bar.close()
+    # tasks, from the saved layouts and graphs
+    tasks: dict[str, list[dict]] = {"train": [], "val_seen": [], "val_unseen": []}
+    for scan, i in jobs:
+        layout = json.loads((out / "houses" / f"{scan}.json").read_text())
+        house = load_house(out / "houses" / f"{scan}.json")
+        vps = [NavViewpoint(**v) for v in layout["viewpoints"]]
+        conn = json.loads((out / "connectivity" / f"{scan}_connectivity.json").read_text())
+        edges = {(a, b) for a, item in enumerate(conn) for b, ok in enumerate(item["unobstructed"]) if ok and a < b}
+        nav = NavData(scan, vps, edges)
+        rng = np.random.default_rng(config.house_seed(i) + 2)
+        if scan in train:
+            tr = sample_tasks(house, nav, config.train_paths, rng)
+            vs = sample_tasks(house, nav, config.val_seen_paths, rng, exclude={t["_pair"] for t in tr})
+            tasks["train"] += tr
+            tasks["val_seen"] += vs
+        else:
+            tasks["val_unseen"] += sample_tasks(house, nav, config.val_unseen_paths, rng)
+    counts = write_r2r(tasks, out / "r2r")
+    (out / "connectivity" / "scans.txt").write_text("\n".join(train + unseen) + "\n")
+    build_s = time.perf_counter() - t_start
+    n_vps = sum(s["viewpoints"] for s in summaries.values())
+    meta = {
+        "format": "avln-embedded-world",
+        "version": 1,
+        "seed": config.seed,
+        "preset": config.preset,
+        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items() if k != "workers"},
+        "image_size": config.image_size,
+        "label_size": config.label_size,
+        "camera": {"vfov_deg": 60.0, "height_m": 1.5, "views": 36},
+        "splits": {"train": train, "val_seen": train, "val_unseen": unseen},
+        "room_types": list(ROOM_TYPES),
+        "object_categories": list(OBJECT_CATEGORIES),
+        "colours": list(COLOURS),
+        "counts": {"houses": len(jobs), "viewpoints": n_vps,
+                   "paths": {k: len(v) for k, v in tasks.items()}, "instructions": counts},
+        "houses": {s: summaries[s] for s, _ in jobs},
+        "build_seconds": round(build_s, 1),
+        "render_seconds_per_panorama": round(sum(s["render_s"] for s in summaries.values()) / max(1, n_vps), 4),
+    }
+    (out / "world.json").write_text(json.dumps(meta, indent=1))
+    return meta
