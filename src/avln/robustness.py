@@ -124,7 +124,9 @@ def _disk_kernel(radius: int, alias_blur: float) -> np.ndarray:
     """ImageNet-C's defocus kernel: a normalised pixel disk, then a small Gaussian to anti-alias it.
 
     The support is 17x17 for radius <= 8 (Gaussian 3x3) and (2r+1)^2 above (Gaussian 5x5), as published;
-    the Gaussian is applied with reflected borders and not renormalised, matching the reference.
+    the Gaussian is applied with reflected borders and not renormalised, matching the reference. At
+    radius 8 and 10 the disk touches the support's edge, the reflection adds mass, and the kernel sums
+    to 1.013 / 1.011: severities 4-5 also brighten the view by about 1%, as in ImageNet-C and RobustNav.
     """
     half = max(8, radius)
     ksize = 3 if radius <= 8 else 5
@@ -169,13 +171,13 @@ def _motion_blur(x: np.ndarray, c: tuple[int, float], rngs: Sequence[RNG]) -> np
     i = np.arange(2 * radius + 1)
     weights = np.exp(-(i**2) / (2 * sigma**2))
     weights /= weights.sum()
+    p = 2 * radius + 1  # no offset reaches further; edge padding makes every tap a plain slice
     out = np.zeros_like(x)
     for v, rng in enumerate(rngs):
         angle = float(rng.uniform(-45, 45))
+        padded = np.pad(x[v], ((p, p), (p, p), (0, 0)), mode="edge")
         for wt, (dy, dx) in zip(weights, _motion_offsets(radius, angle)):
-            rows = np.clip(np.arange(h) + dy, 0, h - 1)
-            cols = np.clip(np.arange(w) + dx, 0, w - 1)
-            out[v] += wt * x[v][rows][:, cols]
+            out[v] += wt * padded[p + dy : p + dy + h, p + dx : p + dx + w]
     return out
 
 
