@@ -28,11 +28,13 @@ CAMERA_VFOV = math.radians(60.0)
 
 
 def hfov_from_vfov(vfov: float = CAMERA_VFOV, width: int = CAMERA_WIDTH, height: int = CAMERA_HEIGHT) -> float:
-    """Horizontal field of view of a pinhole camera (radians)."""
+    """Horizontal field of view of a pinhole camera (radians): 75.2 degrees for 640x480 at VFOV 60."""
     return 2.0 * math.atan(math.tan(vfov / 2.0) * width / height)
 
 
-CAMERA_HFOV = hfov_from_vfov()
+#: The horizontal field of view MatterSim uses for its visibility test: VFOV scaled by the aspect ratio
+#: (80 degrees for 640x480 at VFOV 60; a linear approximation of the pinhole value above).
+CAMERA_HFOV = CAMERA_VFOV * CAMERA_WIDTH / CAMERA_HEIGHT
 
 
 def view_index(row: int, heading_step: int) -> int:
