@@ -115,7 +115,7 @@ def _lookup(name: str) -> "Corruption":
 # ----------------------------------------------------------------------------- corruptions
 
 def _speckle_noise(x: np.ndarray, c: float, rngs: Sequence[RNG]) -> np.ndarray:
-    """Multiplicative noise x + x*N(0, c): darker pixels get less noise, as on a real sensor's gain."""
+    """Multiplicative noise x + x*N(0, c), drawn per pixel and channel: noise grows with intensity."""
     noise = np.stack([rng.normal(loc=0.0, scale=c, size=x.shape[1:]) for rng in rngs])
     return x + x * noise
 
@@ -126,7 +126,7 @@ def _disk_kernel(radius: int, alias_blur: float) -> np.ndarray:
     The support is 17x17 for radius <= 8 (Gaussian 3x3) and (2r+1)^2 above (Gaussian 5x5), as published;
     the Gaussian is applied with reflected borders and not renormalised, matching the reference. At
     radius 8 and 10 the disk touches the support's edge, the reflection adds mass, and the kernel sums
-    to 1.013 / 1.011: severities 4-5 also brighten the view by about 1%, as in ImageNet-C and RobustNav.
+    to 1.013 / 1.011: severities 4-5 also brighten the view by about 1%, as the ImageNet-C code does.
     """
     half = max(8, radius)
     ksize = 3 if radius <= 8 else 5
@@ -167,7 +167,7 @@ def _motion_blur(x: np.ndarray, c: tuple[int, float], rngs: Sequence[RNG]) -> np
     for views wider than 2r+1 (41 px at severity 5).
     """
     radius, sigma = c
-    n, h, w, _ = x.shape
+    _, h, w, _ = x.shape
     i = np.arange(2 * radius + 1)
     weights = np.exp(-(i**2) / (2 * sigma**2))
     weights /= weights.sum()
