@@ -296,9 +296,9 @@ def _make_doors(rng: np.random.Generator, rects: list[list[float]], types: list[
             width = min(span - 0.5, rng.uniform(1.8, 2.6))
             height = WALL_HEIGHT - 0.2
         else:
-            width = rng.uniform(0.95, 1.2)
+            width = min(rng.uniform(0.95, 1.2), span - 0.5)
             height = DOOR_HEIGHT
-        c = rng.uniform(lo + width / 2 + 0.2, hi - width / 2 - 0.2)
+        c = rng.uniform(lo + width / 2 + 0.2, max(lo + width / 2 + 0.2, hi - width / 2 - 0.2))
         x, y = (c, fixed) if axis == "x" else (fixed, c)
         doors.append(Door(i, j, axis, round(x, 3), round(y, 3), round(width, 3), round(height, 3)))
     return doors

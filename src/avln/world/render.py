@@ -1,7 +1,7 @@
 """Headless MuJoCo rendering of a house: views, 36-view panoramas, depth, segmentation and ray casts.
 
-``MUJOCO_GL`` defaults to ``egl`` (falls back to ``osmesa`` if EGL cannot start). The camera is placed by
-writing ``data.cam_xpos/cam_xmat`` directly, so no kinematics run per view.
+``MUJOCO_GL`` defaults to ``egl`` (``osmesa`` when no EGL library is installed). The camera is a free
+``MjvCamera`` aimed along the view direction, so no kinematics run per view.
 """
 
 from __future__ import annotations
@@ -17,7 +17,21 @@ from .furniture import OBJECT_CATEGORIES, ROOM_TYPES
 from .house import House
 from .mjcf import house_mjcf
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _choose_gl() -> None:
+    """Default MUJOCO_GL to egl, or osmesa when no EGL library is installed (must precede ``import mujoco``)."""
+    if "MUJOCO_GL" in os.environ:
+        return
+    import ctypes.util
+
+    if ctypes.util.find_library("EGL") is None and ctypes.util.find_library("OSMesa") is not None:
+        os.environ["MUJOCO_GL"] = "osmesa"
+    else:
+        os.environ["MUJOCO_GL"] = "egl"
+
+
+_choose_gl()
 import mujoco  # noqa: E402  (MUJOCO_GL must be set before the import)
 
 CAMERA_HEIGHT = 1.5
@@ -91,7 +105,7 @@ class Scene:
         return self._renderers[key]
 
     def _place(self, position, heading: float, elevation: float) -> None:
-        # a fixed camera would need kinematics; the free camera below is set to look exactly along ``fwd``
+        # MuJoCo's free camera looks along (cos el cos az, cos el sin az, sin el) from lookat - distance*fwd
         fwd = -camera_frame(heading, elevation)[:, 2]
         cam = self._camera
         cam.lookat[:] = np.asarray(position, np.float64) + fwd
