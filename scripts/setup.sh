@@ -7,7 +7,8 @@ SUDO=""
 if [ "$(id -u)" != "0" ] && command -v sudo >/dev/null; then SUDO="sudo"; fi
 if command -v apt-get >/dev/null; then
   need=""
-  for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libosmesa6; do
+  # EGL/OSMesa: headless MuJoCo. MagickWand: the ImageMagick reference for motion blur (tests only).
+  for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libosmesa6 libmagickwand-dev; do
     dpkg -s "$pkg" >/dev/null 2>&1 || need="$need $pkg"
   done
   if [ -n "$need" ]; then

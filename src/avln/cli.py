@@ -11,6 +11,7 @@ from .graph import DataError
 
 #: Command modules, in the order ``avln --help`` lists them.
 COMMAND_MODULES = ("stats", "bench", "world", "train", "eval", "calibrate", "robustness")
+#: ``avln demo`` is registered by the eval module
 
 
 def build_parser() -> argparse.ArgumentParser:

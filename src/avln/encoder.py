@@ -116,8 +116,13 @@ class AdaptivePanoramaEncoder:
         return keep, nav, thresholds
 
     @torch.inference_mode()
-    def encode(self, images: np.ndarray, navigable: Iterable[int]) -> PanoramaResult:
-        """Encode one panorama: ``images`` uint8 (36, H, W, 3), ``navigable`` view indices."""
+    def encode(self, images: np.ndarray, navigable: Iterable[int], bank: "BankEntry | None" = None) -> PanoramaResult:
+        """Encode one panorama: ``images`` uint8 (36, H, W, 3), ``navigable`` view indices.
+
+        With ``bank`` (this panorama's precomputed per-layer features and exit similarities) the backbone
+        is not run: exits are decided from the stored similarities, which gives the same result as online
+        encoding (tested) at a fraction of the time. Images are still needed by the LSH cache.
+        """
         start = time.perf_counter()
         if not isinstance(images, np.ndarray) or images.dtype != np.uint8 or images.ndim != 4 or images.shape[0] != NUM_VIEWS or images.shape[-1] != 3:
             got = f"{images.shape} {images.dtype}" if isinstance(images, np.ndarray) else type(images).__name__
@@ -151,7 +156,10 @@ class AdaptivePanoramaEncoder:
         todo = np.flatnonzero(keep & (status != ViewStatus.CACHED))
         block_rows: list[int] = []
         if len(todo):
-            feats, exit_layers, block_rows = self._run(images[todo], thresholds[todo])
+            if bank is not None:
+                feats, exit_layers, block_rows = bank.run(todo, thresholds[todo], self._exit_min_layers())
+            else:
+                feats, exit_layers, block_rows = self._run(images[todo], thresholds[todo])
             features[todo] = feats.float()
             layers[todo] = exit_layers
             status[todo] = np.where(exit_layers < self.backbone.depth, ViewStatus.EXITED, ViewStatus.FULL)
@@ -163,6 +171,9 @@ class AdaptivePanoramaEncoder:
                 for j, v in enumerate(todo):
                     self.cache.insert(keys[v], probes[v], features[v])
         return PanoramaResult(features, status, layers, thresholds, int(overhead), block_rows, time.perf_counter() - start)
+
+    def _exit_min_layers(self) -> int | None:
+        return None if self.config.exit is None else self.config.exit.min_layers
 
     def _run(self, images: np.ndarray, thresholds: np.ndarray) -> tuple[Tensor, np.ndarray, list[int]]:
         """Backbone over the views to encode; batched, or one by one as the reference."""
@@ -187,3 +198,29 @@ class AdaptivePanoramaEncoder:
         feats, layers, _ = self._run_batch(x, thr)
         return feats, int(layers[0])
 
+
+
+@dataclass
+class BankEntry:
+    """One panorama's every exit candidate: CLS features after each block (36, depth, D) and the MuE
+    similarity of each block's output to its input (36, depth), from ``forward_layers``."""
+
+    features: Tensor
+    similarities: Tensor
+
+    def run(self, views: np.ndarray, thresholds: np.ndarray, min_layers: int | None) -> tuple[Tensor, np.ndarray, list[int]]:
+        """What ``forward_early_exit`` would return for ``views`` (``min_layers`` None: no early exit)."""
+        depth = self.features.shape[1]
+        idx = torch.from_numpy(np.asarray(views, dtype=np.int64))
+        layers = np.full(len(views), depth, dtype=np.int64)
+        if min_layers is not None:
+            sims = self.similarities[idx].numpy()
+            thr = np.asarray(thresholds, dtype=np.float32)[:, None]
+            ok = (sims > thr) & (thr < 1.0)
+            ok[:, : max(0, min_layers - 1)] = False
+            ok[:, depth - 1] = False
+            first = np.where(ok.any(1), ok.argmax(1) + 1, depth)
+            layers = first.astype(np.int64)
+        feats = self.features[idx, torch.from_numpy(layers - 1)]
+        rows = [int((layers >= b).sum()) for b in range(1, depth + 1)]
+        return feats, layers, [r for r in rows if r]

@@ -1,0 +1,73 @@
+"""Feature banks: every exit candidate of every view, precomputed once per viewpoint.
+
+A sweep over k, A or cache thresholds re-encodes the same panoramas many times. The bank stores, per
+viewpoint, the CLS feature after each block and each block's MuE similarity, so any exit decision can be
+replayed without running the ViT (``encoder.BankEntry``). Banks are keyed by the encoder's weights and the
+world, and cached on disk.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .encoder import BankEntry
+from .models.vit import VisionTransformer, preprocess
+
+
+def weights_digest(model: torch.nn.Module) -> str:
+    h = hashlib.sha1()
+    for k, v in sorted(model.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:12]
+
+
+@torch.inference_mode()
+def encode_layers(model: VisionTransformer, images: np.ndarray) -> BankEntry:
+    """Bank entry of one panorama (36, H, W, 3) uint8."""
+    feats, sims = model.forward_layers(preprocess(images))
+    return BankEntry(feats.float().clone(), sims.float().clone())
+
+
+class FeatureBank:
+    """``(scan, viewpoint) -> BankEntry``, built lazily or in bulk, saved as one torch file."""
+
+    def __init__(self, model: VisionTransformer, panorama: Callable[[str, str], np.ndarray]):
+        self.model = model.eval()
+        self.panorama = panorama
+        self.entries: dict[tuple[str, str], BankEntry] = {}
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def get(self, scan: str, viewpoint: str) -> BankEntry:
+        key = (scan, viewpoint)
+        if key not in self.entries:
+            self.entries[key] = encode_layers(self.model, self.panorama(scan, viewpoint))
+        return self.entries[key]
+
+    def build(self, keys: Iterable[tuple[str, str]], progress: bool = True) -> "FeatureBank":
+        todo = [k for k in dict.fromkeys(keys) if k not in self.entries]
+        for scan, vp in tqdm(todo, desc="feature bank", disable=not progress or not todo):
+            self.get(scan, vp)
+        return self
+
+    def save(self, path: str | Path) -> None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        keys = list(self.entries)
+        torch.save({"keys": keys,
+                    "features": torch.stack([self.entries[k].features for k in keys]) if keys else None,
+                    "similarities": torch.stack([self.entries[k].similarities for k in keys]) if keys else None},
+                   path)
+
+    def load(self, path: str | Path) -> "FeatureBank":
+        data = torch.load(path, weights_only=False)
+        for i, key in enumerate(data["keys"]):
+            self.entries[tuple(key)] = BankEntry(data["features"][i], data["similarities"][i])
+        return self

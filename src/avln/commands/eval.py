@@ -1,0 +1,127 @@
+"""``avln eval``: the agent with each input-adaptive method; ``avln demo``: the main job end to end."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+DEFAULT_WORLD = "worlds/default"
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    return tuple(float(v) for v in text.split(",") if v.strip())
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if ".." in part:
+            lo, hi = part.split("..")
+            out += list(range(int(lo), int(hi) + 1))
+        elif part:
+            out.append(int(part))
+    return tuple(out)
+
+
+def _strs(text: str) -> tuple[str, ...]:
+    return tuple(v.strip() for v in text.split(",") if v.strip())
+
+
+def add_eval_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--world", default=DEFAULT_WORLD, help="embedded world directory (avln world build)")
+    p.add_argument("--split", default="val_unseen")
+    p.add_argument("--dataset", default="r2r", choices=["r2r", "r2r_back", "r2r_last"])
+    p.add_argument("--methods", default="base,mue,kext,kext+lsh,kext+thresholds,all",
+                   help="comma list: base, all, or '+'-joined kext/thresholds/lsh/mue; 'combinations' = all 7")
+    p.add_argument("--k", type=_ints, default=(4,), help="k-extension k (list or range '1..6' sweeps)")
+    p.add_argument("--kext-mode", choices=["index", "angular"], default="index")
+    p.add_argument("--aggressiveness", type=_floats, default=(9e-4,), help="A in T = exp(-A R) (list sweeps)")
+    p.add_argument("--lsh-threshold", type=_floats, default=(0.85,), help="cache similarity threshold (list sweeps)")
+    p.add_argument("--lsh-metric", type=_strs, default=("cosine",), help="cosine (raw RGB) or ssim (list sweeps)")
+    p.add_argument("--mue-threshold", type=_floats, default=(0.99,), help="plain MuE threshold (list sweeps)")
+    p.add_argument("--limit", type=int, default=None, help="first N instructions only")
+    p.add_argument("--online", action="store_true", help="run the real encoder for every method (no bank)")
+    p.add_argument("--timing", action="store_true", help="with the bank: also time each method online")
+    p.add_argument("--checkpoint", default=None, help="reference checkpoint (default: the shipped one)")
+    p.add_argument("--corruption", default=None, help="speckle_noise, defocus_blur, motion_blur, spatter, low_lighting")
+    p.add_argument("--severity", type=int, default=3)
+    p.add_argument("--denoise", default=None, help="median5: median filter before encoding")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--continuous", action="store_true", help="continuous VLN: SGM-predicted views (see avln.continuous)")
+    p.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md table, .png plot)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="evaluate the reference agent with input-adaptive methods")
+    add_eval_arguments(p)
+    p.set_defaults(func=run_eval)
+    d = sub.add_parser("demo", help="the main job: build the embedded world if needed, evaluate the paper's methods")
+    d.add_argument("--world", default=DEFAULT_WORLD)
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--limit", type=int, default=None)
+    d.add_argument("--timing", action="store_true", help="also time every method online (slower)")
+    d.set_defaults(func=run_demo)
+
+
+def image_transform(args: argparse.Namespace):
+    """Corruption (and denoising) of raw views before the encoder and the cache see them."""
+    if args.corruption is None and args.denoise is None:
+        return None
+    from ..robustness import CorruptionConfig
+
+    cfg = CorruptionConfig(args.corruption, args.severity, args.seed, denoise=args.denoise)
+    return lambda images, key: cfg.apply(images, *key)
+
+
+def build_config(args: argparse.Namespace):
+    from ..evaluation import COMBINATIONS, EvalConfig, MethodParams
+
+    methods: list[str] = []
+    for m in _strs(args.methods):
+        methods += list(COMBINATIONS) if m == "combinations" else [m]
+    sweeps = {"k": args.k, "aggressiveness": args.aggressiveness, "lsh_threshold": args.lsh_threshold,
+              "lsh_metric": args.lsh_metric, "mue_threshold": args.mue_threshold}
+    params = MethodParams(k=args.k[0], kext_mode=args.kext_mode, aggressiveness=args.aggressiveness[0],
+                          lsh_threshold=args.lsh_threshold[0], lsh_metric=args.lsh_metric[0],
+                          mue_threshold=args.mue_threshold[0])
+    sweeps = {k: v for k, v in sweeps.items() if len(v) > 1}
+    return EvalConfig(world_dir=args.world, split=args.split, dataset=args.dataset, methods=tuple(methods),
+                      params=params, sweeps=sweeps, limit=args.limit, use_bank=not args.online, timing=args.timing,
+                      checkpoint=args.checkpoint, seed=args.seed)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    if args.continuous:
+        from ..continuous import evaluate as ce
+
+        return ce.run(args)
+    from ..evaluation import Evaluator, markdown_table, write_report
+
+    if not Path(args.world).is_dir():
+        raise FileNotFoundError(f"world {args.world} not found: build it with `avln world build --out {args.world}`")
+    report = Evaluator(build_config(args), transform=image_transform(args)).run()
+    if args.corruption or args.denoise:
+        report["corruption"] = {"name": args.corruption, "severity": args.severity, "denoise": args.denoise}
+    print(markdown_table(report))
+    if args.out:
+        paths = write_report(report, args.out)
+        print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
+    return 0
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    world = Path(args.world)
+    if not (world / "world.json").is_file():
+        from ..world import WorldConfig, build_world
+
+        print(f"building the embedded world in {world} (one time) ...", file=sys.stderr)
+        build_world(WorldConfig(), world, progress=True)
+    parser = argparse.ArgumentParser()
+    add_eval_arguments(parser)
+    eval_args = parser.parse_args(["--world", str(world), "--json", str(Path(args.out) / "eval.json")]
+                                  + (["--limit", str(args.limit)] if args.limit else [])
+                                  + (["--timing"] if args.timing else []))
+    return run_eval(eval_args)

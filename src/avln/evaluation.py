@@ -1,0 +1,351 @@
+"""The evaluation harness: run a trained agent with each input-adaptive method and measure what it costs
+in navigation quality and saves in compute.
+
+Data flows one way: dataset item -> environment (graph) -> panorama images (store, optionally corrupted)
+-> adaptive encoder -> agent -> metrics. Methods are named by the mechanisms they switch on:
+``base``, ``mue`` (plain MuE, one threshold), ``kext``, ``thresholds`` (rank-dependent exit), ``lsh``, any
+``+``-combination of them, and ``all`` (= kext+thresholds+lsh). Batch size 1 and HAMT's step limit of 15.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .compute import ViTCost
+from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder, PanoramaResult, ViewStatus
+from .geometry import NUM_VIEWS
+from .graph import load_graph
+from .mechanisms.early_exit import ExitConfig
+from .mechanisms.kext import KExtConfig
+from .mechanisms.lsh import LSHConfig
+from .metrics import PERCENT_METRICS, aggregate, episode_metrics
+from .models.vit import vit_base_patch16_224
+
+MECHANISMS = ("kext", "thresholds", "lsh", "mue")
+PAPER_METHODS = ("base", "mue", "kext", "kext+lsh", "kext+thresholds", "all")
+#: every non-empty combination of the three mechanisms, for the ablation table
+COMBINATIONS = ("kext", "thresholds", "lsh", "kext+thresholds", "kext+lsh", "thresholds+lsh", "all")
+
+ImageTransform = Callable[[np.ndarray, tuple], np.ndarray]
+
+
+@dataclass(frozen=True)
+class MethodParams:
+    """Knobs of the mechanisms; a sweep varies one or more of them."""
+
+    k: int = 4
+    kext_mode: str = "index"
+    aggressiveness: float = 9e-4
+    lsh_threshold: float = 0.85
+    lsh_metric: str = "cosine"
+    lsh_bits: int = 10
+    mue_threshold: float = 0.99
+
+
+def method_mechanisms(name: str) -> set[str]:
+    parts = {p.strip() for p in name.split("+") if p.strip()}
+    if parts == {"base"}:
+        return set()
+    if "all" in parts:
+        parts = (parts - {"all"}) | {"kext", "thresholds", "lsh"}
+    bad = parts - set(MECHANISMS)
+    if bad or not parts:
+        raise ValueError(f"unknown method {name!r}: use base, all or '+'-joined {MECHANISMS}")
+    if {"mue", "thresholds"} <= parts:
+        raise ValueError(f"method {name!r}: 'mue' and 'thresholds' are two exit rules; pick one")
+    return parts
+
+
+def method_config(name: str, p: MethodParams) -> AdaptiveConfig:
+    parts = method_mechanisms(name)
+    kext = KExtConfig(p.k, p.kext_mode) if "kext" in parts else None
+    exit_cfg = None
+    if "thresholds" in parts:
+        exit_cfg = ExitConfig(mode="rank", aggressiveness=p.aggressiveness)
+    elif "mue" in parts:
+        exit_cfg = ExitConfig(mode="uniform", threshold=p.mue_threshold)
+    lsh = LSHConfig(bits=p.lsh_bits, threshold=p.lsh_threshold, metric=p.lsh_metric) if "lsh" in parts else None
+    return AdaptiveConfig(kext=kext, exit=exit_cfg, lsh=lsh)
+
+
+def relevant_params(name: str) -> tuple[str, ...]:
+    """Which MethodParams fields a method depends on (what a sweep should vary for it)."""
+    parts = method_mechanisms(name)
+    out = []
+    if "kext" in parts:
+        out.append("k")
+    if "thresholds" in parts:
+        out.append("aggressiveness")
+    if "mue" in parts:
+        out.append("mue_threshold")
+    if "lsh" in parts:
+        out += ["lsh_threshold", "lsh_metric"]
+    return tuple(out)
+
+
+def expand_runs(methods: Sequence[str], base: MethodParams, sweeps: dict[str, Sequence]) -> list[tuple[str, MethodParams]]:
+    """(method, params) rows: each method crossed with the sweep values of the parameters it uses."""
+    runs: list[tuple[str, MethodParams]] = []
+    for m in methods:
+        axes = [(f, sweeps[f]) for f in relevant_params(m) if f in sweeps and len(sweeps[f]) > 0]
+        if not axes:
+            runs.append((m, base))
+            continue
+        for values in itertools.product(*[v for _, v in axes]):
+            runs.append((m, replace(base, **{f: v for (f, _), v in zip(axes, values)})))
+    return list(dict.fromkeys(runs))
+
+
+def run_label(name: str, params: MethodParams, swept: Iterable[str]) -> str:
+    rel = [f for f in relevant_params(name) if f in set(swept)]
+    return name if not rel else name + "[" + ",".join(f"{f}={getattr(params, f)}" for f in rel) + "]"
+
+
+@dataclass
+class EvalConfig:
+    world_dir: str
+    split: str = "val_unseen"
+    dataset: str = "r2r"
+    methods: tuple[str, ...] = PAPER_METHODS
+    params: MethodParams = field(default_factory=MethodParams)
+    sweeps: dict[str, tuple] = field(default_factory=dict)
+    max_steps: int = 15
+    limit: int | None = None  # first N instructions (None: all)
+    use_bank: bool = True  # replay exits from a feature bank (exact; no wall time) where possible
+    timing: bool = False  # also run online (real encoder) to measure wall time
+    checkpoint: str | None = None
+    seed: int = 0
+
+
+@dataclass
+class EpisodeLog:
+    instr_id: str
+    trajectory: list[str]
+    metrics: dict[str, float]
+    macs_paper: int
+    macs_full: int
+    flops: int
+    vitb16_macs_paper: int
+    panoramas: int  # panoramas encoded (= decisions taken)
+    views: dict[str, int]
+    exit_layers: list[int]
+    encoder_seconds: float
+    agent_seconds: float
+
+
+def _vitb16_cost() -> ViTCost:
+    return ViTCost.from_config(vit_base_patch16_224().cfg)
+
+
+def run_episode(item, graph, store_panorama: Callable[[str, str], np.ndarray], encoder: AdaptivePanoramaEncoder,
+                agent, max_steps: int, bank=None, transform: ImageTransform | None = None,
+                b16: ViTCost | None = None) -> EpisodeLog:
+    """One instruction, batch size 1: encode each panorama adaptively, let the agent act, score the path."""
+    b16 = b16 or _vitb16_cost()
+    encoder.reset_episode()
+    state = agent.start(item.instruction)
+    vp, heading = item.path[0], float(item.heading)
+    trajectory = [vp]
+    macs_p = macs_f = flops = b16_macs = 0
+    views = {s.name.lower(): 0 for s in ViewStatus}
+    exit_layers: list[int] = []
+    enc_s = agent_s = 0.0
+    panoramas = 0
+    for step in range(max_steps):
+        cands = graph.candidates(vp)
+        nav = sorted({c.view_index for c in cands})
+        images = store_panorama(item.scan, vp)
+        if transform is not None:
+            images = transform(images, (item.instr_id, step))
+        res: PanoramaResult = encoder.encode(images, nav, bank=None if bank is None else bank.get(item.scan, vp))
+        enc_s += res.seconds
+        macs_p += res.macs(encoder.cost, "paper")
+        macs_f += res.macs(encoder.cost, "full")
+        flops += sum(encoder.cost.flop_counter_flops(int(l)) for l in res.layers) + 2 * res.overhead_macs
+        b16_macs += sum(b16.view_macs(int(l), "paper") for l in res.layers)
+        for k, v in res.counts().items():
+            views[k] += v
+        exit_layers += [int(l) for l, s in zip(res.layers, res.status) if s == ViewStatus.EXITED]
+        panoramas += 1
+        t0 = time.perf_counter()
+        action = agent.act(state, res.features, cands, heading, 0.0)
+        agent_s += time.perf_counter() - t0
+        if action < 0:
+            break
+        vp, heading = cands[action].viewpoint, cands[action].heading
+        trajectory.append(vp)
+    goal = getattr(item, "goal", None) or item.path[-1]
+    metrics = episode_metrics(graph, trajectory, list(item.path), goal)
+    return EpisodeLog(item.instr_id, trajectory, metrics, macs_p, macs_f, flops, b16_macs, panoramas, views,
+                      exit_layers, enc_s, agent_s)
+
+
+def summarise(logs: Sequence[EpisodeLog], encoder: AdaptivePanoramaEncoder, timed: bool) -> dict:
+    """Per-method aggregate: navigation metrics, compute per trajectory, view accounting, cache stats."""
+    out = aggregate([l.metrics for l in logs])
+    for k in PERCENT_METRICS:
+        out[k] *= 100.0
+    panos = sum(l.panoramas for l in logs)
+    out.update(
+        episodes=len(logs),
+        panoramas_per_trajectory=panos / len(logs),
+        GMACs=float(np.mean([l.macs_paper for l in logs])) / 1e9,
+        GMACs_full=float(np.mean([l.macs_full for l in logs])) / 1e9,
+        GFLOPs=float(np.mean([l.flops for l in logs])) / 1e9,
+        GMACs_vit_b16_equiv=float(np.mean([l.vitb16_macs_paper for l in logs])) / 1e9,
+        views_per_step={k: sum(l.views[k] for l in logs) / panos for k in logs[0].views},
+        mean_exit_layer=float(np.mean(sum((l.exit_layers for l in logs), []))) if any(l.exit_layers for l in logs) else None,
+    )
+    cache = encoder.cache
+    out["cache"] = None if cache is None else {
+        "hit_rate": cache.stats.hit_rate, "lookups": cache.stats.lookups, "hits": cache.stats.hits,
+        "evictions": cache.stats.evictions, "peak_bytes_limit": cache.config.max_bytes,
+    }
+    out["wall_ms_per_step"] = (
+        1000.0 * sum(l.encoder_seconds + l.agent_seconds for l in logs) / panos if timed else None
+    )
+    out["encoder_ms_per_step"] = 1000.0 * sum(l.encoder_seconds for l in logs) / panos if timed else None
+    return out
+
+
+class Evaluator:
+    """Loads the world, dataset, agent and (optionally) a feature bank once; evaluates many methods."""
+
+    def __init__(self, cfg: EvalConfig, transform: ImageTransform | None = None, progress: bool = True):
+        from .agent.checkpoint import load_reference
+        from .datasets import load_dataset
+        from .world.store import PanoramaStore
+
+        self.cfg, self.transform, self.progress = cfg, transform, progress
+        world = Path(cfg.world_dir)
+        self.connectivity = world / "connectivity"
+        self.items = load_dataset(cfg.dataset, cfg.split, world)
+        if cfg.limit:
+            self.items = self.items[: cfg.limit]
+        if not self.items:
+            raise ValueError(f"no instructions in {cfg.dataset}/{cfg.split} of {world}")
+        self.store = PanoramaStore(world)
+        models = load_reference(cfg.checkpoint)
+        self.vit, self.agent, self.meta = models.vit.eval(), models.agent.eval(), models.meta
+        self.bank = None
+        if cfg.use_bank and transform is None:
+            from .bank import FeatureBank
+
+            self.bank = FeatureBank(self.vit, self.store.panorama)
+        self.b16 = _vitb16_cost()
+        self._graphs: dict[str, object] = {}
+        self._panos: dict[tuple[str, str], np.ndarray] = {}
+
+    def graph(self, scan: str):
+        if scan not in self._graphs:
+            self._graphs[scan] = load_graph(self.connectivity, scan)
+        return self._graphs[scan]
+
+    def panorama(self, scan: str, vp: str) -> np.ndarray:
+        key = (scan, vp)
+        if key not in self._panos:
+            self._panos[key] = self.store.panorama(scan, vp)
+        return self._panos[key]
+
+    def evaluate(self, name: str, params: MethodParams, online: bool) -> tuple[dict, list[EpisodeLog]]:
+        torch.manual_seed(self.cfg.seed)
+        encoder = AdaptivePanoramaEncoder(self.vit, method_config(name, params))
+        bank = None if online else self.bank
+        logs = []
+        for item in tqdm(self.items, desc=name, disable=not self.progress, leave=False):
+            logs.append(run_episode(item, self.graph(item.scan), self.panorama, encoder, self.agent,
+                                    self.cfg.max_steps, bank, self.transform, self.b16))
+        return summarise(logs, encoder, timed=online), logs
+
+    def run(self) -> dict:
+        cfg = self.cfg
+        runs = expand_runs(cfg.methods, cfg.params, cfg.sweeps)
+        results = []
+        bar = tqdm(runs, desc="methods", disable=not self.progress)
+        for name, params in bar:
+            label = run_label(name, params, cfg.sweeps)
+            bar.set_postfix_str(label)
+            online = self.bank is None
+            summary, logs = self.evaluate(name, params, online=online)
+            if cfg.timing and not online:
+                timed, timed_logs = self.evaluate(name, params, online=True)
+                summary["wall_ms_per_step"] = timed["wall_ms_per_step"]
+                summary["encoder_ms_per_step"] = timed["encoder_ms_per_step"]
+                summary["online_matches_bank"] = [l.trajectory for l in logs] == [l.trajectory for l in timed_logs]
+            results.append({"method": name, "label": label, "params": asdict(params),
+                            "config": method_config(name, params).name, **summary})
+        base = next((r for r in results if r["method"] == "base"), None)
+        for r in results:
+            if base is not None:
+                r["GMACs_reduction"] = base["GMACs"] / r["GMACs"] if r["GMACs"] else math.inf
+                r["SR_drop_relative"] = (base["SR"] - r["SR"]) / base["SR"] if base["SR"] else None
+                if r.get("wall_ms_per_step") and base.get("wall_ms_per_step"):
+                    r["wall_speedup"] = base["wall_ms_per_step"] / r["wall_ms_per_step"]
+        return {
+            "config": {**asdict(cfg), "params": asdict(cfg.params)},
+            "agent": self.meta,
+            "bank": None if self.bank is None else {"entries": len(self.bank)},
+            "results": results,
+        }
+
+
+def markdown_table(report: dict) -> str:
+    cols = [("label", "method", "{}"), ("TL", "TL", "{:.2f}"), ("NE", "NE", "{:.2f}"), ("OSR", "OSR", "{:.1f}"),
+            ("SR", "SR", "{:.1f}"), ("SPL", "SPL", "{:.1f}"), ("nDTW", "nDTW", "{:.1f}"), ("SDTW", "SDTW", "{:.1f}"),
+            ("GMACs", "GMACs", "{:.1f}"), ("GMACs_reduction", "MACs red.", "{:.2f}x"),
+            ("GFLOPs", "GFLOPs", "{:.1f}"), ("GMACs_vit_b16_equiv", "B/16-eq. GMACs", "{:.0f}"),
+            ("mean_exit_layer", "exit layer", "{:.1f}"), ("hit_rate", "cache hit", "{:.2f}"),
+            ("wall_ms_per_step", "ms/step", "{:.1f}"), ("wall_speedup", "wall speedup", "{:.2f}x")]
+    lines = ["| " + " | ".join(c[1] for c in cols) + " | views/step (full/exited/cached/masked) |",
+             "|" + "---|" * (len(cols) + 1)]
+    for r in report["results"]:
+        cells = []
+        for key, _, fmt in cols:
+            v = (r.get("cache") or {}).get("hit_rate") if key == "hit_rate" else r.get(key)
+            cells.append("-" if v is None else fmt.format(v))
+        vps = r["views_per_step"]
+        cells.append("/".join(f"{vps[k]:.1f}" for k in ("full", "exited", "cached", "masked")))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_sr_vs_gmacs(report: dict, out_png: str | Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    for r in report["results"]:
+        ax.scatter(r["GMACs"], r["SR"], s=30)
+        ax.annotate(r["label"], (r["GMACs"], r["SR"]), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_xlabel("GMACs per trajectory (paper convention)")
+    ax.set_ylabel("SR (%)")
+    cfg = report["config"]
+    ax.set_title(f"SR vs compute: {cfg['dataset']} {cfg['split']} ({report['results'][0]['episodes']} instr.)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=130)
+    plt.close(fig)
+
+
+def write_report(report: dict, out_json: str | Path) -> dict[str, Path]:
+    """JSON + markdown table + SR-vs-GMACs plot beside it."""
+    out_json = Path(out_json)
+    out_json.parent.mkdir(parents=True, exist_ok=True)
+    out_json.write_text(json.dumps(report, indent=2, default=str))
+    md = out_json.with_suffix(".md")
+    md.write_text(markdown_table(report) + "\n")
+    png = out_json.with_suffix(".png")
+    plot_sr_vs_gmacs(report, png)
+    return {"json": out_json, "markdown": md, "plot": png}

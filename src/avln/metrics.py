@@ -1,0 +1,66 @@
+"""Navigation metrics as HAMT / the R2R evaluation define them, on graph (geodesic) distances.
+
+TL trajectory length; NE navigation error (distance from the final viewpoint to the goal); SR success
+(NE <= 3 m); OSR oracle success (some visited viewpoint within 3 m); SPL success weighted by
+shortest / max(TL, shortest); nDTW normalised dynamic time warping against the reference path,
+exp(-DTW / (|reference| * 3 m)); SDTW = SR * nDTW.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from .graph import NavGraph
+
+SUCCESS_RADIUS = 3.0
+
+
+def dtw(graph: NavGraph, query: Sequence[str], reference: Sequence[str]) -> float:
+    """Dynamic time warping cost between two viewpoint sequences, geodesic distance as the local cost."""
+    n, m = len(query), len(reference)
+    cost = np.full((n + 1, m + 1), np.inf)
+    cost[0, 0] = 0.0
+    for i in range(1, n + 1):
+        for j in range(1, m + 1):
+            d = graph.distance(query[i - 1], reference[j - 1])
+            cost[i, j] = d + min(cost[i - 1, j], cost[i, j - 1], cost[i - 1, j - 1])
+    return float(cost[n, m])
+
+
+def ndtw(graph: NavGraph, query: Sequence[str], reference: Sequence[str], radius: float = SUCCESS_RADIUS) -> float:
+    return math.exp(-dtw(graph, query, reference) / (len(reference) * radius))
+
+
+def episode_metrics(graph: NavGraph, trajectory: Sequence[str], reference: Sequence[str],
+                    goal: str | None = None, radius: float = SUCCESS_RADIUS) -> dict[str, float]:
+    """All per-episode metrics; ``goal`` defaults to the reference's last viewpoint."""
+    if not trajectory:
+        raise ValueError("empty trajectory")
+    goal = goal or reference[-1]
+    ne = graph.distance(trajectory[-1], goal)
+    success = float(ne <= radius)
+    tl = graph.path_length(trajectory)
+    shortest = graph.distance(reference[0], goal)
+    n = ndtw(graph, trajectory, reference, radius)
+    return {
+        "TL": tl,
+        "NE": ne,
+        "OSR": float(min(graph.distance(v, goal) for v in trajectory) <= radius),
+        "SR": success,
+        "SPL": success * shortest / max(tl, shortest, 1e-9),
+        "nDTW": n,
+        "SDTW": success * n,
+    }
+
+
+#: metrics reported as percentages in tables (as papers do)
+PERCENT_METRICS = ("OSR", "SR", "SPL", "nDTW", "SDTW")
+
+
+def aggregate(per_episode: Sequence[dict[str, float]]) -> dict[str, float]:
+    if not per_episode:
+        return {}
+    return {k: float(np.mean([e[k] for e in per_episode])) for k in per_episode[0]}

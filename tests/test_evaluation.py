@@ -1,0 +1,154 @@
+"""The evaluation harness on a tiny embedded world with an untrained agent: the bank replays online
+encoding exactly, compute is accounted exactly, reports are written, the CLI runs end to end."""
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from avln.compute import ViTCost
+from avln.encoder import AdaptivePanoramaEncoder
+from avln.evaluation import (
+    EvalConfig, Evaluator, MethodParams, expand_runs, method_config, method_mechanisms, write_report,
+)
+from avln.graph import NavGraph, Viewpoint
+from avln.metrics import dtw, episode_metrics, ndtw
+
+pytest.importorskip("mujoco")
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from avln.world import WorldConfig, build_world
+
+    out = tmp_path_factory.mktemp("tiny_world")
+    build_world(WorldConfig.from_preset("tiny", seed=5), out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def checkpoint(world, tmp_path_factory):
+    from avln.agent.checkpoint import save_reference
+    from avln.agent.model import AgentConfig, NavAgent
+    from avln.agent.tokenizer import Tokenizer
+    from avln.datasets import load_dataset
+    from avln.models.vit import vit_tiny
+
+    torch.manual_seed(0)
+    texts = [i.instruction for i in load_dataset("r2r", "train", world)]
+    tok = Tokenizer.build(texts, min_count=1)
+    agent = NavAgent(AgentConfig(vocab_size=len(tok), img_dim=192, hidden=32, heads=2, lang_layers=1, xmodal_layers=1), tok)
+    path = tmp_path_factory.mktemp("ckpt") / "ref.pt"
+    save_reference(path, vit_tiny(img_size=32), agent.eval(), {"note": "untrained, for tests"}, fp16=False)
+    return path
+
+
+PARAMS = MethodParams(k=2, aggressiveness=0.02, mue_threshold=0.97, lsh_threshold=0.85)
+
+
+@pytest.fixture(scope="module")
+def evaluator(world, checkpoint):
+    cfg = EvalConfig(str(world), split="val_unseen", methods=("base", "kext", "kext+thresholds", "mue", "all"),
+                     params=PARAMS, limit=4, checkpoint=str(checkpoint))
+    return Evaluator(cfg, progress=False)
+
+
+def test_bank_replays_online_encoding_exactly(evaluator):
+    scan = evaluator.items[0].scan
+    graph = evaluator.graph(scan)
+    for name in ("base", "kext", "kext+thresholds", "mue", "all"):
+        online = AdaptivePanoramaEncoder(evaluator.vit, method_config(name, PARAMS))
+        banked = AdaptivePanoramaEncoder(evaluator.vit, method_config(name, PARAMS))
+        for vp in list(graph.viewpoints)[:6]:
+            images, nav = evaluator.panorama(scan, vp), graph.navigable_views(vp)
+            a = online.encode(images, nav)
+            b = banked.encode(images, nav, bank=evaluator.bank.get(scan, vp))
+            assert np.array_equal(a.status, b.status) and np.array_equal(a.layers, b.layers), name
+            torch.testing.assert_close(a.features, b.features, atol=1e-5, rtol=1e-5)
+            assert a.block_rows == b.block_rows and a.overhead_macs == b.overhead_macs
+
+
+def test_methods_agree_online_and_banked_and_account_compute(evaluator):
+    cost = ViTCost.from_config(evaluator.vit.cfg)
+    base_bank, logs = evaluator.evaluate("base", PARAMS, online=False)
+    base_online, logs_online = evaluator.evaluate("base", PARAMS, online=True)
+    assert [l.trajectory for l in logs] == [l.trajectory for l in logs_online]
+    assert base_bank["SR"] == base_online["SR"] and base_bank["GMACs"] == base_online["GMACs"]
+    for log in logs:  # base: every panorama costs 36 full views, nothing else
+        assert log.macs_paper == log.panoramas * 36 * cost.full_view_macs("paper")
+        assert log.views["full"] == 36 * log.panoramas
+        assert 1 <= log.panoramas <= 15 and len(log.trajectory) <= log.panoramas + 1
+    assert base_online["wall_ms_per_step"] > 0 and base_bank["wall_ms_per_step"] is None
+    kext, _ = evaluator.evaluate("kext", PARAMS, online=False)
+    assert kext["views_per_step"]["masked"] > 0
+    allm, _ = evaluator.evaluate("all", PARAMS, online=False)
+    assert allm["cache"]["lookups"] > 0
+
+
+def test_report_files(evaluator, tmp_path):
+    report = evaluator.run()
+    labels = [r["label"] for r in report["results"]]
+    assert labels == ["base", "kext", "kext+thresholds", "mue", "all"]
+    base = report["results"][0]
+    assert base["GMACs_reduction"] == 1.0
+    assert all(r["GMACs"] <= base["GMACs"] + 1e-9 for r in report["results"][1:3])
+    paths = write_report(report, tmp_path / "eval.json")
+    assert json.loads(paths["json"].read_text())["results"][0]["method"] == "base"
+    assert "| base |" in paths["markdown"].read_text()
+    assert paths["plot"].stat().st_size > 1000
+
+
+def test_eval_cli_end_to_end(world, checkpoint, tmp_path, capsys):
+    from avln.cli import main
+
+    out = tmp_path / "r.json"
+    rc = main(["eval", "--world", str(world), "--methods", "base,kext", "--k", "1,3", "--limit", "2",
+               "--checkpoint", str(checkpoint), "--json", str(out)])
+    assert rc == 0
+    labels = [r["label"] for r in json.loads(out.read_text())["results"]]
+    assert labels == ["base", "kext[k=1]", "kext[k=3]"]
+    assert main(["eval", "--world", str(tmp_path / "nope"), "--checkpoint", str(checkpoint)]) == 2
+    assert main(["eval", "--world", str(world), "--methods", "kext+bogus", "--checkpoint", str(checkpoint)]) == 2
+
+
+def test_method_names_and_sweeps():
+    assert method_mechanisms("all") == {"kext", "thresholds", "lsh"}
+    assert method_mechanisms("base") == set()
+    assert method_config("kext+lsh", MethodParams(k=3)).kext.k == 3
+    with pytest.raises(ValueError):
+        method_mechanisms("mue+thresholds")
+    with pytest.raises(ValueError):
+        method_mechanisms("fast")
+    runs = expand_runs(["base", "kext", "all"], MethodParams(), {"k": (1, 2), "aggressiveness": (0.0, 0.009)})
+    assert [(m, p.k, p.aggressiveness) for m, p in runs] == [
+        ("base", 4, 9e-4), ("kext", 1, 9e-4), ("kext", 2, 9e-4),
+        ("all", 1, 0.0), ("all", 1, 0.009), ("all", 2, 0.0), ("all", 2, 0.009)]
+
+
+def _line_graph():
+    # a -- b -- c -- d, 2 m apart along x
+    vps = {n: Viewpoint(n, np.array([2.0 * i, 0, 1.5]), 1.5, True) for i, n in enumerate("abcd")}
+    g = NavGraph("line", vps)
+    for u, v in zip("abc", "bcd"):
+        g.edges.setdefault(u, {})[v] = 2.0
+        g.edges.setdefault(v, {})[u] = 2.0
+    return g
+
+
+def test_metrics_by_hand():
+    g = _line_graph()
+    ref = list("abcd")
+    m = episode_metrics(g, list("abcd"), ref)
+    assert m["SR"] == 1 and m["NE"] == 0 and m["SPL"] == 1 and m["nDTW"] == 1 and m["TL"] == 6
+    m = episode_metrics(g, list("abc"), ref)  # stops 2 m short: success within 3 m
+    assert m["SR"] == 1 and m["NE"] == 2 and m["SPL"] == pytest.approx(1.0)
+    assert dtw(g, list("abc"), ref) == 2.0
+    assert m["nDTW"] == pytest.approx(math.exp(-2.0 / (4 * 3.0)))
+    m = episode_metrics(g, list("abcba"), ref)  # overshoots back to start: oracle success only
+    assert m["SR"] == 0 and m["OSR"] == 1 and m["SDTW"] == 0 and m["TL"] == 8
+    assert ndtw(g, list("a"), ref) < ndtw(g, list("ab"), ref)
