@@ -85,7 +85,7 @@ def test_cache_returns_best_match_above_threshold():
 
 
 def test_cache_stays_within_byte_budget_over_an_episode():
-    budget = 5 * (16 * 16 * 3 * 4 + 8 * 4)  # room for five entries
+    budget = 5 * (16 * 16 * 3 + 8 * 4)  # room for five entries (RGB probes kept as uint8)
     cache = LSHCache(LSHConfig(bits=10, threshold=0.85, max_bytes=budget))
     for step in range(30):
         imgs = np.concatenate([_img(100 * step + v) for v in range(4)])
@@ -94,7 +94,7 @@ def test_cache_stays_within_byte_budget_over_an_episode():
             if cache.lookup(k, f) is None:
                 cache.insert(k, f, torch.zeros(8))
             assert cache.nbytes <= budget
-    assert len(cache) == 5 and cache.stats.evictions == 120 - 5
+    assert len(cache) == 5 and cache.stats.evictions == 120 - 5 and cache.stats.peak_bytes == budget
     assert cache.stats.hash_macs == 30 * 4 * 16 * 16 * 3 * 10
 
 

@@ -209,7 +209,8 @@ def summarise(logs: Sequence[EpisodeLog], encoder: AdaptivePanoramaEncoder, time
     cache = encoder.cache
     out["cache"] = None if cache is None else {
         "hit_rate": cache.stats.hit_rate, "lookups": cache.stats.lookups, "hits": cache.stats.hits,
-        "evictions": cache.stats.evictions, "peak_bytes_limit": cache.config.max_bytes,
+        "evictions": cache.stats.evictions, "peak_bytes": cache.stats.peak_bytes,
+        "max_bytes": cache.config.max_bytes,
     }
     out["wall_ms_per_step"] = (
         1000.0 * sum(l.encoder_seconds + l.agent_seconds for l in logs) / panos if timed else None

@@ -40,6 +40,7 @@ class CacheStats:
     evictions: int = 0
     hash_macs: int = 0
     compare_macs: int = 0
+    peak_bytes: int = 0
 
     @property
     def misses(self) -> int:
@@ -74,7 +75,7 @@ class SimHash:
 
 @dataclass
 class _Entry:
-    probe: Tensor  # the vector similarity is computed on (float32, flat)
+    probe: Tensor  # the vector similarity is computed on (flat; raw RGB is kept as uint8)
     embedding: Tensor
     nbytes: int
 
@@ -127,6 +128,7 @@ class LSHCache:
 
     def similarity(self, a: Tensor, b: Tensor) -> float:
         self.stats.compare_macs += a.numel() * (3 if self.config.metric == "cosine" else 5)
+        a, b = a.float(), b.float()
         if self.config.metric == "ssim":
             return _ssim_global(a, b)
         return float(torch.nn.functional.cosine_similarity(a, b, dim=0))
@@ -147,7 +149,9 @@ class LSHCache:
         return self.entries[best_id][1].embedding
 
     def insert(self, key: int, probe: Tensor, embedding: Tensor) -> None:
-        probe = probe.detach().float().contiguous()
+        probe = probe.detach().contiguous()
+        if self.config.metric == "cosine" and probe.dtype != torch.uint8 and bool(((probe >= 0) & (probe <= 255) & (probe == probe.round())).all()):
+            probe = probe.to(torch.uint8)  # raw RGB: 4x smaller, and exact
         embedding = embedding.detach().clone()
         nbytes = probe.numel() * probe.element_size() + embedding.numel() * embedding.element_size()
         if nbytes > self.config.max_bytes:
@@ -160,6 +164,7 @@ class LSHCache:
         self.buckets.setdefault(key, []).append(eid)
         self.nbytes += nbytes
         self.stats.inserts += 1
+        self.stats.peak_bytes = max(self.stats.peak_bytes, self.nbytes)
 
     def _evict_oldest(self) -> None:
         eid, (key, entry) = self.entries.popitem(last=False)
