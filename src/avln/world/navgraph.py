@@ -128,8 +128,37 @@ def place_viewpoints(house: House, rng: np.random.Generator, cfg: NavConfig) -> 
     return pts
 
 
-def edge_clear(scene: Scene, a: np.ndarray, b: np.ndarray) -> bool:
-    """True if rays at several heights and at both shoulders from a to b (floor points) hit nothing."""
+def _crosses_box(p: np.ndarray, q: np.ndarray, box) -> bool:
+    """Does segment p-q (2D) pass through the rectangle (x0, y0, x1, y1)? Slab test."""
+    t0, t1 = 0.0, 1.0
+    for k in range(2):
+        d = q[k] - p[k]
+        if abs(d) < 1e-12:
+            if not box[k] < p[k] < box[k + 2]:
+                return False
+            continue
+        ta, tb = sorted(((box[k] - p[k]) / d, (box[k + 2] - p[k]) / d))
+        t0, t1 = max(t0, ta), min(t1, tb)
+        if t0 >= t1:
+            return False
+    return True
+
+
+def obstacle_boxes(house: House, margin: float = 0.1) -> list[tuple[float, float, float, float]]:
+    """Furniture footprints (grown by ``margin``): rays can slip between table legs, walkers cannot."""
+    out = []
+    for o in house.objects:
+        if o.category != "painting":
+            x0, y0, x1, y1 = o.footprint()
+            out.append((x0 - margin, y0 - margin, x1 + margin, y1 + margin))
+    return out
+
+
+def edge_clear(scene: Scene, a: np.ndarray, b: np.ndarray, obstacles=()) -> bool:
+    """True if rays at several heights and at both shoulders from a to b (floor points) hit nothing and the
+    segment crosses no furniture footprint in ``obstacles``."""
+    if any(_crosses_box(a[:2], b[:2], box) for box in obstacles):
+        return False
     d = b[:2] - a[:2]
     n = float(np.linalg.norm(d))
     side = np.array([-d[1], d[0]]) / max(n, 1e-9) * SHOULDER
@@ -152,10 +181,11 @@ def build_navgraph(house: House, scene: Scene, rng: np.random.Generator, cfg: Na
     n = len(pts)
     pos = np.array([[p.x, p.y] for p in pts])
     edges, visible = set(), set()
+    obstacles = obstacle_boxes(house)
     for i in range(n):
         for j in range(i + 1, n):
             dist = float(np.linalg.norm(pos[i] - pos[j]))
-            if dist <= cfg.max_edge and edge_clear(scene, pos[i], pos[j]):
+            if dist <= cfg.max_edge and edge_clear(scene, pos[i], pos[j], obstacles):
                 edges.add((i, j))
             if dist <= cfg.visible_range and scene.segment_clear([*pos[i], CAMERA_HEIGHT], [*pos[j], CAMERA_HEIGHT]):
                 visible.add((i, j))

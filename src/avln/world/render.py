@@ -62,7 +62,7 @@ class Scene:
         self.house = house
         src = house_mjcf(house, offscreen=offscreen)
         self.model = mujoco.MjModel.from_xml_string(src.xml, src.assets)
-        self.model.cam_fovy[:] = math.degrees(vfov) if self.model.ncam else 0
+        self.model.vis.global_.fovy = math.degrees(vfov)  # the free camera uses the global field of view
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
         self.vfov = vfov

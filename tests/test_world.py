@@ -1,0 +1,471 @@
+"""Embedded world: layout, graph, renderer, store, tasks, CLI and the continuous environment."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
+
+import numpy as np
+import pytest
+
+from avln.commands import world as world_command
+from avln.geometry import CAMERA_VFOV, NUM_VIEWS, view_elevation, view_heading, wrap_angle
+from avln.graph import DataError, list_scans, load_graph
+from avln.world.build import WorldConfig
+from avln.world.continuous import Action, ContinuousEnv, Pose
+from avln.world.house import generate_house, load_house, wall_boxes
+from avln.world.navgraph import build_navgraph, connectivity_json
+from avln.world.render import Scene, camera_frame, render_panorama
+from avln.world.store import PanoramaStore
+from avln.world.tasks import sample_tasks
+
+TINY = WorldConfig.from_preset("tiny")
+
+
+def cli_main(argv: list[str]) -> int:
+    """Run ``avln world ...`` through the command module alone (independent of other command groups)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="avln")
+    world_command.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except DataError as exc:
+        print(f"avln: error: {exc}", file=sys.stderr)
+        return 2
+
+
+@pytest.fixture(scope="session")
+def world(tmp_path_factory):
+    """A tiny world built once through the CLI (3 houses, 32 px)."""
+    out = tmp_path_factory.mktemp("world") / "tiny"
+    assert cli_main(["world", "build", "--preset", "tiny", "--seed", "5", "--out", str(out), "--workers", "1",
+                     "--quiet"]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def scene(world):
+    return Scene(load_house(world / "houses" / "house00.json"))
+
+
+def _segments_cross(p, q, box) -> bool:
+    """Does the 2D segment p-q pass through the axis-aligned rectangle box = (x0, y0, x1, y1)? (slab test)"""
+    t0, t1 = 0.0, 1.0
+    for a in range(2):
+        d = q[a] - p[a]
+        lo, hi = box[a], box[a + 2]
+        if abs(d) < 1e-12:
+            if not lo < p[a] < hi:
+                return False
+            continue
+        ta, tb = sorted(((lo - p[a]) / d, (hi - p[a]) / d))
+        t0, t1 = max(t0, ta), min(t1, tb)
+        if t0 >= t1:
+            return False
+    return True
+
+
+# ------------------------------------------------------------------------------------------ layout
+
+
+def test_generation_is_deterministic_and_seed_dependent():
+    a = generate_house("h", 11, TINY.house_size, TINY.rooms).to_json()
+    b = generate_house("h", 11, TINY.house_size, TINY.rooms).to_json()
+    c = generate_house("h", 12, TINY.house_size, TINY.rooms).to_json()
+    assert a == b
+    assert a != c
+    house = generate_house("h", 11)
+    s1, s2 = Scene(house), Scene(house)
+    n1 = build_navgraph(house, s1, np.random.default_rng(0))
+    n2 = build_navgraph(house, s2, np.random.default_rng(0))
+    assert connectivity_json(n1) == connectivity_json(n2)
+    t1 = sample_tasks(house, n1, 3, np.random.default_rng(1))
+    t2 = sample_tasks(house, n2, 3, np.random.default_rng(1))
+    assert [t["instructions"] for t in t1] == [t["instructions"] for t in t2]
+
+
+def test_houses_have_varied_rooms_objects_and_textures():
+    houses = [generate_house(f"h{i}", 100 + i) for i in range(6)]
+    types = {r.type for h in houses for r in h.rooms}
+    floors = {r.floor.kind for h in houses for r in h.rooms}
+    walls = {r.wall.kind for h in houses for r in h.rooms}
+    cats = {o.category for h in houses for o in h.objects}
+    assert {"kitchen", "bedroom", "bathroom", "living room"} <= types
+    assert len(floors) >= 4 and len(walls) >= 4 and len(cats) >= 12
+    for h in houses:
+        assert len(h.doors) >= len(h.rooms) - 1  # spanning tree of doorways
+        for o in h.objects:  # furniture stays inside its room
+            room = next(r for r in h.rooms if r.id == o.room)
+            x0, y0, x1, y1 = o.footprint()
+            assert room.x0 - 1e-6 <= x0 and x1 <= room.x1 + 1e-6 and room.y0 - 1e-6 <= y0 and y1 <= room.y1 + 1e-6
+
+
+# ------------------------------------------------------------------------------------------ graph
+
+
+def test_connectivity_files_load_and_edges_never_cross_walls(world):
+    scans = list_scans(world / "connectivity")
+    assert scans == sorted(json.loads((world / "world.json").read_text())["splits"]["train"] +
+                           json.loads((world / "world.json").read_text())["splits"]["val_unseen"])
+    for scan in scans:
+        house = load_house(world / "houses" / f"{scan}.json")
+        scene = Scene(house)
+        graph = load_graph(world / "connectivity", scan)
+        assert len(graph.viewpoints) >= 5
+        solid = [b[2:6] for b in wall_boxes(house) if b[6] < 1.0]
+        solid += [o.footprint() for o in house.objects if o.category != "painting"]
+        for a in graph.viewpoints:
+            pa = graph.position(a)
+            assert pa[2] == pytest.approx(1.5)
+            assert not any(_segments_cross(pa[:2], pa[:2] + 1e-3, b) for b in solid)  # viewpoint on free floor
+            assert graph.neighbours(a), f"{a} is isolated"
+            for b in graph.neighbours(a):
+                pb = graph.position(b)
+                assert 0.5 < np.linalg.norm(pa - pb) <= 2.7 + 1e-6
+                for z in (0.15, 0.5, 1.0, 1.5):  # MuJoCo ray casts
+                    assert scene.segment_clear([pa[0], pa[1], z], [pb[0], pb[1], z])
+                assert not any(_segments_cross(pa[:2], pb[:2], box) for box in solid), (a, b)
+        # the graph is connected
+        start = next(iter(graph.viewpoints))
+        assert all(math.isfinite(graph.distance(start, v)) for v in graph.viewpoints)
+
+
+def test_mp3d_pose_format(world):
+    items = json.loads((world / "connectivity" / "house00_connectivity.json").read_text())
+    for it in items:
+        assert set(it) == {"image_id", "pose", "included", "visible", "unobstructed", "height"}
+        pose = np.array(it["pose"]).reshape(4, 4)
+        assert np.allclose(pose[3], [0, 0, 0, 1]) and pose[2, 3] == pytest.approx(it["height"])
+        assert len(it["unobstructed"]) == len(items) == len(it["visible"])
+        assert all(v for u, v in zip(it["unobstructed"], it["visible"]) if u)  # reachable implies visible
+
+
+# ------------------------------------------------------------------------------------------ tasks
+
+
+def test_tasks_are_shortest_paths_in_r2r_format(world):
+    meta = json.loads((world / "world.json").read_text())
+    train_scans, unseen_scans = set(meta["splits"]["train"]), set(meta["splits"]["val_unseen"])
+    assert train_scans and unseen_scans and not train_scans & unseen_scans
+    ids = set()
+    pairs = {}
+    for split in ("train", "val_seen", "val_unseen"):
+        items = json.loads((world / "r2r" / f"R2R_{split}.json").read_text())
+        assert items, split
+        pairs[split] = {(t["scan"], t["path"][0], t["path"][-1]) for t in items}
+        for t in items:
+            assert set(t) == {"distance", "scan", "path_id", "path", "heading", "instructions"}
+            assert t["scan"] in (unseen_scans if split == "val_unseen" else train_scans)
+            g = load_graph(world / "connectivity", t["scan"])
+            assert 4 <= len(t["path"]) <= 7 and 5.0 <= t["distance"] <= 20.0
+            assert g.path_length(t["path"]) == pytest.approx(g.distance(t["path"][0], t["path"][-1]), abs=1e-6)
+            assert t["distance"] == pytest.approx(g.path_length(t["path"]), abs=0.01)
+            for u, v in zip(t["path"], t["path"][1:]):
+                assert v in g.neighbours(u)
+            assert len(t["instructions"]) == 3 and len(set(t["instructions"])) == 3
+            assert 0.0 <= t["heading"] < 2 * math.pi
+            assert t["path_id"] not in ids
+            ids.add(t["path_id"])
+    assert not pairs["train"] & pairs["val_seen"]
+
+
+def test_instructions_name_goal_room_and_turns_match_geometry(world):
+    from avln.world.instructions import path_facts, turn_word
+    from avln.world.navgraph import NavData, NavViewpoint
+
+    assert turn_word(math.radians(90)) == "right" and turn_word(math.radians(-90)) == "left"
+    assert turn_word(math.radians(10)) is None and turn_word(math.radians(180)) == "around"
+    items = json.loads((world / "r2r" / "R2R_train.json").read_text())
+    for t in items:
+        house = load_house(world / "houses" / f"{t['scan']}.json")
+        layout = json.loads((world / "houses" / f"{t['scan']}.json").read_text())
+        vps = [NavViewpoint(**v) for v in layout["viewpoints"]]
+        nav = NavData(t["scan"], vps)
+        index = {v.id: i for i, v in enumerate(vps)}
+        facts = path_facts(house, nav, [index[v] for v in t["path"]], t["heading"])
+        goal_room = facts.rooms[-1].type
+        assert any(goal_room in s for s in t["instructions"])  # the goal room is named
+        if facts.goal_obj is not None:
+            assert any(facts.goal_obj.category in s.lower() or "tv" in s.lower() for s in t["instructions"])
+        # the goal object really is next to the goal viewpoint
+        if facts.goal_obj is not None:
+            goal = vps[index[t["path"][-1]]]
+            assert math.dist((goal.x, goal.y), (facts.goal_obj.x, facts.goal_obj.y)) < 2.3
+        # a start turn word agrees with the heading change to the first step
+        g = load_graph(world / "connectivity", t["scan"])
+        p0, p1 = g.position(t["path"][0]), g.position(t["path"][1])
+        rel = wrap_angle(math.atan2(p1[0] - p0[0], p1[1] - p0[1]) - t["heading"])
+        if 0.7 < rel < 2.5:
+            assert facts.start_turn == "right"
+        elif -2.5 < rel < -0.7:
+            assert facts.start_turn == "left"
+
+
+# ------------------------------------------------------------------------------------------ rendering
+
+
+def test_camera_convention_and_overlap(scene):
+    # heading 0 looks along +y, heading 90 degrees along +x, positive elevation looks up
+    assert np.allclose(-camera_frame(0.0, 0.0)[:, 2], [0, 1, 0])
+    assert np.allclose(-camera_frame(math.pi / 2, 0.0)[:, 2], [1, 0, 0], atol=1e-12)
+    assert -camera_frame(0.0, 0.5)[2, 2] > 0
+    house = scene.house
+    room = max(house.rooms, key=lambda r: r.area)
+    pos = (*room.centre, 1.5)
+    size = 128
+    # consecutive horizon views overlap: the ray 15 degrees right of view i is 15 degrees left of view i+1
+    # (pixel centres 93.5 and 34.5 sit 14.9 degrees either side of the optical axis; depth is z-depth)
+    col_r = int(size / 2 * (1 + math.tan(math.radians(15)) / math.tan(CAMERA_VFOV / 2)))
+    col_l = size - 1 - col_r
+    deps = [scene.render(pos, view_heading(12 + k), 0.0, (size, size), "depth") for k in range(12)]
+    match = sum(deps[k][size // 2, col_r] == pytest.approx(deps[(k + 1) % 12][size // 2, col_l], rel=0.03)
+                for k in range(12))
+    assert match >= 10  # allow a depth edge falling between the two pixels
+    # and the two pixels are not always the same (the test would pass on a blank scene otherwise)
+    assert len({round(float(d[size // 2, col_r]), 2) for d in deps}) > 4
+
+
+def test_segmentation_sees_objects_where_geometry_puts_them(scene):
+    house = scene.house
+    checked = 0
+    for o in house.objects:
+        room = next(r for r in house.rooms if r.id == o.room)
+        cam = np.array([*room.centre, 1.5])
+        target = np.array([o.x, o.y, o.z + o.h * 0.5 if o.category == "painting" else o.h * 0.4])
+        direction = target - cam
+        dist = float(np.linalg.norm(direction))
+        hit, gid = scene.ray(cam, direction / dist)
+        if gid < 0 or scene.geom_object[gid] != o.id:
+            continue  # hidden behind something
+        h = math.atan2(direction[0], direction[1])
+        e = math.atan2(direction[2], math.hypot(direction[0], direction[1]))
+        seg = scene.render(cam, h, e, (33, 33), "seg")
+        assert scene.geom_object[seg[16, 16]] == o.id, o.name
+        # 90 degrees to the right the object is not at the centre pixel unless it is huge
+        checked += 1
+    assert checked >= 2
+
+
+def test_navigable_views_agree_with_renderer(world):
+    scan = "house00"
+    graph = load_graph(world / "connectivity", scan)
+    scene = Scene(load_house(world / "houses" / f"{scan}.json"))
+    size = 48
+    f = size / 2 / math.tan(CAMERA_VFOV / 2)
+    for vp in list(graph.viewpoints)[:6]:
+        pos = graph.position(vp)
+        for cand in graph.candidates(vp):
+            ix = cand.view_index
+            frame = camera_frame(view_heading(ix), view_elevation(ix))
+            rel = frame.T @ (graph.position(cand.viewpoint) - pos)  # camera coords: right, up, backward
+            z = -rel[2]
+            assert z > 0
+            u, v = size / 2 + f * rel[0] / z, size / 2 - f * rel[1] / z
+            assert 0 <= u < size and 0 <= v < size, (vp, cand)
+            depth = scene.render(pos, view_heading(ix), view_elevation(ix), (size, size), "depth")
+            assert depth[int(v), int(u)] >= z - 0.3  # nothing in front of the neighbour: free line of sight
+
+
+def test_render_panorama_headless(scene):
+    room = max(scene.house.rooms, key=lambda r: r.area)
+    pano = render_panorama(scene, (*room.centre, 1.5), 40)
+    assert pano.shape == (NUM_VIEWS, 40, 40, 3) and pano.dtype == np.uint8
+    assert pano.std() > 10  # textured, lit scene, not a blank buffer
+    assert not np.array_equal(pano[12], pano[18])
+    # image rows run top to bottom: looking up (+30) the top pixel is ceiling, looking down the bottom is floor
+    import mujoco
+
+    def name(gid: int) -> str:
+        return mujoco.mj_id2name(scene.model, mujoco.mjtObj.mjOBJ_GEOM, int(gid)) or ""
+
+    for k in range(0, 12, 3):
+        up = scene.render((*room.centre, 1.5), view_heading(24 + k), view_elevation(24 + k), (40, 40), "seg")
+        down = scene.render((*room.centre, 1.5), view_heading(k), view_elevation(k), (40, 40), "seg")
+        assert name(up[0, 20]).endswith("ceiling")
+        assert name(down[39, 20]).endswith("floor") or scene.geom_object[down[39, 20]] >= 0
+
+
+# ------------------------------------------------------------------------------------------ store
+
+
+def test_store_panoramas_and_labels(world):
+    meta = json.loads((world / "world.json").read_text())
+    store = PanoramaStore(world)
+    assert store.scans == sorted(meta["splits"]["train"] + meta["splits"]["val_unseen"])
+    graph = load_graph(world / "connectivity", "house00")
+    assert sorted(store.viewpoints("house00")) == sorted(graph.viewpoints)
+    layout = json.loads((world / "houses" / "house00.json").read_text())
+    house = load_house(world / "houses" / "house00.json")
+    rooms = {r.id: r.type for r in house.rooms}
+    agree = total = 0
+    for v in layout["viewpoints"]:
+        pano = store.panorama("house00", v["id"])
+        assert pano.shape == (NUM_VIEWS, meta["image_size"], meta["image_size"], 3) and pano.dtype == np.uint8
+        lab = store.labels("house00", v["id"])
+        assert lab["room"].shape == (NUM_VIEWS,) and lab["objects"].shape == (NUM_VIEWS, len(meta["object_categories"]))
+        assert lab["objects"].dtype == bool and np.all(lab["depth"] > 0.05) and np.all(lab["depth"] < 20)
+        assert lab["objects"].any()
+        if v["room"] >= 0:
+            # looking down (row 0) a viewpoint sees mostly its own room's floor
+            agree += int(np.sum(lab["room"][:12] == meta["room_types"].index(rooms[v["room"]])))
+            total += 12
+    assert agree / total > 0.7
+    # stored RGB equals a fresh render
+    vp = layout["viewpoints"][0]
+    fresh = render_panorama(Scene(house), (vp["x"], vp["y"], 1.5), meta["image_size"])
+    assert np.array_equal(fresh, store.panorama("house00", vp["id"]))
+
+
+def test_store_errors(world, tmp_path):
+    store = PanoramaStore(world)
+    with pytest.raises(DataError, match="unknown scan"):
+        store.panorama("nohouse", "x")
+    with pytest.raises(DataError, match="not in panorama store"):
+        store.labels("house00", "house00_999")
+    with pytest.raises(DataError, match="no panorama store"):
+        PanoramaStore(tmp_path)
+
+
+def test_world_json_and_config_errors(world):
+    meta = json.loads((world / "world.json").read_text())
+    assert meta["seed"] == 5 and meta["preset"] == "tiny" and meta["image_size"] == 32
+    assert meta["counts"]["instructions"]["val_unseen"] == 3 * meta["counts"]["paths"]["val_unseen"]
+    assert "sofa" in meta["object_categories"] and "kitchen" in meta["room_types"]
+    with pytest.raises(ValueError, match="unknown world preset"):
+        WorldConfig.from_preset("huge")
+    with pytest.raises(ValueError):
+        WorldConfig.from_preset("tiny").with_houses(1)
+    assert WorldConfig.from_preset("default").with_houses(24).val_unseen_houses == 6
+
+
+# ------------------------------------------------------------------------------------------ CLI
+
+
+def test_cli_show_and_map(world, tmp_path, capsys):
+    import matplotlib.image as mpimg
+
+    vp = load_graph(world / "connectivity", "house00").viewpoints
+    first = next(iter(vp))
+    assert cli_main(["world", "show", str(world), "--scan", "house00", "--viewpoint", first,
+                     "--out", str(tmp_path / "p.png")]) == 0
+    img = mpimg.imread(tmp_path / "p.png")
+    assert img.shape[0] == 3 * 32 + 4 and img.shape[1] == 12 * 32 + 22
+    pid = json.loads((world / "r2r" / "R2R_train.json").read_text())[0]
+    assert cli_main(["world", "map", str(world), "--scan", pid["scan"], "--path-id", str(pid["path_id"]),
+                     "--out", str(tmp_path / "m.png")]) == 0
+    assert (tmp_path / "m.png").stat().st_size > 5000
+    assert cli_main(["world", "show", str(world), "--scan", "nohouse", "--viewpoint", first,
+                     "--out", str(tmp_path / "x.png")]) == 2
+    assert cli_main(["world", "map", str(world), "--scan", "house00", "--path-id", "99999",
+                     "--out", str(tmp_path / "x.png")]) == 2
+    assert "error" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------ continuous
+
+
+@pytest.fixture(scope="session")
+def cenv(world):
+    return ContinuousEnv(world, "house00")
+
+
+def _free_pose(env: ContinuousEnv) -> Pose:
+    vp = next(iter(env.graph.viewpoints))
+    p = env.graph.position(vp)
+    return Pose(float(p[0]), float(p[1]), 0.0)
+
+
+def test_continuous_actions_and_collision(cenv):
+    cenv.reset(_free_pose(cenv))
+    h0 = cenv.pose.heading
+    cenv.step(Action.TURN_RIGHT)
+    assert cenv.pose.heading == pytest.approx((h0 + math.radians(15)) % (2 * math.pi))
+    cenv.step(Action.TURN_LEFT)
+    cenv.step(Action.TURN_LEFT)
+    assert wrap_angle(cenv.pose.heading - h0) == pytest.approx(-math.radians(15))
+    # forward moves exactly 0.25 m along the heading when free
+    for _ in range(24):
+        start = (cenv.pose.x, cenv.pose.y)
+        _, _, info = cenv.step(Action.FORWARD)
+        if not info["collided"]:
+            expect = (start[0] + 0.25 * math.sin(cenv.pose.heading), start[1] + 0.25 * math.cos(cenv.pose.heading))
+            assert (cenv.pose.x, cenv.pose.y) == pytest.approx(expect)
+    # walking into walls for a long time never leaves the navigable floor or passes through a wall
+    house = cenv.house
+    solid = [b[2:6] for b in wall_boxes(house) if b[6] < 1.0]
+    rng = np.random.default_rng(0)
+    collided = 0
+    for _ in range(300):
+        prev = (cenv.pose.x, cenv.pose.y)
+        a = Action.FORWARD if rng.random() < 0.8 else Action(int(rng.integers(2, 4)))
+        _, done, info = cenv.step(a)
+        collided += info["collided"]
+        assert cenv.plan.is_navigable(cenv.pose.x, cenv.pose.y)
+        assert not any(_segments_cross(prev, (cenv.pose.x, cenv.pose.y), b) for b in solid)
+    assert collided > 0
+    obs, done, _ = cenv.step(Action.STOP)
+    assert done
+    with pytest.raises(RuntimeError):
+        cenv.step(Action.FORWARD)
+
+
+def test_laser_scan_convention(cenv):
+    pose = _free_pose(cenv)
+    cenv.reset(pose)
+    scan = cenv.laser_scan()
+    assert scan.shape == (1440,) and scan.dtype == np.float32
+    assert np.all(scan > 0) and np.all(scan <= 4.8)
+    # beam i points i/4 degrees clockwise: after turning right 90 degrees, beam 0 sees what beam 360 saw
+    turned = cenv.laser_scan(Pose(pose.x, pose.y, pose.heading + math.pi / 2))
+    assert turned[0] == pytest.approx(scan[360], abs=1e-4)
+    assert np.allclose(np.roll(scan, -360), turned, atol=1e-4)
+    # beam 0 agrees with a direct MuJoCo ray along the heading (+y at heading 0)
+    d, _ = cenv.scene.ray([pose.x, pose.y, cenv.cfg.laser_height], [0.0, 1.0, 0.0])
+    assert scan[0] == pytest.approx(min(d, 4.8), abs=1e-4)
+    # and never exceeds the distance to the walls of the room (furniture can only shorten it)
+    room = cenv.house.room_at(pose.x, pose.y)
+    if room is not None:
+        assert scan[0] <= room.y1 - pose.y + 1e-3
+
+
+def test_subgoals_geodesic_and_episodes(world, cenv):
+    eps = ContinuousEnv.load_episodes(world, "train", "house00")
+    items = [t for t in json.loads((world / "r2r" / "R2R_train.json").read_text()) if t["scan"] == "house00"]
+    assert len(eps) == 3 * len(items) and eps[0].instruction == items[0]["instructions"][0]
+    ep = eps[0]
+    obs = cenv.reset(ep)
+    assert obs["pose"].heading == pytest.approx(ep.start.heading)
+    for sg in obs["subgoals"]:
+        p = cenv.graph.position(sg.viewpoint)
+        h = cenv.pose.heading + sg.rel_heading
+        assert (cenv.pose.x + sg.distance * math.sin(h), cenv.pose.y + sg.distance * math.cos(h)) == \
+            pytest.approx((p[0], p[1]), abs=1e-6)
+        assert sg.distance <= 4.8
+    assert obs["subgoals"], "a viewpoint always has reachable neighbours"
+    geo = cenv.distance_to_goal()
+    euclid = math.dist((ep.start.x, ep.start.y), ep.goal)
+    assert geo >= euclid - 0.1
+    ref = sum(math.dist(a, b) for a, b in zip(ep.reference_path, ep.reference_path[1:]))
+    assert geo <= ref + 0.5
+    cenv.pose = Pose(ep.goal[0], ep.goal[1], 0.0)
+    _, done, info = cenv.step(Action.STOP)
+    assert done and info["success"] and info["distance_to_goal"] < 0.2
+    with pytest.raises(DataError):
+        cenv.reset(ContinuousEnv.load_episodes(world, "val_unseen")[0])  # another house
+    with pytest.raises(DataError):
+        cenv.reset(Pose(-50.0, -50.0, 0.0))
+    with pytest.raises(DataError):
+        ContinuousEnv(world, "nohouse")
+
+
+def test_continuous_render_sizes(cenv):
+    cenv.reset(_free_pose(cenv))
+    out = cenv.render(size=(48, 64))
+    assert out["rgb"].shape == (48, 64, 3) and out["depth"].shape == (48, 64)
+    assert out["depth"].min() > 0.1
