@@ -245,9 +245,10 @@ def test_segmentation_sees_objects_where_geometry_puts_them(scene):
             continue  # hidden behind something
         h = math.atan2(direction[0], direction[1])
         e = math.atan2(direction[2], math.hypot(direction[0], direction[1]))
-        seg = scene.render(cam, h, e, (33, 33), "seg")
-        assert scene.geom_object[seg[16, 16]] == o.id, o.name
-        # 90 degrees to the right the object is not at the centre pixel unless it is huge
+        seg = scene.segment(cam, h, e, (33, 33))
+        assert seg["object"][16, 16] == o.id, o.name
+        assert seg["room"][16, 16] == o.room
+        assert (seg["object"] == o.id).sum() < 33 * 33  # the object does not fill the view: the mask is local
         checked += 1
     assert checked >= 2
 

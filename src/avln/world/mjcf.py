@@ -28,8 +28,10 @@ def _f(*vals: float) -> str:
     return " ".join(f"{v:.4f}" for v in vals)
 
 
-def house_mjcf(house: House, texture_px: int = 64, offscreen: tuple[int, int] = (640, 480)) -> SceneSource:
-    """MJCF + assets of ``house``; antialiasing (offsamples) and shadows are off for fast, crisp renders."""
+def house_mjcf(house: House, texture_px: int = 64, offscreen: tuple[int, int] = (640, 480),
+               antialias: bool = False) -> SceneSource:
+    """MJCF + assets of ``house``; antialiasing (offsamples) and shadows are off by default: faster, and
+    pixels stay single-surface so segmentation and RGB agree."""
     assets: dict[str, bytes] = {}
     tex_xml, mat_xml, geoms = [], [], []
     for room in house.rooms:
@@ -76,7 +78,7 @@ def house_mjcf(house: House, texture_px: int = 64, offscreen: tuple[int, int] = 
   <compiler angle="radian"/>
   <visual>
     <global offwidth="{offscreen[0]}" offheight="{offscreen[1]}"/>
-    <quality offsamples="0" shadowsize="0"/>
+    <quality offsamples="{4 if antialias else 0}" shadowsize="0"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.35 0.35 0.35" specular="0 0 0"/>
     <map znear="0.02" zfar="50"/>
     <rgba haze="0 0 0 1"/>

@@ -58,9 +58,10 @@ class Labels:
 class Scene:
     """A compiled house with one or more offscreen renderers (created lazily per image size)."""
 
-    def __init__(self, house: House, vfov: float = CAMERA_VFOV, offscreen: tuple[int, int] = (640, 480)):
+    def __init__(self, house: House, vfov: float = CAMERA_VFOV, offscreen: tuple[int, int] = (640, 480),
+                 antialias: bool = False):
         self.house = house
-        src = house_mjcf(house, offscreen=offscreen)
+        src = house_mjcf(house, offscreen=offscreen, antialias=antialias)
         self.model = mujoco.MjModel.from_xml_string(src.xml, src.assets)
         self.model.vis.global_.fovy = math.degrees(vfov)  # the free camera uses the global field of view
         self.data = mujoco.MjData(self.model)
@@ -130,6 +131,15 @@ class Scene:
         if mode == "depth":
             return out.astype(np.float32)
         return out
+
+    def segment(self, position, heading: float, elevation: float = 0.0, size: tuple[int, int] = (224, 224)
+                ) -> dict[str, np.ndarray]:
+        """Per-pixel ids: 'geom', 'object' (house object id, -1 none) and 'room' (room id, -1 none)."""
+        geom = self.render(position, heading, elevation, size, "seg")
+        valid = geom >= 0
+        obj = np.where(valid, self.geom_object[np.maximum(geom, 0)], -1)
+        room = np.where(valid, self.geom_room[np.maximum(geom, 0)], -1)
+        return {"geom": geom, "object": obj, "room": room}
 
     def panorama(self, position, size: tuple[int, int] = (224, 224), mode: str = "rgb") -> np.ndarray:
         """The 36 views of a panorama at ``position`` in the simulator's order (see avln.geometry)."""
