@@ -470,3 +470,20 @@ def test_continuous_render_sizes(cenv):
     out = cenv.render(size=(48, 64))
     assert out["rgb"].shape == (48, 64, 3) and out["depth"].shape == (48, 64)
     assert out["depth"].min() > 0.1
+
+
+def test_rebuild_with_keep_is_identical_and_reuses_stores(world, tmp_path):
+    import shutil
+
+    copy = tmp_path / "w"
+    shutil.copytree(world, copy)
+    before = {p.name: p.read_bytes() for p in (copy / "r2r").glob("*.json")}
+    conn = (copy / "connectivity" / "house00_connectivity.json").read_bytes()
+    store_mtime = (copy / "panoramas" / "house00.h5").stat().st_mtime_ns
+    assert cli_main(["world", "build", "--preset", "tiny", "--seed", "5", "--out", str(copy), "--workers", "1",
+                     "--quiet", "--keep"]) == 0
+    meta = json.loads((copy / "world.json").read_text())
+    assert all(h["reused"] for h in meta["houses"].values())
+    assert (copy / "panoramas" / "house00.h5").stat().st_mtime_ns == store_mtime
+    assert {p.name: p.read_bytes() for p in (copy / "r2r").glob("*.json")} == before  # deterministic tasks
+    assert (copy / "connectivity" / "house00_connectivity.json").read_bytes() == conn

@@ -16,10 +16,13 @@ def _build(args: argparse.Namespace) -> int:
     if args.houses is not None:
         cfg = cfg.with_houses(args.houses)
     t0 = time.perf_counter()
-    meta = build_world(cfg, args.out, progress=not args.quiet)
+    meta = build_world(cfg, args.out, progress=not args.quiet, force=not args.keep)
     c = meta["counts"]
-    print(f"built {c['houses']} houses, {c['viewpoints']} viewpoints, instructions {c['instructions']} "
-          f"in {time.perf_counter() - t0:.1f} s ({meta['render_seconds_per_panorama']:.3f} s per panorama) -> {args.out}")
+    per = meta["render_seconds_per_panorama"]
+    reused = sum(bool(h.get("reused")) for h in meta["houses"].values())
+    print(f"built {c['houses']} houses ({reused} stores kept), {c['viewpoints']} viewpoints, instructions "
+          f"{c['instructions']} in {time.perf_counter() - t0:.1f} s"
+          + (f" ({per:.3f} s per panorama incl. labels)" if per is not None else "") + f" -> {args.out}")
     return 0
 
 
@@ -71,6 +74,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--image-size", type=int, default=None, help="view size in pixels (preset: default 112, tiny 32)")
     b.add_argument("--workers", type=int, default=None, help="render processes (default: min(2, cores))")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.add_argument("--keep", action="store_true",
+                   help="keep panorama stores whose house layout and sizes are unchanged (re-writes graphs/tasks)")
     b.set_defaults(func=_build)
     s = wsub.add_parser("show", help="write one panorama as a 3x12 image")
     s.add_argument("dir")

@@ -68,8 +68,23 @@ class WorldConfig:
         return int(np.random.SeedSequence([self.seed, index]).generate_state(1)[0])
 
 
-def _build_house(cfg: WorldConfig, scan: str, index: int, out_dir: str, progress_queue=None) -> dict:
-    """Generate, render and store one house (runs in a worker); returns its summary."""
+def _store_is_current(path: Path, layout_path: Path, layout: dict, cfg: WorldConfig) -> bool:
+    """An existing store can be kept when it was rendered from the same layout at the same sizes."""
+    if not (path.is_file() and layout_path.is_file()):
+        return False
+    try:
+        import h5py
+
+        with h5py.File(path, "r") as f:
+            same_size = int(f.attrs["image_size"]) == cfg.image_size and int(f.attrs.get("label_size", -1)) == cfg.label_size
+        return same_size and json.loads(layout_path.read_text()) == layout
+    except (OSError, KeyError, ValueError):
+        return False
+
+
+def _build_house(cfg: WorldConfig, scan: str, index: int, out_dir: str, force: bool = True) -> dict:
+    """Generate, render and store one house (runs in a worker); returns its summary. Unless ``force``, a
+    store already rendered from the identical layout is kept (so task-only changes rebuild in seconds)."""
     from .house import generate_house, save_house
     from .navgraph import build_navgraph, write_connectivity
     from .render import Scene
@@ -83,25 +98,39 @@ def _build_house(cfg: WorldConfig, scan: str, index: int, out_dir: str, progress
     write_connectivity(nav, out / "connectivity")
     layout = house.to_json()
     layout["viewpoints"] = [asdict(v) for v in nav.viewpoints]
+    layout = json.loads(json.dumps(layout))  # tuples -> lists, as read back from disk
+    layout_path = out / "houses" / f"{scan}.json"
+    summary = {"scan": scan, "seed": seed, "viewpoints": len(nav.viewpoints), "edges": len(nav.edges),
+               "rooms": len(house.rooms), "objects": len(house.objects)}
+    store_path = out / "panoramas" / f"{scan}.h5"
+    if not force and _store_is_current(store_path, layout_path, layout, cfg):
+        scene.close()
+        return {**summary, "render_s": None, "reused": True}
     (out / "houses").mkdir(parents=True, exist_ok=True)
-    (out / "houses" / f"{scan}.json").write_text(json.dumps(layout, indent=1))
+    layout_path.write_text(json.dumps(layout, indent=1))
     t0 = time.perf_counter()
-    writer = StoreWriter(out / "panoramas" / f"{scan}.h5", scan, [v.id for v in nav.viewpoints], cfg.image_size)
+    writer = StoreWriter(store_path, scan, [v.id for v in nav.viewpoints], cfg.image_size, cfg.label_size)
     for i, vp in enumerate(nav.viewpoints):
         rgb = scene.panorama(vp.position, (cfg.image_size, cfg.image_size))
         lab = scene.labels(vp.position, cfg.label_size)
         writer.write(i, rgb, lab.room, lab.objects, lab.depth)
-        if progress_queue is not None:
-            progress_queue.put(1)
     writer.close()
     render_s = time.perf_counter() - t0
     scene.close()
-    return {"scan": scan, "seed": seed, "viewpoints": len(nav.viewpoints), "edges": len(nav.edges),
-            "rooms": len(house.rooms), "objects": len(house.objects), "render_s": render_s}
+    return {**summary, "render_s": render_s, "reused": False}
 
 
-def build_world(config: WorldConfig, out_dir: str | Path, progress: bool = True) -> dict:
-    """Build the world into ``out_dir`` and return its metadata (also written to ``out_dir/world.json``)."""
+def _per_panorama(summaries: dict[str, dict]) -> float | None:
+    rendered = [s for s in summaries.values() if s["render_s"] is not None]
+    if not rendered:
+        return None
+    return round(sum(s["render_s"] for s in rendered) / max(1, sum(s["viewpoints"] for s in rendered)), 4)
+
+
+def build_world(config: WorldConfig, out_dir: str | Path, progress: bool = True, force: bool = True) -> dict:
+    """Build the world into ``out_dir`` and return its metadata (also written to ``out_dir/world.json``).
+
+    ``force=False`` keeps panorama stores whose house layout and image sizes are unchanged."""
     from tqdm import tqdm
 
     from .house import load_house
@@ -117,11 +146,11 @@ def build_world(config: WorldConfig, out_dir: str | Path, progress: bool = True)
     bar = tqdm(total=len(jobs), desc="houses", unit="house", disable=not progress)
     if config.workers <= 1:
         for scan, i in jobs:
-            summaries[scan] = _build_house(config, scan, i, str(out))
+            summaries[scan] = _build_house(config, scan, i, str(out), force)
             bar.update(1)
     else:
         with ProcessPoolExecutor(max_workers=config.workers, mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(_build_house, config, scan, i, str(out)): scan for scan, i in jobs}
+            futures = {pool.submit(_build_house, config, scan, i, str(out), force): scan for scan, i in jobs}
             for fut in as_completed(futures):
                 summaries[futures[fut]] = fut.result()
                 bar.update(1)
@@ -164,7 +193,7 @@ def build_world(config: WorldConfig, out_dir: str | Path, progress: bool = True)
                    "paths": {k: len(v) for k, v in tasks.items()}, "instructions": counts},
         "houses": {s: summaries[s] for s, _ in jobs},
         "build_seconds": round(build_s, 1),
-        "render_seconds_per_panorama": round(sum(s["render_s"] for s in summaries.values()) / max(1, n_vps), 4),
+        "render_seconds_per_panorama": _per_panorama(summaries),
     }
     (out / "world.json").write_text(json.dumps(meta, indent=1))
     return meta

@@ -28,7 +28,7 @@ SINGULAR_NAMES = {"tv": "TV", "counter": "kitchen counter", "plant": "potted pla
 def turn_word(rel: float) -> str | None:
     """'left' / 'right' / 'around' for a heading change ``rel`` (radians, positive = clockwise = right)."""
     deg = math.degrees(wrap_angle(rel))
-    if abs(deg) < 35:
+    if abs(deg) < 50:  # lattice jitter makes small wiggles; people do not mention them
         return None
     if abs(deg) > 150:
         return "around"

@@ -23,7 +23,7 @@ FORMAT_VERSION = 1
 class StoreWriter:
     """Writes one house's panoramas as they are rendered (so memory stays at one panorama)."""
 
-    def __init__(self, path: Path, scan: str, viewpoints: list[str], image_size: int):
+    def __init__(self, path: Path, scan: str, viewpoints: list[str], image_size: int, label_size: int = 32):
         import h5py
 
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -31,7 +31,7 @@ class StoreWriter:
         self.path = path
         self.f = h5py.File(self.tmp, "w")
         n, s = len(viewpoints), image_size
-        self.f.attrs.update({"scan": scan, "image_size": s, "format_version": FORMAT_VERSION,
+        self.f.attrs.update({"scan": scan, "image_size": s, "label_size": label_size, "format_version": FORMAT_VERSION,
                              "room_types": json.dumps(ROOM_TYPES), "object_categories": json.dumps(OBJECT_CATEGORIES)})
         self.f.create_dataset("viewpoints", data=np.array([v.encode() for v in viewpoints]))
         self.rgb = self.f.create_dataset("rgb", (n, NUM_VIEWS, s, s, 3), np.uint8, chunks=(1, NUM_VIEWS, s, s, 3),
