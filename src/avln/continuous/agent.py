@@ -1,0 +1,169 @@
+"""The continuous agent: scan -> SGM subgoals -> encode their views -> policy picks one (or STOP) ->
+local controller walks there. At most 25 decisions per episode, as in Sim2Sim.
+
+The SGM runs before any image is touched, so the encoder only sees the views its subgoals fall in; the
+policy reads the features of those views (a subgoal's feature is its view's feature) with the subgoal's
+relative heading and distance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..agent.tokenizer import Tokenizer
+from ..geometry import view_index_for_heading
+from ..models.resnet import ResNet, ResNetConfig
+from .controller import go_to
+from .encoding import CNNBackbone, encode_panorama, views_to_render
+from .env import Episode, WorldEnv
+from .occupancy import occupancy_grid
+from .policy import CrossModalPolicy, PolicyConfig, geometry_features
+from .sgm import SubgoalUNet, load_sgm
+from .subgoals import NMSConfig, Subgoal, nms
+
+DEFAULT_AGENT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "ce_agent.pt"
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    cnn: ResNetConfig = field(default_factory=lambda: ResNetConfig("basic", (1, 1, 1, 1), 16))
+    view_size: tuple[int, int] = (64, 64)
+    max_decisions: int = 25
+    max_actions: int = 40  # low-level actions per decision
+    max_text: int = 80
+    nms: NMSConfig = field(default_factory=NMSConfig)
+
+
+@dataclass
+class Decision:
+    subgoals: list[Subgoal]
+    views: list[int]  # views holding a subgoal (the encoder's navigable views)
+    sub_views: list[int]  # view of each subgoal
+    features: torch.Tensor  # (K, D) feature of each subgoal's view
+    geo: torch.Tensor  # (K, GEO_DIM)
+
+
+@dataclass
+class Trajectory:
+    episode_id: str
+    positions: list[np.ndarray]
+    decisions: int
+    actions: int
+    stopped: bool
+    views_encoded: int = 0
+    views_cached: int = 0
+    macs: int = 0  # visual encoder (our CNN) + cache overheads
+    sgm_macs: int = 0
+
+
+def subgoal_geometry(subgoals: list[Subgoal], step: int) -> torch.Tensor:
+    if not subgoals:
+        return torch.zeros(0, 5)
+    h = torch.tensor([s.rel_heading for s in subgoals], dtype=torch.float32)
+    d = torch.tensor([s.distance for s in subgoals], dtype=torch.float32)
+    return geometry_features(h, d, step)
+
+
+class ContinuousAgent:
+    def __init__(self, sgm: SubgoalUNet, cnn: ResNet, policy: CrossModalPolicy, tokenizer: Tokenizer,
+                 config: AgentConfig = AgentConfig()):
+        self.sgm, self.cnn, self.policy, self.tokenizer, self.config = sgm.eval(), cnn.eval(), policy.eval(), tokenizer, config
+        self.backbone = CNNBackbone(cnn, config.view_size)
+        self._sgm_macs: int | None = None
+
+    # -- perception -------------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict_subgoals(self, env: WorldEnv) -> list[Subgoal]:
+        ranges, headings = env.scan()
+        g = occupancy_grid(ranges, headings, self.sgm.grid, env.config.max_range)
+        probs = SubgoalUNet.distribution(self.sgm(torch.from_numpy(g)[None]))[0].numpy()
+        return nms(probs, self.config.nms, self.sgm.grid)
+
+    def sgm_macs(self) -> int:
+        """MACs of one SGM forward pass (conv layers, via torch's flop counter / 2)."""
+        if self._sgm_macs is None:
+            from torch.utils.flop_counter import FlopCounterMode
+
+            with FlopCounterMode(display=False) as fc, torch.no_grad():
+                self.sgm(torch.zeros(1, 4, self.sgm.grid.range_bins, self.sgm.grid.heading_bins))
+            self._sgm_macs = fc.get_total_flops() // 2
+        return self._sgm_macs
+
+    def observe(self, env: WorldEnv, encoder, step: int, traj: Trajectory | None = None) -> Decision:
+        """Subgoals, their views rendered and encoded by ``encoder``; updates the trajectory's compute."""
+        subgoals = self.predict_subgoals(env)
+        sub_views = [view_index_for_heading(env.heading + s.rel_heading) for s in subgoals]
+        views = sorted(set(sub_views))
+        render = views_to_render(encoder_method(encoder), views)
+        images = dict(zip(render, env.render_views(render)))
+        res = encode_panorama(encoder, images, views, self.config.view_size)
+        if traj is not None:
+            counts = res.counts()
+            traj.views_encoded += counts["full"] + counts["exited"]
+            traj.views_cached += counts["cached"]
+            traj.macs += encoder.macs(res)
+            traj.sgm_macs += self.sgm_macs()
+        feats = res.features[sub_views] if sub_views else torch.zeros(0, self.backbone.embed_dim)
+        return Decision(subgoals, views, sub_views, feats, subgoal_geometry(subgoals, step))
+
+    def encode_text(self, text: str) -> torch.Tensor:
+        return torch.tensor([self.tokenizer.encode(text, self.config.max_text)])
+
+    # -- acting -----------------------------------------------------------------------------------
+    @torch.no_grad()
+    def run_episode(self, env: WorldEnv, episode: Episode, encoder) -> Trajectory:
+        env.reset(episode)
+        encoder.reset_episode()
+        text = self.encode_text(episode.instruction)
+        state = self.policy.initial_state(1)
+        traj = Trajectory(episode.episode_id, [env.position], 0, 0, False)
+        for step in range(self.config.max_decisions):
+            dec = self.observe(env, encoder, step, traj)
+            traj.decisions += 1
+            k = len(dec.subgoals)
+            vis = dec.features[None] if k else torch.zeros(1, 1, self.backbone.embed_dim)
+            geo = dec.geo[None] if k else torch.zeros(1, 1, 5)
+            mask = torch.ones(1, max(k, 1), dtype=torch.bool) if k else torch.zeros(1, 1, dtype=torch.bool)
+            logits, state = self.policy(text, state, vis, geo, mask, step)
+            choice = int(logits[0].argmax())
+            if choice == 0:
+                traj.stopped = True
+                break
+            target = dec.subgoals[choice - 1].position(env.position, env.heading)
+            app = go_to(env, target, self.config.max_actions)
+            traj.actions += app.actions
+            traj.positions += app.positions
+        return traj
+
+    # -- persistence ------------------------------------------------------------------------------
+    def save(self, path: str | Path, extra: dict | None = None) -> None:
+        cfg = asdict(self.config)
+        torch.save({"config": cfg, "cnn": self.cnn.state_dict(), "policy": self.policy.state_dict(),
+                    "policy_config": self.policy.cfg.to_dict(), "tokenizer": self.tokenizer.state_dict(),
+                    "extra": extra or {}}, path)
+
+
+def encoder_method(encoder) -> str:
+    return getattr(encoder, "method", "sgm")
+
+
+def load_agent(path: str | Path = DEFAULT_AGENT_CHECKPOINT, sgm_path: str | Path | None = None) -> ContinuousAgent:
+    from .train_sgm import DEFAULT_CHECKPOINT
+
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    c = ck["config"]
+    cfg = AgentConfig(ResNetConfig(c["cnn"]["block"], tuple(c["cnn"]["layers"]), c["cnn"]["base_width"], c["cnn"]["num_classes"]),
+                      tuple(c["view_size"]), c["max_decisions"], c["max_actions"], c["max_text"], NMSConfig(**c["nms"]))
+    cnn = ResNet(cfg.cnn)
+    cnn.load_state_dict(ck["cnn"])
+    policy = CrossModalPolicy(PolicyConfig(**ck["policy_config"]))
+    policy.load_state_dict(ck["policy"])
+    agent = ContinuousAgent(load_sgm(sgm_path or DEFAULT_CHECKPOINT), cnn, policy, Tokenizer.from_state_dict(ck["tokenizer"]), cfg)
+    agent.extra = ck.get("extra", {})  # type: ignore[attr-defined]
+    return agent
+
+

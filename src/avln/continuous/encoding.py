@@ -1,0 +1,106 @@
+"""Which panorama views the continuous agent encodes, composed from the lead's adaptive encoder.
+
+* ``base``: all 36 views (what an agent whose subgoal predictor reads images pays);
+* ``sgm``: only the views holding an SGM subgoal (k-extension with k = 0 around them), others zero;
+* ``sgm+lsh``: the same views, each first looked up in the episode's LSH cache over raw RGB (0.95).
+
+``AdaptivePanoramaEncoder`` never looks navigable views up in its cache (in discrete VLN they must be
+fresh). Here the SGM views are the *only* views, so ``SubgoalViewEncoder`` hands them to the encoder as
+kept-but-not-navigable views, which the cache does serve. Views that are not encoded are never rendered.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..encoder import AdaptiveConfig, AdaptivePanoramaEncoder, PanoramaResult
+from ..geometry import NUM_VIEWS, view_mask
+from ..mechanisms.kext import KExtConfig
+from ..mechanisms.lsh import LSHConfig
+from ..models.resnet import ResNet, resnet
+
+METHODS = ("base", "sgm", "sgm+lsh")
+CE_LSH_THRESHOLD = 0.95
+
+
+@dataclass(frozen=True)
+class CNNCost:
+    """Per-view cost of a CNN for the encoder's accounting (a CNN has no early exit: depth 1)."""
+
+    macs_per_view: int
+    depth: int = 1
+
+    def view_macs(self, layers: int, convention: str = "paper", with_head: bool = False) -> int:
+        return self.macs_per_view if layers > 0 else 0
+
+    def full_view_macs(self, convention: str = "paper", with_head: bool = False) -> int:
+        return self.macs_per_view
+
+
+class CNNBackbone(torch.nn.Module):
+    """A ResNet seen through the encoder's ``Backbone`` protocol, with MACs at the input size used."""
+
+    depth = 1
+
+    def __init__(self, cnn: ResNet, image_size: tuple[int, int]):
+        super().__init__()
+        self.cnn = cnn
+        self.image_size = tuple(image_size)
+
+    @property
+    def embed_dim(self) -> int:
+        return self.cnn.feature_dim
+
+    def forward_features(self, x: Tensor) -> Tensor:
+        return self.cnn.forward_features(x)
+
+    def cost_model(self) -> CNNCost:
+        return CNNCost(self.cnn.macs(*self.image_size))
+
+
+@lru_cache(maxsize=1)
+def r152_view_macs() -> int:
+    """MACs of one 480x640 view through ResNet-152 (conv + linear, no fc): the paper's continuous backbone."""
+    with torch.device("meta"):
+        return resnet("resnet152").macs(480, 640)
+
+
+class SubgoalViewEncoder(AdaptivePanoramaEncoder):
+    """Encodes exactly the given views; with an LSH config every one of them may be served by the cache."""
+
+    def plan(self, navigable):
+        keep = view_mask(navigable) if self.config.kext is not None else np.ones(NUM_VIEWS, bool)
+        return keep, np.zeros(NUM_VIEWS, bool), np.ones(NUM_VIEWS, np.float32)
+
+
+def make_encoder(method: str, backbone: CNNBackbone, lsh_threshold: float = CE_LSH_THRESHOLD) -> AdaptivePanoramaEncoder:
+    """The encoder of a method; ``encoder.method`` tells the agent which views to render."""
+    if method == "base":
+        enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig())
+    elif method == "sgm":
+        enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig(kext=KExtConfig(k=0)))
+    elif method == "sgm+lsh":
+        enc = SubgoalViewEncoder(backbone, AdaptiveConfig(kext=KExtConfig(k=0), lsh=LSHConfig(threshold=lsh_threshold)))
+    else:
+        raise ValueError(f"unknown continuous method {method!r}; choose from {METHODS}")
+    enc.method = method  # type: ignore[attr-defined]
+    return enc
+
+
+def views_to_render(method: str, subgoal_views: Sequence[int]) -> list[int]:
+    return list(range(NUM_VIEWS)) if method == "base" else sorted(set(int(v) for v in subgoal_views))
+
+
+def encode_panorama(encoder: AdaptivePanoramaEncoder, images: dict[int, np.ndarray], subgoal_views: Sequence[int],
+                    view_size: tuple[int, int]) -> PanoramaResult:
+    """Run the encoder on a panorama of which only ``images`` were rendered (the rest are black, unused)."""
+    pano = np.zeros((NUM_VIEWS, *view_size, 3), np.uint8)
+    for v, im in images.items():
+        pano[v] = im
+    return encoder.encode(pano, list(subgoal_views))

@@ -1,0 +1,181 @@
+"""Imitation training of the continuous agent's policy (cheap: one oracle rollout per path).
+
+An oracle walks every training path in the continuous world: at each decision the SGM proposes subgoals,
+their views are rendered and encoded by the (frozen) CNN, and the label is the subgoal with the smallest
+geodesic distance to the goal -- or STOP when the agent is within ``stop_radius`` of the goal or no
+subgoal gets it ``min_progress`` closer. With probability ``explore`` the oracle walks to a random subgoal
+instead (the label stays the best one), so the policy also sees off-path states. All instructions of a
+path share its rollout. The policy is then trained with cross-entropy over the recorded decisions,
+carrying its recurrent state along each rollout (teacher forcing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from ..agent.tokenizer import Tokenizer
+from ..models.resnet import ResNet
+from .agent import DEFAULT_AGENT_CHECKPOINT, AgentConfig, ContinuousAgent
+from .controller import go_to
+from .encoding import make_encoder
+from .env import Episode, load_episodes, open_env
+from .policy import CrossModalPolicy, PolicyConfig
+from .sgm import load_sgm
+from .train_sgm import DEFAULT_CHECKPOINT as DEFAULT_SGM
+
+
+@dataclass(frozen=True)
+class ImitationConfig:
+    stop_radius: float = 1.0
+    min_progress: float = 0.5
+    explore: float = 0.2
+    epochs: int = 30
+    batch_size: int = 16
+    lr: float = 1e-3
+    seed: int = 0
+
+
+@dataclass
+class Rollout:
+    instructions: list[str]
+    feats: list[torch.Tensor]  # per decision (K, D)
+    geos: list[torch.Tensor]  # per decision (K, GEO_DIM)
+    labels: list[int]  # 0 = STOP, k = subgoal k-1
+
+
+def oracle_rollouts(agent: ContinuousAgent, world_dir, split: str, cfg: ImitationConfig, limit: int | None = None,
+                    progress: bool = True) -> list[Rollout]:
+    rng = np.random.default_rng(cfg.seed)
+    by_path: dict[str, list[Episode]] = defaultdict(list)
+    for ep in load_episodes(world_dir, split):
+        by_path[ep.episode_id.rsplit("_", 1)[0]].append(ep)
+    paths = list(by_path.values())[:limit] if limit else list(by_path.values())
+    env = open_env(world_dir, agent.config.view_size)
+    encoder = make_encoder("sgm", agent.backbone)
+    out = []
+    for eps in tqdm(paths, desc="oracle rollouts", unit="path", disable=not progress):
+        ep = eps[0]
+        env.reset(ep)
+        r = Rollout([e.instruction for e in eps], [], [], [])
+        for step in range(agent.config.max_decisions):
+            dec = agent.observe(env, encoder, step)
+            d0 = env.geodesic_to_goal()
+            targets = [s.position(env.position, env.heading) for s in dec.subgoals]
+            dists = [env.geodesic_to_goal(t) for t in targets]
+            best = int(np.argmin(dists)) if dists else -1
+            stop = d0 <= cfg.stop_radius or best < 0 or dists[best] > d0 - cfg.min_progress
+            r.feats.append(dec.features)
+            r.geos.append(dec.geo)
+            r.labels.append(0 if stop else best + 1)
+            if stop:
+                break
+            go = int(rng.integers(len(targets))) if rng.random() < cfg.explore else best
+            go_to(env, targets[go], agent.config.max_actions)
+        out.append(r)
+    env.close()
+    return out
+
+
+def _batch(rollouts: list[Rollout], t: int, dim: int):
+    """Decision ``t`` of each rollout that has one: padded (B, K, D), (B, K, G), mask, labels, rows."""
+    rows = [i for i, r in enumerate(rollouts) if t < len(r.labels)]
+    k = max(1, max(len(rollouts[i].feats[t]) for i in rows))
+    vis = torch.zeros(len(rows), k, dim)
+    geo = torch.zeros(len(rows), k, 5)
+    mask = torch.zeros(len(rows), k, dtype=torch.bool)
+    for j, i in enumerate(rows):
+        n = len(rollouts[i].feats[t])
+        vis[j, :n], geo[j, :n], mask[j, :n] = rollouts[i].feats[t], rollouts[i].geos[t], True
+    labels = torch.tensor([rollouts[i].labels[t] for i in rows])
+    return vis, geo, mask, labels, rows
+
+
+def train_policy(rollouts: list[Rollout], tokenizer: Tokenizer, visual_dim: int, cfg: ImitationConfig,
+                 max_text: int = 80, progress: bool = True) -> tuple[CrossModalPolicy, list[float]]:
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    policy = CrossModalPolicy(PolicyConfig(len(tokenizer), visual_dim, max_text=max_text))
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=1e-2)
+    n_batches = math.ceil(len(rollouts) / cfg.batch_size)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.epochs * n_batches, pct_start=0.1)
+    losses = []
+    bar = tqdm(total=cfg.epochs * n_batches, desc="policy", unit="batch", disable=not progress)
+    for _ in range(cfg.epochs):
+        policy.train()
+        order = rng.permutation(len(rollouts))
+        epoch_loss = []
+        for i in range(0, len(order), cfg.batch_size):
+            batch = [rollouts[j] for j in order[i : i + cfg.batch_size]]
+            texts = [tokenizer.encode(r.instructions[rng.integers(len(r.instructions))], max_text) for r in batch]
+            length = max(map(len, texts))
+            text = torch.tensor([t + [0] * (length - len(t)) for t in texts])
+            state = policy.initial_state(len(batch))
+            total, count = 0.0, 0
+            for t in range(max(len(r.labels) for r in batch)):
+                vis, geo, mask, labels, rows = _batch(batch, t, visual_dim)
+                idx = torch.tensor(rows)
+                logits, new_state = policy(text[idx], state[idx], vis, geo, mask, t)
+                total = total + F.cross_entropy(logits, labels, reduction="sum")
+                count += len(rows)
+                state = state.clone()
+                state[idx] = new_state
+            loss = total / count
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+            opt.step()
+            sched.step()
+            epoch_loss.append(loss.item())
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.3f}")
+        losses.append(float(np.mean(epoch_loss)))
+    bar.close()
+    return policy.eval(), losses
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = ImitationConfig()
+    parser.add_argument("--world", default="worlds/default")
+    parser.add_argument("--sgm", default=str(DEFAULT_SGM), help="trained SGM checkpoint")
+    parser.add_argument("--out", default=str(DEFAULT_AGENT_CHECKPOINT))
+    parser.add_argument("--paths", type=int, default=None, help="first N training paths only")
+    parser.add_argument("--epochs", type=int, default=d.epochs)
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--threads", type=int, default=2)
+
+
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    t0 = time.perf_counter()
+    cfg = ImitationConfig(epochs=args.epochs, seed=args.seed)
+    acfg = AgentConfig()
+    cnn = ResNet(acfg.cnn).eval()  # frozen, seeded random init (see the report for why)
+    train_eps = load_episodes(args.world, "train")
+    tok = Tokenizer.build([e.instruction for e in train_eps], min_count=2)
+    agent = ContinuousAgent(load_sgm(args.sgm), cnn, CrossModalPolicy(PolicyConfig(len(tok), cnn.feature_dim)), tok, acfg)
+    rollouts = oracle_rollouts(agent, args.world, "train", cfg, args.paths)
+    labels = [l for r in rollouts for l in r.labels]
+    t_data = time.perf_counter() - t0
+    policy, losses = train_policy(rollouts, tok, cnn.feature_dim, cfg, acfg.max_text)
+    agent.policy = policy
+    extra = {"train_paths": len(rollouts), "decisions": len(labels), "stop_fraction": float(np.mean(np.array(labels) == 0)),
+             "losses": losses, "data_seconds": round(t_data, 1), "seconds": round(time.perf_counter() - t0, 1),
+             "imitation": asdict(cfg), "world": str(args.world)}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    agent.save(out, extra)
+    print(json.dumps({k: v for k, v in extra.items() if k != "losses"} | {"final_loss": losses[-1]}, indent=1))
+    print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KB)")
+    return 0
