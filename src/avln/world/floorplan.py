@@ -55,7 +55,12 @@ class FloorPlan:
     def segment_navigable(self, a, b) -> bool:
         """True if every point of the segment a -> b (x, y) is navigable (sampled at half a cell)."""
         n = max(2, int(math.dist(a[:2], b[:2]) / (self.res * 0.5)) + 1)
-        return all(self.is_navigable(a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t) for t in np.linspace(0, 1, n))
+        t = np.linspace(0.0, 1.0, n)
+        c = np.floor((a[0] + (b[0] - a[0]) * t - self.origin[0]) / self.res).astype(np.int64)
+        r = np.floor((a[1] + (b[1] - a[1]) * t - self.origin[1]) / self.res).astype(np.int64)
+        if c.min() < 0 or r.min() < 0 or c.max() >= self.shape[1] or r.max() >= self.shape[0]:
+            return False
+        return bool(self.navigable[r, c].all())
 
     def nearest_navigable(self, x: float, y: float) -> tuple[int, int]:
         c, r = self.cell(x, y)
