@@ -201,10 +201,21 @@ def test_instructions_name_goal_room_and_turns_match_geometry(world):
         g = load_graph(world / "connectivity", t["scan"])
         p0, p1 = g.position(t["path"][0]), g.position(t["path"][1])
         rel = wrap_angle(math.atan2(p1[0] - p0[0], p1[1] - p0[1]) - t["heading"])
-        if 0.7 < rel < 2.5:
+        if 0.9 < rel < 2.5:
             assert facts.start_turn == "right"
-        elif -2.5 < rel < -0.7:
+        elif -2.5 < rel < -0.9:
             assert facts.start_turn == "left"
+        # turns along the path: clockwise heading change = right
+        pts = [g.position(v) for v in t["path"]]
+        hs = [math.atan2(b[0] - a[0], b[1] - a[1]) for a, b in zip(pts, pts[1:])]
+        for k, turn in enumerate(facts.turns):
+            change = wrap_angle(hs[k + 1] - hs[k])
+            if 0.9 < change < 2.5:
+                assert turn == "right"
+            elif -2.5 < change < -0.9:
+                assert turn == "left"
+            elif abs(change) < 0.8:
+                assert turn is None
 
 
 # ------------------------------------------------------------------------------------------ rendering
@@ -449,6 +460,8 @@ def test_subgoals_geodesic_and_episodes(world, cenv):
             pytest.approx((p[0], p[1]), abs=1e-6)
         assert sg.distance <= 4.8
     assert obs["subgoals"], "a viewpoint always has reachable neighbours"
+    arr = cenv.subgoal_array()
+    assert arr.shape == (len(obs["subgoals"]), 2) and arr[0, 0] == pytest.approx(obs["subgoals"][0].distance)
     geo = cenv.distance_to_goal()
     euclid = math.dist((ep.start.x, ep.start.y), ep.goal)
     assert geo >= euclid - 0.1

@@ -222,6 +222,11 @@ class ContinuousEnv:
             out.append(GroundTruthSubgoal(vp, dist, wrap_angle(h - p.heading)))
         return sorted(out, key=lambda s: (s.distance, s.viewpoint))
 
+    def subgoal_array(self, pose: Pose | None = None) -> np.ndarray:
+        """Ground-truth subgoals as a (K, 2) float32 array of (distance m, relative heading rad clockwise)."""
+        sg = self.subgoals(pose)
+        return np.array([[s.distance, s.rel_heading] for s in sg], np.float32).reshape(-1, 2)
+
     def distance_to_goal(self, pose: Pose | None = None) -> float:
         """Geodesic distance (m) from the pose to the episode's goal over the floor plan."""
         if self.episode is None:
