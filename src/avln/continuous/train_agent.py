@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from ..agent.tokenizer import Tokenizer
 from ..models.resnet import ResNet
+from .cnn_pretrain import CNNPretrainConfig, pretrain_cnn
 from .agent import DEFAULT_AGENT_CHECKPOINT, AgentConfig, ContinuousAgent
 from .controller import go_to
 from .encoding import make_encoder
@@ -152,7 +153,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--paths", type=int, default=None, help="first N training paths only")
     parser.add_argument("--epochs", type=int, default=d.epochs)
     parser.add_argument("--seed", type=int, default=d.seed)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--cnn-epochs", type=int, default=2, help="CNN pretraining on view labels (0: random frozen CNN)")
+    parser.add_argument("--threads", type=int, default=1)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -161,7 +163,11 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     cfg = ImitationConfig(epochs=args.epochs, seed=args.seed)
     acfg = AgentConfig()
-    cnn = ResNet(acfg.cnn).eval()  # frozen, seeded random init (see the report for why)
+    cnn = ResNet(acfg.cnn).eval()
+    cnn_info = {"pretrained": False}
+    if args.cnn_epochs > 0:
+        cnn_info = pretrain_cnn(cnn, args.world, acfg.view_size, CNNPretrainConfig(epochs=args.cnn_epochs, seed=args.seed))
+        print(json.dumps({"cnn": cnn_info}))
     train_eps = load_episodes(args.world, "train")
     tok = Tokenizer.build([e.instruction for e in train_eps], min_count=2)
     agent = ContinuousAgent(load_sgm(args.sgm), cnn, CrossModalPolicy(PolicyConfig(len(tok), cnn.feature_dim)), tok, acfg)
@@ -172,10 +178,18 @@ def run(args: argparse.Namespace) -> int:
     agent.policy = policy
     extra = {"train_paths": len(rollouts), "decisions": len(labels), "stop_fraction": float(np.mean(np.array(labels) == 0)),
              "losses": losses, "data_seconds": round(t_data, 1), "seconds": round(time.perf_counter() - t0, 1),
-             "imitation": asdict(cfg), "world": str(args.world)}
+             "imitation": asdict(cfg), "world": str(args.world), "cnn": cnn_info}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     agent.save(out, extra)
     print(json.dumps({k: v for k, v in extra.items() if k != "losses"} | {"final_loss": losses[-1]}, indent=1))
     print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KB)")
     return 0
+
+
+if __name__ == "__main__":  # python -m avln.continuous.train_agent
+    import sys
+
+    _p = argparse.ArgumentParser(prog="python -m avln.continuous.train_agent", description=__doc__.splitlines()[0])
+    add_arguments(_p)
+    sys.exit(run(_p.parse_args()))
