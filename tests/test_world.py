@@ -493,6 +493,7 @@ def test_rebuild_with_keep_is_identical_and_reuses_stores(world, tmp_path):
     before = {p.name: p.read_bytes() for p in (copy / "r2r").glob("*.json")}
     conn = (copy / "connectivity" / "house00_connectivity.json").read_bytes()
     store_mtime = (copy / "panoramas" / "house00.h5").stat().st_mtime_ns
+    shutil.copy(copy / "panoramas" / "house00.h5", copy / "panoramas" / "house99.h5")  # left by a bigger build
     assert cli_main(["world", "build", "--preset", "tiny", "--seed", "5", "--out", str(copy), "--workers", "1",
                      "--quiet", "--keep"]) == 0
     meta = json.loads((copy / "world.json").read_text())
@@ -500,3 +501,4 @@ def test_rebuild_with_keep_is_identical_and_reuses_stores(world, tmp_path):
     assert (copy / "panoramas" / "house00.h5").stat().st_mtime_ns == store_mtime
     assert {p.name: p.read_bytes() for p in (copy / "r2r").glob("*.json")} == before  # deterministic tasks
     assert (copy / "connectivity" / "house00_connectivity.json").read_bytes() == conn
+    assert "house99" not in PanoramaStore(copy).scans

@@ -120,6 +120,18 @@ def _build_house(cfg: WorldConfig, scan: str, index: int, out_dir: str, force: b
     return {**summary, "render_s": render_s, "reused": False}
 
 
+def _remove_stale(out: Path, scans: set[str]) -> None:
+    """Delete files of houses an earlier, larger build left behind, so the directory matches world.json."""
+    import re
+
+    pattern = re.compile(r"^(house\d+)(_connectivity\.json|\.json|\.h5)$")
+    for sub in ("connectivity", "houses", "panoramas"):
+        for p in (out / sub).glob("house*"):
+            m = pattern.match(p.name)
+            if m and m.group(1) not in scans:
+                p.unlink()
+
+
 def _per_panorama(summaries: dict[str, dict]) -> float | None:
     rendered = [s for s in summaries.values() if s["render_s"] is not None]
     if not rendered:
@@ -155,6 +167,7 @@ def build_world(config: WorldConfig, out_dir: str | Path, progress: bool = True,
                 summaries[futures[fut]] = fut.result()
                 bar.update(1)
     bar.close()
+    _remove_stale(out, {scan for scan, _ in jobs})
     # tasks, from the saved layouts and graphs
     tasks: dict[str, list[dict]] = {"train": [], "val_seen": [], "val_unseen": []}
     for scan, i in jobs:
