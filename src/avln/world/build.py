@@ -7,7 +7,6 @@ main process afterwards from the saved graphs, so the result depends only on the
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -85,7 +84,7 @@ def _store_is_current(path: Path, layout_path: Path, layout: dict, cfg: WorldCon
 def _build_house(cfg: WorldConfig, scan: str, index: int, out_dir: str, force: bool = True) -> dict:
     """Generate, render and store one house (runs in a worker); returns its summary. Unless ``force``, a
     store already rendered from the identical layout is kept (so task-only changes rebuild in seconds)."""
-    from .house import generate_house, save_house
+    from .house import generate_house
     from .navgraph import build_navgraph, write_connectivity
     from .render import Scene
     from .store import StoreWriter

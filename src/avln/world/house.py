@@ -9,15 +9,14 @@ environment all work from the same description.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..graph import DataError
-from .furniture import COLOURS, KINDS, ROOM_FURNITURE, ROOM_TYPES
-from .textures import FLOOR_KINDS, WALL_KINDS, TextureSpec
+from .furniture import KINDS, ROOM_FURNITURE
+from .textures import WALL_KINDS, TextureSpec
 
 WALL_HEIGHT = 2.6
 WALL_THICKNESS = 0.05  # each room's wall skin; two skins back to back make a 10 cm wall
@@ -461,11 +460,3 @@ def _mk(room: int, axis: str, lo: float, hi: float, a0: float, a1: float, z0: fl
     if axis == "x":
         return (room, axis, lo, a0, hi, a1, z0, z1)
     return (room, axis, a0, lo, a1, hi, z0, z1)
-
-
-def heading_of_yaw(yaw: int) -> float:
-    return math.radians(yaw)
-
-
-__all__ = ["House", "Room", "Door", "Obj", "generate_house", "wall_boxes", "save_house", "load_house",
-           "ROOM_TYPES", "COLOURS", "WALL_HEIGHT", "FLOOR_KINDS"]

@@ -83,7 +83,16 @@ def _corridor_targets(house: House, room, cfg: NavConfig, step: float = 1.9) -> 
     return [(c, mid) if along_x else (mid, c) for c in out]
 
 
+def _lattice(lo: float, hi: float, cfg: NavConfig) -> np.ndarray:
+    """Lattice coordinates along one room side: about ``spacing`` apart, or the middle of a short side."""
+    n = max(1, int(round((hi - lo - 2 * cfg.wall_clearance) / cfg.spacing)) + 1)
+    if n == 1:
+        return np.array([(lo + hi) / 2])
+    return np.linspace(lo + cfg.wall_clearance + 0.2, hi - cfg.wall_clearance - 0.2, n)
+
+
 def place_viewpoints(house: House, rng: np.random.Generator, cfg: NavConfig) -> list[NavViewpoint]:
+    """Doorway viewpoints first, then per room a jittered lattice snapped to free floor."""
     pts: list[NavViewpoint] = []
     for k, d in enumerate(house.doors):
         pts.append(NavViewpoint("", d.x, d.y, -1, k))
@@ -94,33 +103,22 @@ def place_viewpoints(house: House, rng: np.random.Generator, cfg: NavConfig) -> 
         fy, fx = np.nonzero(free)
         cells = np.stack([xs[fx], ys[fy]], 1)
         w, h = room.x1 - room.x0, room.y1 - room.y0
-        nx = max(1, int(round((w - 2 * cfg.wall_clearance) / cfg.spacing)) + 1)
-        ny = max(1, int(round((h - 2 * cfg.wall_clearance) / cfg.spacing)) + 1)
-        lx = np.linspace(room.x0 + cfg.wall_clearance, room.x1 - cfg.wall_clearance, nx + 2)[1:-1] if nx > 1 \
-            else np.array([(room.x0 + room.x1) / 2])
-        ly = np.linspace(room.y0 + cfg.wall_clearance, room.y1 - cfg.wall_clearance, ny + 2)[1:-1] if ny > 1 \
-            else np.array([(room.y0 + room.y1) / 2])
-        if nx > 1:
-            lx = np.linspace(room.x0 + cfg.wall_clearance + 0.2, room.x1 - cfg.wall_clearance - 0.2, nx)
-        if ny > 1:
-            ly = np.linspace(room.y0 + cfg.wall_clearance + 0.2, room.y1 - cfg.wall_clearance - 0.2, ny)
-        targets = [(px, py) for px in lx for py in ly]
+        targets = [(px, py) for px in _lattice(room.x0, room.x1, cfg) for py in _lattice(room.y0, room.y1, cfg)]
         sep = cfg.min_separation
         if min(w, h) < 2.3:  # corridor: points along the centre line, between the doorways
             targets, sep = _corridor_targets(house, room, cfg), 0.7
         added = 0
         for px, py in targets:
-            if True:
-                target = np.array([px, py]) + rng.uniform(-cfg.jitter, cfg.jitter, 2)
-                dist = np.linalg.norm(cells - target, axis=1)
-                j = int(dist.argmin())
-                if dist[j] > 0.8:
-                    continue
-                cx, cy = cells[j]
-                if any(math.hypot(cx - p.x, cy - p.y) < sep for p in pts):
-                    continue
-                pts.append(NavViewpoint("", round(float(cx), 3), round(float(cy), 3), room.id))
-                added += 1
+            target = np.array([px, py]) + rng.uniform(-cfg.jitter, cfg.jitter, 2)
+            dist = np.linalg.norm(cells - target, axis=1)
+            j = int(dist.argmin())
+            if dist[j] > 0.8:  # no free floor near this lattice point (furniture)
+                continue
+            cx, cy = cells[j]
+            if any(math.hypot(cx - p.x, cy - p.y) < sep for p in pts):
+                continue
+            pts.append(NavViewpoint("", round(float(cx), 3), round(float(cy), 3), room.id))
+            added += 1
         if added == 0:  # keep at least one viewpoint per room: the free cell farthest from everything
             best = max(map(tuple, cells), key=lambda c: min([math.hypot(c[0] - p.x, c[1] - p.y) for p in pts] + [9.0]))
             if min([math.hypot(best[0] - p.x, best[1] - p.y) for p in pts] + [9.0]) > 0.8:
@@ -211,7 +209,7 @@ def build_navgraph(house: House, scene: Scene, rng: np.random.Generator, cfg: Na
     return NavData(
         house.scan, vps,
         {(remap[i], remap[j]) for i, j in edges if i in remap and j in remap},
-        {(remap[i], remap[j]) for i, j in visible if i in remap and j in remap} | set(),
+        {(remap[i], remap[j]) for i, j in visible if i in remap and j in remap},
     )
 
 
