@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
@@ -81,42 +81,67 @@ def _store_is_current(path: Path, layout_path: Path, layout: dict, cfg: WorldCon
         return False
 
 
-def _build_house(cfg: WorldConfig, scan: str, index: int, out_dir: str, force: bool = True) -> dict:
-    """Generate, render and store one house (runs in a worker); returns its summary. Unless ``force``, a
-    store already rendered from the identical layout is kept (so task-only changes rebuild in seconds)."""
+def _layout_house(cfg: WorldConfig, scan: str, index: int, out: Path, force: bool) -> dict:
+    """Generate one house and its graph, write its layout and connectivity; say whether it needs rendering.
+
+    Unless ``force``, a store already rendered from the identical layout at the same sizes is kept, so a
+    change to the tasks alone rebuilds in seconds."""
     from .house import generate_house
     from .navgraph import build_navgraph, write_connectivity
     from .render import Scene
-    from .store import StoreWriter
 
-    out = Path(out_dir)
     seed = cfg.house_seed(index)
     house = generate_house(scan, seed, cfg.house_size, cfg.rooms)
-    scene = Scene(house)
+    scene = Scene(house)  # compiled for ray casts only; no renderer is created here
     nav = build_navgraph(house, scene, np.random.default_rng(seed + 1))
     write_connectivity(nav, out / "connectivity")
     layout = house.to_json()
     layout["viewpoints"] = [asdict(v) for v in nav.viewpoints]
     layout = json.loads(json.dumps(layout))  # tuples -> lists, as read back from disk
     layout_path = out / "houses" / f"{scan}.json"
-    summary = {"scan": scan, "seed": seed, "viewpoints": len(nav.viewpoints), "edges": len(nav.edges),
-               "rooms": len(house.rooms), "objects": len(house.objects)}
-    store_path = out / "panoramas" / f"{scan}.h5"
-    if not force and _store_is_current(store_path, layout_path, layout, cfg):
-        scene.close()
-        return {**summary, "render_s": None, "reused": True}
-    (out / "houses").mkdir(parents=True, exist_ok=True)
-    layout_path.write_text(json.dumps(layout, indent=1))
+    reuse = not force and _store_is_current(out / "panoramas" / f"{scan}.h5", layout_path, layout, cfg)
+    if not reuse:
+        layout_path.parent.mkdir(parents=True, exist_ok=True)
+        layout_path.write_text(json.dumps(layout, indent=1))
+    return {"scan": scan, "seed": seed, "viewpoints": len(nav.viewpoints), "edges": len(nav.edges),
+            "rooms": len(house.rooms), "objects": len(house.objects), "render_s": None, "reused": reuse}
+
+
+def _render_house(cfg: WorldConfig, scan: str, out_dir: str, progress=None) -> float:
+    """Render every panorama and its labels into ``panoramas/<scan>.h5`` (runs in a worker); seconds taken.
+
+    ``progress`` (a queue) receives one item per panorama."""
+    from .house import load_house
+    from .navgraph import NavViewpoint
+    from .render import Scene
+    from .store import StoreWriter
+
+    out = Path(out_dir)
+    layout_path = out / "houses" / f"{scan}.json"
+    house = load_house(layout_path)
+    vps = [NavViewpoint(**v) for v in json.loads(layout_path.read_text())["viewpoints"]]
+    scene = Scene(house)
     t0 = time.perf_counter()
-    writer = StoreWriter(store_path, scan, [v.id for v in nav.viewpoints], cfg.image_size, cfg.label_size)
-    for i, vp in enumerate(nav.viewpoints):
+    writer = StoreWriter(out / "panoramas" / f"{scan}.h5", scan, [v.id for v in vps], cfg.image_size, cfg.label_size)
+    for i, vp in enumerate(vps):
         rgb = scene.panorama(vp.position, (cfg.image_size, cfg.image_size))
         lab = scene.labels(vp.position, cfg.label_size)
         writer.write(i, rgb, lab.room, lab.objects, lab.depth)
+        if progress is not None:
+            progress.put(1)
     writer.close()
-    render_s = time.perf_counter() - t0
     scene.close()
-    return {**summary, "render_s": render_s, "reused": False}
+    return time.perf_counter() - t0
+
+
+class _Bar:
+    """Queue-like adapter so the in-process path reports progress the same way as workers do."""
+
+    def __init__(self, bar) -> None:
+        self.bar = bar
+
+    def put(self, n: int) -> None:
+        self.bar.update(n)
 
 
 def _remove_stale(out: Path, scans: set[str]) -> None:
@@ -153,17 +178,31 @@ def build_world(config: WorldConfig, out_dir: str | Path, progress: bool = True,
     t_start = time.perf_counter()
     train, unseen = config.scans()
     jobs = [(scan, i) for i, scan in enumerate(train + unseen)]
-    summaries: dict[str, dict] = {}
-    bar = tqdm(total=len(jobs), desc="houses", unit="house", disable=not progress)
-    if config.workers <= 1:
-        for scan, i in jobs:
-            summaries[scan] = _build_house(config, scan, i, str(out), force)
-            bar.update(1)
+    summaries = {scan: _layout_house(config, scan, i, out, force) for scan, i in jobs}
+    todo = [scan for scan, _ in jobs if not summaries[scan]["reused"]]
+    bar = tqdm(total=sum(summaries[s]["viewpoints"] for s in todo), desc="panoramas", unit="pano",
+               disable=not progress)
+    if config.workers <= 1 or len(todo) <= 1:
+        for scan in todo:
+            summaries[scan]["render_s"] = _render_house(config, scan, str(out), _Bar(bar))
     else:
-        with ProcessPoolExecutor(max_workers=config.workers, mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(_build_house, config, scan, i, str(out), force): scan for scan, i in jobs}
-            for fut in as_completed(futures):
-                summaries[futures[fut]] = fut.result()
+        ctx = get_context("spawn")  # fresh processes: each opens its own GL context
+        with ctx.Manager() as manager, ProcessPoolExecutor(max_workers=config.workers, mp_context=ctx) as pool:
+            queue = manager.Queue()
+            futures = {pool.submit(_render_house, config, scan, str(out), queue): scan for scan in todo}
+            pending = set(futures)
+            while pending:
+                done = {f for f in pending if f.done()}
+                for f in done:
+                    summaries[futures[f]]["render_s"] = f.result()
+                pending -= done
+                while not queue.empty():
+                    queue.get()
+                    bar.update(1)
+                if pending:
+                    wait(pending, timeout=0.2)
+            while not queue.empty():
+                queue.get()
                 bar.update(1)
     bar.close()
     _remove_stale(out, {scan for scan, _ in jobs})
