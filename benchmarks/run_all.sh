@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Every number in benchmarks/README.md, reproduced. Heavy: run on a quiet machine (2 cores: ~1-2 hours).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=benchmarks/results
+mkdir -p "$OUT"
+DATA=${AVLN_DATA_DIR:-../shared/data}
+
+# real R2R statistics (navigable views, k-extension kept fractions)
+avln stats r2r --split val_unseen --data-dir "$DATA" --json > "$OUT/stats_r2r_val_unseen.json"
+
+# encoder micro-benchmarks: MACs reduction vs wall speedup, fp32 and bf16
+avln bench encoder --model vit-b16 --k 4 --panoramas 4 --data-dir "$DATA" --out "$OUT/bench_vit_b16_k4.json"
+avln bench encoder --model vit-tiny --k 4 --panoramas 24 --repeats 2 --data-dir "$DATA" --out "$OUT/bench_vit_tiny_k4.json"
+
+# the embedded world and the paper's tables on it
+[ -f worlds/default/world.json ] || avln world build --preset default --out worlds/default
+avln eval --world worlds/default --timing --json "$OUT/eval_paper_methods.json"
+avln eval --world worlds/default --methods kext --k 1..6 --json "$OUT/eval_k_sweep.json"
+avln eval --world worlds/default --methods kext+thresholds --aggressiveness 0,0.007,0.009,0.015,0.022 --json "$OUT/eval_a_sweep.json"
+avln eval --world worlds/default --methods kext+lsh --lsh-threshold 0.7,0.8,0.85,0.9,0.95 --lsh-metric cosine,ssim --json "$OUT/eval_lsh_sweep.json"
+avln eval --world worlds/default --methods mue --mue-threshold 0.9,0.95,0.97,0.98,0.99,0.995 --json "$OUT/eval_mue_sweep.json"
+avln eval --world worlds/default --methods base,combinations --json "$OUT/eval_combinations.json"
+avln eval --world worlds/default --dataset r2r_back --methods base,kext,all --json "$OUT/eval_r2r_back.json"
+avln eval --world worlds/default --dataset r2r_last --methods base,kext,all --json "$OUT/eval_r2r_last.json"
+avln calibrate --world worlds/default --max-sr-drop 0.05 --json "$OUT/calibrate.json"
+avln robustness --world worlds/default --out "$OUT/robustness" --limit 60
+avln eval --continuous --world worlds/default --methods base,sgm,sgm+lsh --json "$OUT/eval_continuous.json"
