@@ -290,6 +290,10 @@ def test_render_panorama_headless(scene):
     assert pano.shape == (NUM_VIEWS, 40, 40, 3) and pano.dtype == np.uint8
     assert pano.std() > 10  # textured, lit scene, not a blank buffer
     assert not np.array_equal(pano[12], pano[18])
+    with pytest.raises(ValueError, match="render mode"):
+        scene.render((*room.centre, 1.5), 0.0, 0.0, (8, 8), "normals")
+    with pytest.raises(ValueError, match="image size"):
+        scene.render((*room.centre, 1.5), 0.0, 0.0, (4000, 4000))
     # image rows run top to bottom: looking up (+30) the top pixel is ceiling, looking down the bottom is floor
     import mujoco
 
@@ -328,6 +332,9 @@ def test_store_panoramas_and_labels(world):
             agree += int(np.sum(lab["room"][:12] == meta["room_types"].index(rooms[v["room"]])))
             total += 12
     assert agree / total > 0.7
+    ids, allp = store.all_panoramas("house00")
+    assert allp.shape[0] == len(ids) and np.array_equal(allp[ids.index(layout["viewpoints"][0]["id"])],
+                                                        store.panorama("house00", layout["viewpoints"][0]["id"]))
     # stored RGB equals a fresh render
     vp = layout["viewpoints"][0]
     fresh = render_panorama(Scene(house), (vp["x"], vp["y"], 1.5), meta["image_size"])

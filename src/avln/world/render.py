@@ -120,6 +120,11 @@ class Scene:
 
         rgb -> (H, W, 3) uint8; depth -> (H, W) float32 metres; seg -> (H, W) int32 geom id (-1 background).
         """
+        if mode not in ("rgb", "depth", "seg"):
+            raise ValueError(f"unknown render mode {mode!r} (rgb, depth or seg)")
+        if not (0 < size[0] <= self.model.vis.global_.offheight and 0 < size[1] <= self.model.vis.global_.offwidth):
+            raise ValueError(f"image size {size} outside 1..{self.model.vis.global_.offheight} x "
+                             f"1..{self.model.vis.global_.offwidth} (raise Scene(offscreen=...))")
         r = self._renderer(size[0], size[1], mode)
         self._place(position, heading, elevation)
         r.update_scene(self.data, camera=self._camera, scene_option=self._option)

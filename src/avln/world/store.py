@@ -95,6 +95,10 @@ class PanoramaStore:
         """(36, H, W, 3) uint8 views in the simulator's view order."""
         return self._file(scan)["rgb"][self._row(scan, vp)]
 
+    def all_panoramas(self, scan: str) -> tuple[list[str], np.ndarray]:
+        """Viewpoint ids and all their panoramas (N, 36, H, W, 3) in one read (for feature extraction)."""
+        return self.viewpoints(scan), self._file(scan)["rgb"][:]
+
     def labels(self, scan: str, vp: str) -> dict[str, np.ndarray]:
         """{'room': (36,) int64 room-type id or -1, 'objects': (36, C) bool, 'depth': (36,) float32 metres}."""
         f, i = self._file(scan), self._row(scan, vp)
