@@ -1,0 +1,59 @@
+"""``avln robustness``: the paper's robustness study (see :mod:`avln.robustness_study`).
+
+Writes ``robustness.json``, ``robustness.md`` (tables 1 and 2) and ``corruptions.png`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+DEFAULT_WORLD = "worlds/default"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("robustness", help="robustness study: base vs all and each mechanism under image corruptions")
+    p.add_argument("--world", default=DEFAULT_WORLD, help="embedded world directory (avln world build)")
+    p.add_argument("--out", required=True, help="output directory for robustness.json/.md and corruptions.png")
+    p.add_argument("--severity", type=int, default=3, help="corruption severity 1..5 (default 3)")
+    p.add_argument("--limit", type=int, default=None,
+                   help="first N instructions only (corrupted runs use the real encoder: keep this small)")
+    p.add_argument("--denoise", default=None, help="also run every condition denoised: median5")
+    p.add_argument("--checkpoint", default=None, help="reference checkpoint (default: the shipped one)")
+    p.add_argument("--split", default="val_unseen")
+    p.add_argument("--seed", type=int, default=0, help="corruption and evaluation seed")
+    p.add_argument("--k", type=int, default=None, help="k-extension k (default: the harness default)")
+    p.add_argument("--aggressiveness", type=float, default=None, help="A of the rank thresholds")
+    p.add_argument("--lsh-threshold", type=float, default=None, help="LSH cache similarity threshold")
+    p.add_argument("--max-steps", type=int, default=15, help="decision steps per episode (HAMT: 15)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def study_config(args: argparse.Namespace):
+    """StudyConfig from parsed arguments; raises ValueError (exit 2) for values out of range."""
+    from ..evaluation import MethodParams
+    from ..robustness_study import StudyConfig
+
+    overrides = {k: v for k, v in (("k", args.k), ("aggressiveness", args.aggressiveness),
+                                   ("lsh_threshold", args.lsh_threshold)) if v is not None}
+    if overrides.get("k", 1) < 1:
+        raise ValueError(f"--k must be >= 1, got {args.k}")
+    if not 0.0 <= overrides.get("lsh_threshold", 0.5) <= 1.0:
+        raise ValueError(f"--lsh-threshold must be in [0, 1], got {args.lsh_threshold}")
+    if overrides.get("aggressiveness", 0.0) < 0:
+        raise ValueError(f"--aggressiveness must be >= 0, got {args.aggressiveness}")
+    return StudyConfig(world_dir=args.world, severity=args.severity, split=args.split, limit=args.limit,
+                       denoise=args.denoise, checkpoint=args.checkpoint, seed=args.seed,
+                       params=MethodParams(**overrides), max_steps=args.max_steps)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..robustness_study import markdown, run_study, write_study
+
+    cfg = study_config(args)
+    report = run_study(cfg, progress=not args.no_progress)
+    paths = write_study(report, cfg, args.out)
+    print(markdown(report))
+    print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
+    return 0

@@ -1,0 +1,207 @@
+"""The robustness study on a tiny embedded world with an untrained agent: corrupted conditions really
+change what the encoder sees, the study's numbers are the harness's numbers for those images, the
+tables are complete, and ``avln robustness`` runs end to end with clear errors for bad arguments."""
+
+import functools
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import avln.evaluation as evaluation
+from avln.encoder import AdaptiveConfig, AdaptivePanoramaEncoder
+from avln.evaluation import COMBINATIONS, EvalConfig, Evaluator, MethodParams, method_config, run_episode, summarise
+from avln.robustness import CORRUPTIONS, CorruptionConfig
+from avln.robustness_study import (
+    Condition, MeasuredTransform, StudyConfig, conditions, derived_evaluator, markdown,
+    planned_runs, run_study, tables, write_study,
+)
+
+pytest.importorskip("mujoco")
+
+PARAMS = MethodParams(k=2, aggressiveness=0.02, lsh_threshold=0.85)
+LIMIT, STEPS = 2, 4
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _fast_cpu():
+    """One torch thread (the machine is shared; oversubscribed threads are ~20x slower here) and one
+    ViT-B/16 cost model per module instead of one instantiated model per Evaluator (same numbers)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(evaluation, "_vitb16_cost", functools.lru_cache(maxsize=1)(evaluation._vitb16_cost))
+        yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from avln.world import WorldConfig, build_world
+
+    out = tmp_path_factory.mktemp("tiny_world")
+    build_world(WorldConfig.from_preset("tiny", seed=5), out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def checkpoint(world, tmp_path_factory):
+    from avln.agent.checkpoint import save_reference
+    from avln.agent.model import AgentConfig, NavAgent
+    from avln.agent.tokenizer import Tokenizer
+    from avln.datasets import load_dataset
+    from avln.models.vit import vit_tiny
+
+    torch.manual_seed(0)
+    texts = [i.instruction for i in load_dataset("r2r", "train", world)]
+    tok = Tokenizer.build(texts, min_count=1)
+    agent = NavAgent(AgentConfig(vocab_size=len(tok), img_dim=192, hidden=32, heads=2, lang_layers=1, xmodal_layers=1), tok)
+    path = tmp_path_factory.mktemp("ckpt") / "ref.pt"
+    save_reference(path, vit_tiny(img_size=32), agent.eval(), {"note": "untrained, for tests"}, fp16=False)
+    return path
+
+
+def _study(world, checkpoint, **kw) -> StudyConfig:
+    return StudyConfig(str(world), severity=3, split="val_seen", limit=LIMIT, checkpoint=str(checkpoint),
+                       params=PARAMS, max_steps=STEPS, **kw)
+
+
+@pytest.fixture(scope="module")
+def proto(world, checkpoint):
+    cfg = EvalConfig(str(world), split="val_seen", params=PARAMS, max_steps=STEPS, limit=LIMIT,
+                     checkpoint=str(checkpoint))
+    return Evaluator(cfg, progress=False)
+
+
+@pytest.fixture(scope="module")
+def study(world, checkpoint, proto):
+    cfg = _study(world, checkpoint, corruptions=("low_lighting", "motion_blur", "speckle_noise"), denoise="median5")
+    return cfg, run_study(cfg, progress=False, log=lambda msg: None, evaluator=proto)
+
+
+def test_plan_covers_both_tables_once():
+    cfg = StudyConfig("w")
+    labels = [c.label for c in conditions(cfg)]
+    assert labels == ["clean"] + [f"{c}-s3" for c in CORRUPTIONS]
+    runs = planned_runs(cfg)
+    assert len(runs) == len(set(runs))
+    # table 1: 6 conditions x (base, all); table 2: clean + 2 corruptions x 6 further combinations
+    assert len(runs) == 6 * 2 + 3 * (len(COMBINATIONS) - 1)
+    planned = {(c.label, m) for c, m in runs}
+    for table in tables(cfg).values():
+        assert {tuple(r) for r in table["rows"]} <= planned
+    dn = StudyConfig("w", denoise="median5", severity=5)
+    assert [c.label for c in conditions(dn)][6:] == ["clean+median5"] + [f"{c}-s5+median5" for c in CORRUPTIONS]
+    assert set(tables(dn)) == {"table1", "table2", "table1_median5", "table2_median5"}
+    assert Condition(None, 3).transform() is None and Condition(None, 3, denoise="median5").transform() is not None
+
+
+def test_config_rejects_bad_values():
+    for bad in (dict(severity=0), dict(severity=6), dict(limit=0), dict(denoise="gauss"),
+                dict(corruptions=("fog",)), dict(corruptions=("spatter",)), dict(max_steps=0)):
+        with pytest.raises(ValueError):
+            StudyConfig("w", **bad)
+
+
+def test_corrupted_conditions_change_what_the_encoder_sees(proto):
+    item = proto.items[0]
+    vp = item.path[0]
+    clean = proto.panorama(item.scan, vp)
+    nav = proto.graph(item.scan).navigable_views(vp)
+    encoder = AdaptivePanoramaEncoder(proto.vit, AdaptiveConfig())
+    clean_features = encoder.encode(clean, nav).features
+    for name in CORRUPTIONS:
+        measured = MeasuredTransform(Condition(name, 3).transform())
+        ev = derived_evaluator(proto, measured)
+        assert ev.bank is None and ev.transform is measured  # corrupted runs never replay clean features
+        _, logs = ev.evaluate("base", PARAMS, online=True)
+        assert measured.panoramas == sum(l.panoramas for l in logs) > 0  # every panorama went through it
+        assert measured.pixel_shift > 1.0, name
+        corrupted = measured.fn(clean, (item.instr_id, 0))
+        assert corrupted.shape == clean.shape and not np.array_equal(corrupted, clean)
+        diff = (encoder.encode(corrupted, nav).features - clean_features).abs().max().item()
+        assert diff > 1e-3, name
+    assert proto.bank is not None and proto.transform is None  # the prototype is left as it was
+
+
+def test_study_numbers_are_the_harness_numbers_for_those_images(study, proto):
+    cfg, report = study
+    by = {(r["condition"], r["method"]): r for r in report["results"]}
+    # replay one corrupted run by hand: same images (keyed by instruction and step), same encoder
+    cc = CorruptionConfig("low_lighting", 3, cfg.seed)
+    encoder = AdaptivePanoramaEncoder(proto.vit, method_config("all", PARAMS))
+    torch.manual_seed(cfg.seed)
+    logs = [run_episode(it, proto.graph(it.scan), proto.panorama, encoder, proto.agent, STEPS,
+                        transform=lambda im, key: cc.apply(im, *key)) for it in proto.items]
+    expect = summarise(logs, encoder, timed=True)
+    got = by[("low_lighting-s3", "all")]
+    assert got["SR"] == expect["SR"] and got["GMACs"] == pytest.approx(expect["GMACs"])
+    assert got["cache"]["lookups"] == expect["cache"]["lookups"] > 0 and got["hit_rate"] == expect["cache"]["hit_rate"]
+
+
+def test_study_tables_and_relative_metrics(study, tmp_path):
+    cfg, report = study
+    by = {(r["condition"], r["method"]): r for r in report["results"]}
+    for table in report["tables"].values():
+        for cond, method in table["rows"]:
+            assert (cond, method) in by
+    for (cond, method), r in by.items():
+        base = by[(cond, "base")]
+        assert r["GMACs_reduction"] == pytest.approx(base["GMACs"] / r["GMACs"])
+        assert r["SR_delta_vs_clean"] == pytest.approx(r["SR"] - by[("clean", method)]["SR"])
+        assert (r["hit_rate"] is not None) == ("lsh" in method or method == "all")
+        if "kext" in method or method == "all":  # masks views: never more compute per panorama than base
+            per = r["GMACs"] / r["panoramas_per_trajectory"]
+            assert per < base["GMACs"] / base["panoramas_per_trajectory"]
+        assert (r["pixel_shift"] == 0.0) == (cond == "clean")
+    assert by[("clean+median5", "base")]["pixel_shift"] > 0  # the denoiser alone changes the input too
+    assert len([k for k in by if k[0] == "motion_blur-s3+median5"]) == len(COMBINATIONS) + 1
+    assert report["estimate_seconds"] > 0 and report["episodes"] == LIMIT
+
+    paths = write_study(report, cfg, tmp_path / "out")
+    assert json.loads(paths["json"].read_text())["results"][0]["condition"] == "clean"
+    md = paths["markdown"].read_text()
+    assert md.count("## Table") == 4 and "| Low Lighting (s3) + median5 | kext+lsh |" in md
+    assert paths["figure"].stat().st_size > 10_000 and paths["figure_denoised"].stat().st_size > 10_000
+    assert markdown(report) == md
+
+
+def test_cli_end_to_end(world, checkpoint, tmp_path, capsys):
+    from avln.cli import main
+
+    out = tmp_path / "rob"
+    rc = main(["robustness", "--world", str(world), "--out", str(out), "--limit", "1", "--max-steps", "2",
+               "--split", "val_seen", "--checkpoint", str(checkpoint), "--no-progress"])
+    assert rc == 0
+    report = json.loads((out / "robustness.json").read_text())
+    assert {c["label"] for c in report["conditions"]} == {"clean"} | {f"{c}-s3" for c in CORRUPTIONS}
+    assert {(r["condition"], r["method"]) for r in report["results"]} >= {(f"{c}-s3", "all") for c in CORRUPTIONS}
+    assert report["config"]["severity"] == 3 and report["config"]["params"]["k"] == MethodParams().k
+    assert (out / "corruptions.png").stat().st_size > 10_000 and (out / "robustness.md").is_file()
+    captured = capsys.readouterr()
+    assert "Table 2" in captured.out and "estimate" in captured.err
+
+
+def test_cli_bad_arguments(world, checkpoint, tmp_path, capsys):
+    from avln.cli import main
+
+    common = ["robustness", "--world", str(world), "--out", str(tmp_path / "x"), "--checkpoint", str(checkpoint)]
+    for extra, words in ((["--severity", "6"], "severity"), (["--limit", "0"], "limit"),
+                         (["--denoise", "gauss"], "denoiser"), (["--k", "0"], "--k"),
+                         (["--lsh-threshold", "1.5"], "--lsh-threshold")):
+        assert main(common + extra) == 2
+        assert words in capsys.readouterr().err
+    assert main(["robustness", "--world", str(tmp_path / "nope"), "--out", str(tmp_path / "x")]) == 2
+    assert "avln world build" in capsys.readouterr().err
+    assert main(["robustness", "--world", str(world), "--out", str(tmp_path / "x"),
+                 "--checkpoint", str(tmp_path / "missing.pt")]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+    for argv in (["robustness", "--world", str(world)], common + ["--severity", "high"]):
+        with pytest.raises(SystemExit) as exc:  # argparse: missing --out, non-integer severity
+            main(argv)
+        assert exc.value.code == 2
+    assert not (tmp_path / "x").exists()
