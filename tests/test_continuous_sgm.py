@@ -226,3 +226,44 @@ def test_match_at_one_metre():
 def test_grid_custom_resolution():
     g = RadialGrid(range_bins=12, range_res=0.4, heading_bins=24)
     assert g.max_range == pytest.approx(4.8) and g.cell_xy().shape == (288, 2)
+
+
+def test_training_lowers_the_loss_on_a_fixed_toy_task():
+    """Subgoals sit 1 m beyond the free gap of a ring of walls: the SGM must learn to read the scan."""
+    from avln.continuous.sgm_data import SGMSamples
+    from avln.continuous.train_sgm import SGMTrainConfig, evaluate_sgm, train
+
+    rng = np.random.default_rng(0)
+    h = beam_headings(1440)
+    grids, cells, polar = [], [], []
+    for _ in range(24):
+        gap = rng.uniform(-math.pi, math.pi)
+        rel = (h - gap + math.pi) % (2 * math.pi) - math.pi
+        r = np.where(np.abs(rel) < 0.3, np.inf, 1.5)
+        grids.append(occupancy_grid(r, h))
+        pol = np.array([[2.5, (gap + math.pi) % (2 * math.pi) - math.pi]])
+        polar.append(pol)
+        cells.append(G.cell_of(pol[:, 0], pol[:, 1]))
+    data = SGMSamples(np.stack(grids), cells, polar)
+    small = SGMConfig(widths=(8, 8, 8, 8, 8))
+    before = evaluate_sgm(train(data, SGMTrainConfig(epochs=0), small, progress=False), data, self_support=64)
+    cfg = SGMTrainConfig(epochs=12, batch_size=8, lr=1e-2, self_support=32)
+    after = evaluate_sgm(train(data, cfg, small, progress=False), data, self_support=64)
+    assert after["val_loss"] < 0.6 * before["val_loss"]
+    assert after["recall@1m"] > 0.5
+
+
+def test_shipped_checkpoint_loads_with_its_metrics():
+    from pathlib import Path
+
+    import avln
+
+    path = Path(avln.__file__).parent / "checkpoints" / "sgm.pt"
+    if not path.is_file():
+        pytest.skip("no shipped SGM checkpoint")
+    assert path.stat().st_size < 1_000_000
+    m = load_sgm(path)
+    assert m.cfg.image_dim == 0  # scan only
+    for k in ("val_loss", "precision@1m", "recall@1m"):
+        assert k in m.extra
+    assert m(torch.zeros(1, 4, 24, 48)).shape == (1, 24, 48)

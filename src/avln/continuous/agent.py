@@ -123,6 +123,7 @@ class ContinuousAgent:
         traj = Trajectory(episode.episode_id, [env.position], 0, 0, False)
         for step in range(self.config.max_decisions):
             dec = self.observe(env, encoder, step, traj)
+            self.last_decision = dec  # for privileged reference policies (evaluate's oracle)
             traj.decisions += 1
             k = len(dec.subgoals)
             vis = dec.features[None] if k else torch.zeros(1, 1, self.backbone.embed_dim)

@@ -53,14 +53,15 @@ class Episode:
         return self.path[-1]
 
 
-def load_episodes(world_dir: str | Path, split: str, limit: int | None = None) -> list[Episode]:
-    """Every (path, instruction) pair of ``DIR/r2r/R2R_<split>.json``, in file order."""
+def load_episodes(world_dir: str | Path, split: str, limit: int | None = None, per_path: int | None = None) -> list[Episode]:
+    """(path, instruction) pairs of ``DIR/r2r/R2R_<split>.json`` in file order: the first ``per_path``
+    instructions of every path (all by default), then the first ``limit`` of those."""
     path = Path(world_dir) / "r2r" / f"R2R_{split}.json"
     if not path.is_file():
         raise DataError(f"no episodes for split {split!r}: {path} does not exist")
     out = []
     for item in json.loads(path.read_text()):
-        for j, instr in enumerate(item["instructions"]):
+        for j, instr in enumerate(item["instructions"][:per_path]):
             out.append(Episode(f"{item['path_id']}_{j}", item["scan"], list(item["path"]), float(item["heading"]), instr))
     return out[:limit] if limit else out
 

@@ -2,7 +2,8 @@
 
 Methods (see ``encoding``): ``base`` (all 36 views), ``sgm`` (SGM views only), ``sgm+lsh`` (SGM views
 through the episode's LSH cache at 0.95), and ``random`` (the SGM agent with a uniformly random choice
-among its subgoals and STOP: the chance level). GMACs are reported twice: for the agent's own CNN at its
+among its subgoals and STOP: the chance level) and ``oracle`` (the imitation teacher, privileged: the
+ceiling the SGM's subgoals allow). GMACs are reported twice: for the agent's own CNN at its
 input size (plus cache overheads), and as ResNet-152 at 480x640 per encoded view -- the paper's
 continuous backbone (18074 -> 2397 -> 1741 GMACs on R2R-CE). The SGM's own cost is listed separately.
 """
@@ -25,7 +26,7 @@ from .encoding import CE_LSH_THRESHOLD, METHODS, make_encoder, r152_view_macs
 from .env import load_episodes, open_env
 
 SUCCESS_DISTANCE = 3.0
-ALL_METHODS = METHODS + ("random",)
+ALL_METHODS = METHODS + ("random", "oracle")
 
 
 class _RandomPolicy(torch.nn.Module):
@@ -46,6 +47,29 @@ class _RandomPolicy(torch.nn.Module):
         return logits, state
 
 
+class _OraclePolicy(torch.nn.Module):
+    """Privileged reference: the subgoal nearest the goal (geodesic), STOP within 1 m or without progress --
+    the imitation teacher, i.e. the ceiling the SGM's subgoals allow."""
+
+    def __init__(self, policy, agent: ContinuousAgent, env, stop_radius: float = 1.0, min_progress: float = 0.5):
+        super().__init__()
+        self.inner, self.agent, self.env = policy, agent, env
+        self.stop_radius, self.min_progress = stop_radius, min_progress
+
+    def initial_state(self, b: int):
+        return self.inner.initial_state(b)
+
+    def forward(self, text, state, vis, geo, mask, step):
+        env, subgoals = self.env, self.agent.last_decision.subgoals
+        d0 = env.geodesic_to_goal()
+        dists = [env.geodesic_to_goal(s.position(env.position, env.heading)) for s in subgoals]
+        logits = torch.full((1, mask.shape[1] + 1), -math.inf)
+        best = int(np.argmin(dists)) if dists else -1
+        stop = d0 <= self.stop_radius or best < 0 or dists[best] > d0 - self.min_progress
+        logits[0, 0 if stop else best + 1] = 0.0
+        return logits, state
+
+
 def episode_metrics(env, traj: Trajectory, shortest: float) -> dict[str, float]:
     pos = np.array(traj.positions)
     tl = float(np.linalg.norm(np.diff(pos, axis=0), axis=1).sum()) if len(pos) > 1 else 0.0
@@ -58,13 +82,14 @@ def episode_metrics(env, traj: Trajectory, shortest: float) -> dict[str, float]:
 
 def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS, split: str = "val_unseen",
                         limit: int | None = None, agent: ContinuousAgent | None = None,
-                        lsh_threshold: float = CE_LSH_THRESHOLD, seed: int = 0, progress: bool = True) -> dict:
+                        lsh_threshold: float = CE_LSH_THRESHOLD, seed: int = 0, progress: bool = True,
+                        per_path: int | None = None) -> dict:
     """Run every method over the split's episodes; returns {'methods': {name: metrics}, ...}."""
     for m in methods:
         if m not in ALL_METHODS:
             raise ValueError(f"unknown continuous method {m!r}; choose from {ALL_METHODS}")
     agent = agent or load_agent()
-    episodes = load_episodes(world_dir, split, limit)
+    episodes = load_episodes(world_dir, split, limit, per_path)
     env = open_env(world_dir, agent.config.view_size)
     r152 = r152_view_macs()
     report: dict = {"world": str(world_dir), "split": split, "episodes": len(episodes), "lsh_threshold": lsh_threshold,
@@ -73,8 +98,9 @@ def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS,
     real_policy = agent.policy
     for method in methods:
         t0 = time.perf_counter()
-        encoder = make_encoder("sgm" if method == "random" else method, agent.backbone, lsh_threshold)
-        agent.policy = _RandomPolicy(real_policy, seed) if method == "random" else real_policy
+        encoder = make_encoder(method if method in METHODS else "sgm", agent.backbone, lsh_threshold)
+        agent.policy = {"random": lambda: _RandomPolicy(real_policy, seed),
+                        "oracle": lambda: _OraclePolicy(real_policy, agent, env)}.get(method, lambda: real_policy)()
         rows = []
         for ep in tqdm(episodes, desc=method, unit="ep", disable=not progress):
             traj = agent.run_episode(env, ep, encoder)
@@ -116,6 +142,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="val_unseen")
     parser.add_argument("--methods", default=",".join(METHODS), help=f"comma list of {', '.join(ALL_METHODS)}")
     parser.add_argument("--limit", type=int, default=None, help="first N episodes only")
+    parser.add_argument("--per-path", type=int, default=None, help="first N instructions of each path only")
     parser.add_argument("--checkpoint", default=None, help="continuous agent checkpoint (default: the shipped one)")
     parser.add_argument("--sgm", default=None, help="SGM checkpoint (default: the shipped one)")
     parser.add_argument("--lsh-threshold", type=float, default=CE_LSH_THRESHOLD)
@@ -135,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
         thr = CE_LSH_THRESHOLD if tuple(thr) == (0.85,) else float(thr[0])
     agent = load_agent(getattr(args, "checkpoint", None) or DEFAULT_AGENT_CHECKPOINT, getattr(args, "sgm", None))
     report = evaluate_continuous(args.world, _methods(args.methods), args.split, args.limit, agent, float(thr),
-                                 getattr(args, "seed", 0))
+                                 getattr(args, "seed", 0), per_path=getattr(args, "per_path", None))
     print(markdown(report))
     if getattr(args, "out", None):
         out = Path(args.out)
@@ -144,3 +171,11 @@ def run(args: argparse.Namespace) -> int:
         out.with_suffix(".md").write_text(markdown(report) + "\n")
         print(f"wrote {out}")
     return 0
+
+
+if __name__ == "__main__":  # python -m avln.continuous.evaluate
+    import sys
+
+    _p = argparse.ArgumentParser(prog="python -m avln.continuous.evaluate", description=__doc__.splitlines()[0])
+    add_arguments(_p)
+    sys.exit(run(_p.parse_args()))

@@ -47,10 +47,11 @@ def predict(model: SubgoalUNet, grids: np.ndarray, batch: int = 128) -> np.ndarr
     return np.concatenate(out)
 
 
-def evaluate_sgm(model: SubgoalUNet, data: SGMSamples, nms_cfg: NMSConfig = NMSConfig(), radius: float = 1.0) -> dict:
-    """Exact Sinkhorn divergence and precision / recall of the NMS subgoals at ``radius`` metres."""
+def evaluate_sgm(model: SubgoalUNet, data: SGMSamples, nms_cfg: NMSConfig = NMSConfig(), radius: float = 1.0,
+                 self_support: int | None = None) -> dict:
+    """Sinkhorn divergence (exact by default) and precision / recall of the NMS subgoals at ``radius`` m."""
     probs = predict(model, data.grids)
-    loss = SinkhornDivergence(SinkhornConfig(self_support=None))
+    loss = SinkhornDivergence(SinkhornConfig(self_support=self_support))
     vals = []
     for i in range(0, len(probs), 4):  # small chunks: the exact self term is a 1152x1152 kernel per sample
         with torch.no_grad():
@@ -74,6 +75,8 @@ def train(train_data: SGMSamples, cfg: SGMTrainConfig, model_cfg: SGMConfig = SG
     loss_fn = SinkhornDivergence(SinkhornConfig(self_support=cfg.self_support))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = cfg.epochs * int(np.ceil(len(train_data) / cfg.batch_size))
+    if steps == 0:
+        return model.eval()
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=steps, pct_start=0.15)
     bar = tqdm(total=steps, desc="sgm", unit="step", disable=not progress)
     grids = torch.from_numpy(train_data.grids)
