@@ -80,7 +80,7 @@ class FakeStore:
 
     def labels(self, scan: str, vp: str) -> dict:
         rng = self._rng(scan, vp)
-        return {"room_type": rng.integers(0, 5, NUM_VIEWS), "objects": rng.integers(0, 2, (NUM_VIEWS, 7)),
+        return {"room_type": rng.integers(-1, 5, NUM_VIEWS).astype(np.int8), "objects": rng.random((NUM_VIEWS, 7)) < 0.3,
                 "depth": rng.uniform(0.5, 6.0, NUM_VIEWS).astype(np.float32), "name": "not a label"}
 
 
@@ -278,7 +278,9 @@ def test_label_specs_and_pretrain_steps():
     kinds = {s.name: (s.kind, s.size) for s in specs}
     assert kinds == {"room_type": ("class", 5), "objects": ("multi", 7), "depth": ("scalar", 1)}
     t = label_targets(store.labels("s", "v0"), specs)
+    raw = store.labels("s", "v0")["room_type"]
     assert t["room_type"].dtype == np.int64 and t["objects"].shape == (NUM_VIEWS, 7)
+    np.testing.assert_array_equal(t["room_type"], raw)  # -1 (no room visible) stays the ignore id
     cfg = PretrainConfig(steps=2, batch_size=8, views_per_panorama=4, group_panoramas=2, warmup=1)
     vit, heads, summary = pretrain(store, [("s", "a"), ("s", "b")], cfg, specs, log=lambda *_: None)
     assert vit.depth == 12 and np.isfinite(summary["final_loss"])

@@ -17,6 +17,10 @@ import numpy as np
 from ..geometry import NUM_VIEWS
 
 
+#: class target of views without a label (e.g. room type -1: the view sees no room surface)
+IGNORE = -1
+
+
 class PanoramaSource(Protocol):
     def panorama(self, scan: str, vp: str) -> np.ndarray: ...  # (36, H, W, 3) uint8
 
@@ -52,7 +56,7 @@ def scan_viewpoints(world_dir: str | Path, scans: Iterable[str]) -> list[tuple[s
 class LabelSpec:
     """One supervised target the world gives per view.
 
-    kind: ``class`` (int id per view, cross-entropy), ``multi`` (0/1 vector per view, BCE) or ``scalar``
+    kind: ``class`` (int id per view, -1 = unlabelled, cross-entropy), ``multi`` (0/1 vector per view, BCE) or ``scalar``
     (float per view, regression on the standardised value).
     """
 
@@ -84,8 +88,8 @@ def infer_label_specs(samples: Sequence[Mapping[str, Any]]) -> list[LabelSpec]:
         if any(a is None for a in arrs) or len({a.shape for a in arrs}) != 1:
             continue
         stack = np.stack(arrs)
-        if stack.ndim == 2 and stack.dtype.kind in "iu" and stack.min() >= 0:
-            specs.append(LabelSpec(name, "class", int(stack.max()) + 1))
+        if stack.ndim == 2 and stack.dtype.kind in "iu" and stack.min() >= -1 and stack.max() >= 0:
+            specs.append(LabelSpec(name, "class", int(stack.max()) + 1))  # -1 = no label (ignored)
         elif stack.ndim == 3 and stack.dtype.kind in "biu" and stack.min() >= 0 and stack.max() <= 1:
             specs.append(LabelSpec(name, "multi", int(stack.shape[2]), float(stack.mean())))
         elif stack.ndim == 2 and stack.dtype.kind == "f":
@@ -102,7 +106,8 @@ def label_targets(labels: Mapping[str, Any], specs: Sequence[LabelSpec]) -> dict
     for s in specs:
         arr = np.asarray(labels[s.name])
         if s.kind == "class":
-            out[s.name] = np.clip(arr.astype(np.int64), 0, s.size - 1)
+            ids = arr.astype(np.int64)
+            out[s.name] = np.where((ids >= 0) & (ids < s.size), ids, IGNORE)
         elif s.kind == "multi":
             out[s.name] = arr.astype(np.float32)
         else:

@@ -149,26 +149,60 @@ class FeedForward(nn.Sequential):
         super().__init__(nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, dim))
 
 
+class Attention(nn.Module):
+    """Multi-head attention whose keys/values can be projected separately (and cached / gathered)."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def keys_values(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(N, S, C) -> keys and values (N, heads, S, C / heads)."""
+        n, s, c = x.shape
+        kv = self.kv(x).reshape(n, s, 2, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
+        return kv[0], kv[1]
+
+    def forward(self, x: Tensor, k: Tensor, v: Tensor, key_pad: Tensor) -> Tensor:
+        """Queries ``x`` (N, Q, C) over keys/values (N, heads, S, c); ``key_pad`` (N, S) True = ignore."""
+        n, q_len, c = x.shape
+        q = self.q(x).reshape(n, q_len, self.heads, c // self.heads).transpose(1, 2)
+        mask = ~key_pad[:, None, None, :]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        return self.proj(out.transpose(1, 2).reshape(n, q_len, c))
+
+
 class CrossModalLayer(nn.Module):
-    """Pre-norm block: self-attention over query tokens, cross-attention to language, feed-forward."""
+    """Pre-norm block over the few query tokens (history, candidates, STOP): self-attention, then
+    cross-attention to the language tokens and the 36 panorama tokens together, then a feed-forward.
+
+    Only the ~10 query tokens are updated; language and panorama act as memory, so a step costs a small
+    fraction of a full single-stream transformer over all ~100 tokens (the agent trains on 2 CPU cores).
+    """
 
     def __init__(self, cfg: AgentConfig):
         super().__init__()
         h = cfg.hidden
         self.norm_self = nn.LayerNorm(h)
-        self.self_attn = nn.MultiheadAttention(h, cfg.heads, dropout=cfg.dropout, batch_first=True)
+        self.self_attn = Attention(h, cfg.heads)
         self.norm_cross = nn.LayerNorm(h)
-        self.norm_lang = nn.LayerNorm(h)
-        self.cross_attn = nn.MultiheadAttention(h, cfg.heads, dropout=cfg.dropout, batch_first=True)
+        self.norm_memory = nn.LayerNorm(h)
+        self.cross_attn = Attention(h, cfg.heads)
         self.norm_ff = nn.LayerNorm(h)
         self.ff = FeedForward(h, int(h * cfg.mlp_ratio), cfg.dropout)
         self.drop = nn.Dropout(cfg.dropout)
 
-    def forward(self, x: Tensor, pad: Tensor, lang: Tensor, lang_pad: Tensor) -> Tensor:
+    def memory(self, tokens: Tensor) -> tuple[Tensor, Tensor]:
+        """Cross-attention keys/values of memory tokens (language once per episode, panorama per step)."""
+        return self.cross_attn.keys_values(self.norm_memory(tokens))
+
+    def forward(self, x: Tensor, pad: Tensor, mem_k: Tensor, mem_v: Tensor, mem_pad: Tensor) -> Tensor:
         q = self.norm_self(x)
-        x = x + self.drop(self.self_attn(q, q, q, key_padding_mask=pad, need_weights=False)[0])
-        kv = self.norm_lang(lang)
-        x = x + self.drop(self.cross_attn(self.norm_cross(x), kv, kv, key_padding_mask=lang_pad, need_weights=False)[0])
+        k, v = self.self_attn.keys_values(q)
+        x = x + self.drop(self.self_attn(q, k, v, pad))
+        x = x + self.drop(self.cross_attn(self.norm_cross(x), mem_k, mem_v, mem_pad))
         return x + self.drop(self.ff(self.norm_ff(x)))
 
 
@@ -232,23 +266,28 @@ class NavAgent(nn.Module):
 
     # ---------------------------------------------------------------- decision
     def forward(self, lang: Tensor, lang_pad: Tensor, b: StepBatch) -> Tensor:
-        """Logits (N, C + 1) over candidates and STOP (last column); padded candidates get -inf."""
+        """Logits (N, C + 1) over candidates and STOP (last column); padded candidates get -inf.
+
+        ``lang``/``lang_pad`` (B, L, H)/(B, L) are per episode; ``b.episode`` picks each sample's row.
+        """
         n, t_len, c_len = b.pano.shape[0], b.hist.shape[1], b.cand.shape[1]
         h = self.cfg.hidden
         te = self.type_embed.weight
+        dev = b.pano.device
         hist = self.view_embed(b.hist, b.hist_angle) + self.hist_pos(
-            torch.arange(1, t_len + 1, device=b.hist.device).clamp(max=self.cfg.max_history)) + te[TYPE_HISTORY]
+            torch.arange(1, t_len + 1, device=dev).clamp(max=self.cfg.max_history)) + te[TYPE_HISTORY]
         hcls = (self.hist_cls + self.hist_pos.weight[0] + te[TYPE_HISTORY_CLS]).expand(n, 1, h)
-        pano = self.view_embed(b.pano, b.pano_angle) + self.nav_embed(b.pano_nav.long()) + te[TYPE_VIEW]
         cand = self.view_embed(b.cand, b.cand_angle) + te[TYPE_CANDIDATE]
         stop = (self.stop + te[TYPE_STOP]).expand(n, 1, h)
-        x = self.embed_drop(torch.cat([hcls, hist, pano, cand, stop], dim=1))
-        false = torch.zeros(n, 1, dtype=torch.bool, device=x.device)
-        pad = torch.cat([false, ~b.hist_mask, torch.zeros(n, NUM_VIEWS, dtype=torch.bool, device=x.device),
-                         ~b.cand_mask, false], dim=1)
-        lang, lang_pad = lang[b.episode], lang_pad[b.episode]
+        x = self.embed_drop(torch.cat([hcls, hist, cand, stop], dim=1))
+        false = torch.zeros(n, 1, dtype=torch.bool, device=dev)
+        pad = torch.cat([false, ~b.hist_mask, ~b.cand_mask, false], dim=1)
+        pano = self.embed_drop(self.view_embed(b.pano, b.pano_angle) + self.nav_embed(b.pano_nav.long()) + te[TYPE_VIEW])
+        mem_pad = torch.cat([lang_pad[b.episode], torch.zeros(n, NUM_VIEWS, dtype=torch.bool, device=dev)], dim=1)
         for layer in self.layers:
-            x = layer(x, pad, lang, lang_pad)
+            lk, lv = layer.memory(lang)  # per episode, then gathered per sample
+            pk, pv = layer.memory(pano)
+            x = layer(x, pad, torch.cat([lk[b.episode], pk], 2), torch.cat([lv[b.episode], pv], 2), mem_pad)
         scored = self.out_norm(x[:, -(c_len + 1):])
         logits = self.score(scored).squeeze(-1)
         mask = torch.cat([b.cand_mask, ~false], dim=1)

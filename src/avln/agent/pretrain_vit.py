@@ -13,7 +13,7 @@ import json
 import math
 import random
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -24,13 +24,17 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from ..models.vit import IMAGENET_MEAN, IMAGENET_STD, VisionTransformer, vit_tiny
-from .data import LabelSpec, PanoramaSource, infer_label_specs, label_targets, load_items, open_store, scan_viewpoints
+from .data import IGNORE, LabelSpec, PanoramaSource, infer_label_specs, label_targets, load_items, open_store, scan_viewpoints
 
 
 @dataclass
 class PretrainConfig:
     img_size: int = 112
-    steps: int = 3000
+    steps: int = 1500
+    #: the first ``low_res_fraction`` of the steps run at ``low_res`` px (16 tokens instead of 49: ~3x
+    #: cheaper on CPU); the rest at full resolution. 0 disables.
+    low_res: int = 64
+    low_res_fraction: float = 0.6
     batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 0.05
@@ -39,8 +43,9 @@ class PretrainConfig:
     group_panoramas: int = 32  # panoramas loaded together (views shuffled across them)
     deep_supervision: tuple[int, ...] = (4, 6, 8, 10)  # intermediate blocks with auxiliary losses
     deep_weight: float = 0.3
+    thumbnail: bool = True  # also regress the 4x4 colour layout (colours are named in instructions)
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
 
 
 class LabelHeads(nn.Module):
@@ -56,19 +61,20 @@ class LabelHeads(nn.Module):
         for s in self.specs:
             out, y = self.heads[s.name](feat), targets[s.name]
             if s.kind == "class":
-                l = F.cross_entropy(out, y)
+                l = F.cross_entropy(out, y, ignore_index=IGNORE) if bool((y != IGNORE).any()) else out.sum() * 0
             elif s.kind == "multi":
                 l = F.binary_cross_entropy_with_logits(out, y) * 4.0  # BCE is small per element
+            elif s.kind == "vector":
+                l = F.smooth_l1_loss(out, y)
             else:
                 l = F.smooth_l1_loss(out.squeeze(-1), y)
             total = total + l
-            parts[s.name] = float(l)
+            parts[s.name] = float(l.detach())
         return total, parts
 
 
-def augment(x: Tensor, gen: torch.Generator) -> Tensor:
-    """Batched augmentation on uint8-range float images (N,3,H,W in [0,1]): random scale/shift crop,
-    horizontal flip (labels are left/right symmetric), brightness/contrast/saturation jitter."""
+def augment_geometry(x: Tensor, gen: torch.Generator) -> Tensor:
+    """Random scale/shift crop and horizontal flip (the labels are left/right symmetric) of (N,3,H,W)."""
     n = x.shape[0]
     scale = torch.empty(n).uniform_(0.75, 1.0, generator=gen)
     tx = (torch.rand(n, generator=gen) * 2 - 1) * (1 - scale)
@@ -78,15 +84,28 @@ def augment(x: Tensor, gen: torch.Generator) -> Tensor:
     theta[:, 0, 0], theta[:, 0, 2] = scale * flip, tx
     theta[:, 1, 1], theta[:, 1, 2] = scale, ty
     grid = F.affine_grid(theta, list(x.shape), align_corners=False)
-    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
-    b = torch.empty(n, 1, 1, 1).uniform_(0.75, 1.25, generator=gen)
-    c = torch.empty(n, 1, 1, 1).uniform_(0.75, 1.25, generator=gen)
-    s = torch.empty(n, 1, 1, 1).uniform_(0.7, 1.3, generator=gen)
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
+
+
+def augment_photometric(x: Tensor, gen: torch.Generator) -> Tensor:
+    """Mild brightness/contrast/saturation jitter (mild: instructions name colours, so hue must survive)."""
+    n = x.shape[0]
+    b = torch.empty(n, 1, 1, 1).uniform_(0.8, 1.2, generator=gen)
+    c = torch.empty(n, 1, 1, 1).uniform_(0.8, 1.2, generator=gen)
+    s = torch.empty(n, 1, 1, 1).uniform_(0.8, 1.2, generator=gen)
     mean = x.mean(dim=(1, 2, 3), keepdim=True)
     x = (x - mean) * c + mean * b
     grey = x.mean(dim=1, keepdim=True)
     x = (x - grey) * s + grey
     return x.clamp(0, 1)
+
+
+THUMBNAIL, THUMB = "_thumbnail", 4
+
+
+def thumbnail(x01: Tensor) -> Tensor:
+    """Self-supervised colour target: the view's 4x4 colour layout (normalised), from the pixels for free."""
+    return normalise(F.adaptive_avg_pool2d(x01, THUMB)).flatten(1)
 
 
 def normalise(x01: Tensor) -> Tensor:
@@ -127,10 +146,24 @@ def lr_at(step: int, cfg: PretrainConfig) -> float:
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
 
 
+def embed_any_size(vit: VisionTransformer, x: Tensor) -> Tensor:
+    """``vit.embed`` for any multiple of the patch size: the position grid is resized bilinearly (as
+    FlexiViT does), so the cheap low-resolution phase trains the same parameters."""
+    if x.shape[-1] == vit.cfg.img_size:
+        return vit.embed(x)
+    p = vit.cfg.patch_size
+    side, g = vit.cfg.img_size // p, x.shape[-1] // p
+    tokens = vit.patch_embed.proj(x).flatten(2).transpose(1, 2)
+    grid = vit.pos_embed[:, 1:].reshape(1, side, side, -1).permute(0, 3, 1, 2)
+    grid = F.interpolate(grid, size=(g, g), mode="bilinear", align_corners=False).flatten(2).transpose(1, 2)
+    cls = vit.cls_token.expand(x.shape[0], -1, -1) + vit.pos_embed[:, :1]
+    return torch.cat([cls, tokens + grid], dim=1)
+
+
 def forward_with_exits(vit: VisionTransformer, x: Tensor, layers: Sequence[int]) -> dict[int, Tensor]:
     """Normed CLS features after the given blocks (1-based) and after the last block."""
     want = set(layers) | {vit.depth}
-    h, out = vit.embed(x), {}
+    h, out = embed_any_size(vit, x), {}
     for li, blk in enumerate(vit.blocks, start=1):
         h = blk(h)
         if li in want:
@@ -147,11 +180,16 @@ def pretrain(store: PanoramaSource, vps: Sequence[tuple[str, str]], cfg: Pretrai
     if specs is None:
         sample = [store.labels(*vp) for vp in rng.sample(list(vps), min(len(vps), 256))]
         specs = infer_label_specs(sample)
+        # a sample may miss the rarest room type: take the class count from the store when it says
+        n_rooms = len(getattr(store, "room_types", ()))
+        specs = [replace(s, size=max(s.size, n_rooms)) if s.name == "room" and s.kind == "class" else s
+                 for s in specs]
     if not specs:
         raise ValueError("the panorama store gives no per-view numeric labels to pretrain on")
-    log("pretraining targets: " + ", ".join(f"{s.name}({s.kind},{s.size})" for s in specs))
+    head_specs = [*specs, LabelSpec(THUMBNAIL, "vector", 3 * THUMB * THUMB)] if cfg.thumbnail else list(specs)
+    log("pretraining targets: " + ", ".join(f"{s.name}({s.kind},{s.size})" for s in head_specs))
     vit = vit_tiny(img_size=cfg.img_size)
-    heads = LabelHeads(vit.embed_dim, specs)
+    heads = LabelHeads(vit.embed_dim, head_specs)
     params = list(vit.parameters()) + list(heads.parameters())
     decay = [p for p in params if p.ndim >= 2]
     no_decay = [p for p in params if p.ndim < 2]
@@ -160,13 +198,20 @@ def pretrain(store: PanoramaSource, vps: Sequence[tuple[str, str]], cfg: Pretrai
     batches = view_batches(store, vps, specs, cfg, rng)
     deep = [l for l in cfg.deep_supervision if 1 <= l < vit.depth]
     t0, history, smooth = time.time(), [], None
+    low_res_steps = int(round(cfg.low_res_fraction * cfg.steps)) if cfg.low_res else 0
     vit.train()
     bar = tqdm(range(cfg.steps), desc="pretrain vit", unit="step", dynamic_ncols=True)
     for step in bar:
         images, targets = next(batches)
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
-        x = normalise(augment(images.permute(0, 3, 1, 2).float().div_(255.0), gen))
+        geo = augment_geometry(images.permute(0, 3, 1, 2).float().div_(255.0), gen)
+        if step < low_res_steps:
+            geo = F.interpolate(geo, size=(cfg.low_res, cfg.low_res), mode="bilinear", antialias=True,
+                                align_corners=False)
+        if cfg.thumbnail:
+            targets = {**targets, THUMBNAIL: thumbnail(geo)}
+        x = normalise(augment_photometric(geo, gen))
         feats = forward_with_exits(vit, x, deep)
         loss, parts = heads.loss(feats[vit.depth], targets)
         for l in deep:
@@ -175,11 +220,12 @@ def pretrain(store: PanoramaSource, vps: Sequence[tuple[str, str]], cfg: Pretrai
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
-        smooth = float(loss) if smooth is None else 0.98 * smooth + 0.02 * float(loss)
+        lv = float(loss.detach())
+        smooth = lv if smooth is None else 0.98 * smooth + 0.02 * lv
         if step % 50 == 0 or step == cfg.steps - 1:
             history.append({"step": step, "loss": smooth, **parts})
-            bar.set_postfix(loss=f"{smooth:.3f}")
-    summary = {"config": asdict(cfg), "targets": [s.to_dict() for s in specs], "history": history,
+            bar.set_postfix(loss=f"{smooth:.3f}", px=int(x.shape[-1]))
+    summary = {"config": asdict(cfg), "targets": [s.to_dict() for s in head_specs], "history": history,
                "final_loss": smooth, "wall_s": time.time() - t0, "views_seen": cfg.steps * cfg.batch_size}
     vit.eval()
     heads.eval()
@@ -194,9 +240,11 @@ def evaluate_heads(vit: VisionTransformer, heads: LabelHeads, store: PanoramaSou
     for scan, vp in vps:
         x = normalise(torch.from_numpy(np.asarray(store.panorama(scan, vp))).permute(0, 3, 1, 2).float() / 255)
         f = vit.forward_features(x)
-        t = label_targets(store.labels(scan, vp), heads.specs)
+        t = label_targets(store.labels(scan, vp), [s for s in heads.specs if s.name in correct])
         for name in correct:
-            correct[name].append(float((heads.heads[name](f).argmax(-1).numpy() == t[name]).mean()))
+            ok = t[name] != IGNORE
+            if ok.any():
+                correct[name].append(float((heads.heads[name](f).argmax(-1).numpy()[ok] == t[name][ok]).mean()))
     return {k: float(np.mean(v)) for k, v in correct.items()}
 
 
@@ -208,13 +256,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=d.steps)
     parser.add_argument("--batch-size", type=int, default=d.batch_size)
     parser.add_argument("--lr", type=float, default=d.lr)
+    parser.add_argument("--low-res", type=int, default=d.low_res, help="px of the cheap first phase (0: off)")
+    parser.add_argument("--low-res-fraction", type=float, default=d.low_res_fraction)
     parser.add_argument("--seed", type=int, default=d.seed)
-    parser.add_argument("--threads", type=int, default=d.threads)
+    parser.add_argument("--threads", type=int, default=d.threads, help="torch threads (results are seeded per "
+                        "thread count)")
 
 
 def config_from_args(args: argparse.Namespace) -> PretrainConfig:
     return PretrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                          threads=args.threads)
+                          threads=args.threads, low_res=args.low_res, low_res_fraction=args.low_res_fraction)
 
 
 def train_scans(world_dir: str | Path) -> list[str]:

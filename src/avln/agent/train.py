@@ -45,8 +45,8 @@ class AgentTrainConfig:
     dropout: float = 0.1
     min_word_count: int = 2
     batch_size: int = 32
-    teacher_iters: int = 600
-    mixed_iters: int = 900  # teacher + student forcing
+    teacher_iters: int = 400
+    mixed_iters: int = 600  # teacher + student forcing
     lr: float = 5e-4
     weight_decay: float = 0.01
     warmup: int = 100
@@ -56,10 +56,11 @@ class AgentTrainConfig:
     kext_max: int = 8
     p_random_drop: float = 0.15  # sample zeroes a random fraction (<= 60%) of non-navigable views
     p_exit: float = 0.3  # sample replaces non-navigable views by intermediate-block features
+    aug_paths: int = 150  # generated paths per train house on top of R2R_train (see augment.py)
     eval_every: int = 300
     eval_items: int = 400  # per split during training (0 = all)
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
 
 
 # ------------------------------------------------------------------ feature augmentation
@@ -285,7 +286,8 @@ def train_agent(items: Sequence, connectivity_dir: str | Path, bank: FeatureBank
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 2.0)
         opt.step()
-        smooth = float(loss) if smooth is None else 0.98 * smooth + 0.02 * float(loss)
+        lv = float(loss.detach())
+        smooth = lv if smooth is None else 0.98 * smooth + 0.02 * lv
         bar.set_postfix(loss=f"{smooth:.3f}", phase="tf" if it < cfg.teacher_iters else "tf+sf")
         if val_sets and ((it + 1) % cfg.eval_every == 0 or it + 1 == total):
             res = {k: evaluate(agent, v, connectivity_dir, val_features or bank) for k, v in val_sets.items()}
@@ -310,6 +312,8 @@ def _add_agent_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hidden", type=int, default=d.hidden)
     parser.add_argument("--xmodal-layers", type=int, default=d.xmodal_layers)
     parser.add_argument("--eval-every", type=int, default=d.eval_every)
+    parser.add_argument("--aug-paths", type=int, default=d.aug_paths,
+                        help="extra generated paths per train house (3 instructions each; 0 = R2R_train only)")
     parser.add_argument("--feature-layers", default="4,6,8,10",
                         help="intermediate ViT blocks cached for early-exit augmentation ('' = none)")
 
@@ -319,7 +323,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=DEFAULT_RUN, help="run directory holding vit.pt; features and the "
                         "checkpoint are written here")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (results are seeded per thread count)")
     parser.add_argument("--install", action="store_true",
                         help="also copy the checkpoint + card into avln/checkpoints (the shipped one)")
     _add_agent_options(parser)
@@ -338,6 +342,7 @@ def agent_config_from_args(args: argparse.Namespace) -> AgentTrainConfig:
     return AgentTrainConfig(teacher_iters=args.teacher_iters, mixed_iters=args.mixed_iters,
                             batch_size=args.agent_batch_size, lr=args.agent_lr, hidden=args.hidden,
                             xmodal_layers=args.xmodal_layers, eval_every=args.eval_every, seed=args.seed,
+                            aug_paths=args.aug_paths,
                             threads=args.threads)
 
 
@@ -389,6 +394,12 @@ def run(args: argparse.Namespace, vit_summary: dict | None = None) -> int:
     bank = ensure_features(vit, args.world, out, _feature_layers(args))
     t_feat = time.time() - t0
     train_items = load_items(args.world, "train")
+    n_r2r = len(train_items)
+    if cfg.aug_paths > 0:
+        from .augment import augmented_items
+
+        train_items = train_items + augmented_items(args.world, cfg.aug_paths, cfg.seed)
+    print(f"training on {len(train_items)} instructions ({n_r2r} R2R_train + {len(train_items) - n_r2r} generated)")
     val = {s: load_items(args.world, s) for s in ("val_seen", "val_unseen")}
     conn = Path(args.world) / "connectivity"
     agent, summary = train_agent(train_items, conn, bank, cfg, val)
@@ -400,7 +411,7 @@ def run(args: argparse.Namespace, vit_summary: dict | None = None) -> int:
         "seed": cfg.seed,
         "vit_pretraining": {k: v for k, v in (vit_summary or vsum).items() if k != "history"},
         "features": {"layers": list(bank.layers), "viewpoints": len(bank), "wall_s": round(t_feat, 1)},
-        "agent_training": {k: v for k, v in summary.items()},
+        "agent_training": {**summary, "instructions": len(train_items), "r2r_train_instructions": n_r2r},
         "eval_full_features": final,
         "sr": {s: r["success"] for s, r in final.items()},
     }

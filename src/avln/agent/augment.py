@@ -1,0 +1,46 @@
+"""Extra training instructions for the train houses, from the world's own instruction generator.
+
+HAMT trains with PREVALENT's augmented (speaker-generated) paths in the training houses; the embedded world
+can do the same exactly, since its generator (``avln.world.tasks.sample_tasks``) writes the instructions of
+R2R_train in the first place. Only train houses are used and every (start, goal) pair of ``val_seen`` is
+excluded, so neither validation split leaks into training.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def augmented_items(world_dir: str | Path, paths_per_house: int, seed: int = 0) -> list:
+    """``paths_per_house`` new shortest-path tasks (3 instructions each) in every train house, as NavItems."""
+    from ..datasets import NavItem, load_dataset
+    from ..world.house import load_house
+    from ..world.navgraph import NavData, NavViewpoint
+    from ..world.tasks import sample_tasks
+
+    root = Path(world_dir)
+    meta = json.loads((root / "world.json").read_text())
+    train_scans = list(meta["splits"]["train"])
+    held_out = {(it.scan, it.path[0], it.path[-1]) for it in load_dataset("r2r", "val_seen", root)}
+    items: list = []
+    for h, scan in enumerate(train_scans):
+        layout = json.loads((root / "houses" / f"{scan}.json").read_text())
+        house = load_house(root / "houses" / f"{scan}.json")
+        vps = [NavViewpoint(**v) for v in layout["viewpoints"]]
+        ids = [v.id for v in vps]
+        conn = json.loads((root / "connectivity" / f"{scan}_connectivity.json").read_text())
+        edges = {(a, b) for a, item in enumerate(conn) for b, ok in enumerate(item["unobstructed"]) if ok and a < b}
+        exclude = {(ids.index(s), ids.index(g)) for sc, s, g in held_out if sc == scan}
+        rng = np.random.default_rng([seed, h, 7919])
+        tasks = sample_tasks(house, NavData(scan, vps, edges), paths_per_house, rng, exclude=exclude)
+        for t_i, t in enumerate(tasks):
+            path = tuple(t["path"])
+            for k, text in enumerate(t["instructions"]):
+                items.append(NavItem(instr_id=f"aug_{scan}_{t_i}_{k}", scan=scan, path_id=f"aug_{scan}_{t_i}",
+                                     path=path, heading=float(t["heading"]), instruction=text,
+                                     distance=float(t["distance"]), instr_index=k, dataset="r2r_aug",
+                                     split="train_aug", goal=path[-1]))
+    return items
