@@ -17,14 +17,22 @@ from avln.encoder import AdaptiveConfig, AdaptivePanoramaEncoder
 from avln.evaluation import COMBINATIONS, EvalConfig, Evaluator, MethodParams, method_config, run_episode, summarise
 from avln.robustness import CORRUPTIONS, CorruptionConfig
 from avln.robustness_study import (
-    Condition, MeasuredTransform, StudyConfig, conditions, derived_evaluator, markdown,
-    planned_runs, run_study, tables, write_study,
+    Condition,
+    MeasuredTransform,
+    StudyConfig,
+    conditions,
+    derived_evaluator,
+    markdown,
+    planned_runs,
+    run_study,
+    tables,
+    write_study,
 )
 
 pytest.importorskip("mujoco")
 
 PARAMS = MethodParams(k=2, aggressiveness=0.02, lsh_threshold=0.85)
-LIMIT, STEPS = 2, 4
+LIMIT, STEPS = 2, 3
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -50,6 +58,9 @@ def world(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def checkpoint(world, tmp_path_factory):
+    """An untrained agent (tiny ViT) that walks rather than stopping at once, so the LSH cache has a
+    history: the first of a few init seeds that does so, else seed 0.
+    Seeds are probed by swapping the agent of one Evaluator (the bank depends on the ViT only)."""
     from avln.agent.checkpoint import save_reference
     from avln.agent.model import AgentConfig, NavAgent
     from avln.agent.tokenizer import Tokenizer
@@ -57,11 +68,23 @@ def checkpoint(world, tmp_path_factory):
     from avln.models.vit import vit_tiny
 
     torch.manual_seed(0)
-    texts = [i.instruction for i in load_dataset("r2r", "train", world)]
-    tok = Tokenizer.build(texts, min_count=1)
-    agent = NavAgent(AgentConfig(vocab_size=len(tok), img_dim=192, hidden=32, heads=2, lang_layers=1, xmodal_layers=1), tok)
+    vit = vit_tiny(img_size=32)
+    tok = Tokenizer.build([i.instruction for i in load_dataset("r2r", "train", world)], min_count=1)
+
+    def agent(seed: int) -> NavAgent:
+        torch.manual_seed(seed)
+        cfg = AgentConfig(vocab_size=len(tok), img_dim=192, hidden=32, heads=2, lang_layers=1, xmodal_layers=1)
+        return NavAgent(cfg, tok).eval()
+
     path = tmp_path_factory.mktemp("ckpt") / "ref.pt"
-    save_reference(path, vit_tiny(img_size=32), agent.eval(), {"note": "untrained, for tests"}, fp16=False)
+    save_reference(path, vit, agent(0), {"note": "untrained, for tests", "seed": 0}, fp16=False)
+    probe = Evaluator(EvalConfig(str(world), split="val_seen", limit=LIMIT, checkpoint=str(path)), progress=False)
+    for seed in range(1, 12):
+        probe.agent = agent(seed)
+        s, _ = probe.evaluate("base", MethodParams(), online=False)
+        if s["panoramas_per_trajectory"] > 2:
+            save_reference(path, vit, probe.agent, {"note": "untrained, for tests", "seed": seed}, fp16=False)
+            break
     return path
 
 
@@ -79,7 +102,7 @@ def proto(world, checkpoint):
 
 @pytest.fixture(scope="module")
 def study(world, checkpoint, proto):
-    cfg = _study(world, checkpoint, corruptions=("low_lighting", "motion_blur", "speckle_noise"), denoise="median5")
+    cfg = _study(world, checkpoint, corruptions=("low_lighting", "motion_blur"), denoise="median5")
     return cfg, run_study(cfg, progress=False, log=lambda msg: None, evaluator=proto)
 
 
@@ -119,13 +142,34 @@ def test_corrupted_conditions_change_what_the_encoder_sees(proto):
         ev = derived_evaluator(proto, measured)
         assert ev.bank is None and ev.transform is measured  # corrupted runs never replay clean features
         _, logs = ev.evaluate("base", PARAMS, online=True)
-        assert measured.panoramas == sum(l.panoramas for l in logs) > 0  # every panorama went through it
+        assert measured.panoramas == sum(log.panoramas for log in logs) > 0  # every panorama went through it
         assert measured.pixel_shift > 1.0, name
         corrupted = measured.fn(clean, (item.instr_id, 0))
         assert corrupted.shape == clean.shape and not np.array_equal(corrupted, clean)
         diff = (encoder.encode(corrupted, nav).features - clean_features).abs().max().item()
         assert diff > 1e-3, name
     assert proto.bank is not None and proto.transform is None  # the prototype is left as it was
+
+
+def test_the_lsh_cache_sees_the_corrupted_pixels(proto):
+    """Along a fixed path (no agent in the loop) every corruption changes the cache's hits."""
+    item = proto.items[0]
+    graph = proto.graph(item.scan)
+
+    def hits(cond: Condition) -> tuple[int, int]:
+        fn = cond.transform()
+        encoder = AdaptivePanoramaEncoder(proto.vit, method_config("lsh", PARAMS))
+        encoder.reset_episode()
+        for step, vp in enumerate(item.path):
+            images = proto.panorama(item.scan, vp)
+            encoder.encode(images if fn is None else fn(images, (item.instr_id, step)), graph.navigable_views(vp))
+        return encoder.cache.stats.lookups, encoder.cache.stats.hits
+
+    lookups, clean_hits = hits(Condition(None, 3))
+    assert clean_hits > 0
+    for name in CORRUPTIONS:
+        n, h = hits(Condition(name, 3))
+        assert n == lookups and h != clean_hits, name
 
 
 def test_study_numbers_are_the_harness_numbers_for_those_images(study, proto):

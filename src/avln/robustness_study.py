@@ -216,7 +216,8 @@ def run_study(cfg: StudyConfig, progress: bool = True, log: Log = _stderr,
     ``evaluator`` may pass an already-loaded clean Evaluator for the same world/split/limit/checkpoint.
     """
     if not Path(cfg.world_dir).is_dir():
-        raise FileNotFoundError(f"world {cfg.world_dir} not found: build it with `avln world build --out {cfg.world_dir}`")
+        raise FileNotFoundError(
+            f"world {cfg.world_dir} not found: build it with `avln world build --out {cfg.world_dir}`")
     if evaluator is not None:
         ec = evaluator.cfg
         theirs = (ec.split, ec.dataset, ec.limit, ec.max_steps, ec.seed, evaluator.transform)
@@ -254,6 +255,7 @@ def run_study(cfg: StudyConfig, progress: bool = True, log: Log = _stderr,
         results.append(_row(cond, method, summary, measured, time.perf_counter() - t0))
     bar.close()
     _add_relative_metrics(results)
+    log(f"robustness study done in {(time.perf_counter() - t_start) / 60:.1f} min")
     return {
         "config": {**asdict(cfg), "params": asdict(cfg.params)},
         "agent": proto.meta,
@@ -276,7 +278,7 @@ def _estimate(cfg: StudyConfig, proto: Evaluator, runs: list[tuple[Condition, st
     labels = list(dict.fromkeys(c.label for c, _ in runs if not c.pristine))
     encode_s, transform_s = _probe_seconds(proto, [evaluators[label][1].fn for label in labels])
     total = 0.0
-    for label, t in zip(labels, transform_s):
+    for label, t in zip(labels, transform_s, strict=True):
         n = sum(c.label == label for c, _ in runs)
         total += n * len(proto.items) * panos * (encode_s + t)
     log(f"estimate for the online runs: <= {total / 60:.1f} min ({len(proto.items)} instr. x ~{panos:.1f} "

@@ -1,0 +1,353 @@
+"""Calibration: the cheapest input-adaptive setting whose success rate stays within a budget of base.
+
+The knobs are k (k-extension), A (rank-dependent exit thresholds T = exp(-A R); A = 0 never exits,
+i.e. exits off) and the LSH cache threshold (``None`` = cache off). GMACs fall monotonically as k
+shrinks, A grows and the cache threshold loosens; SR does not move monotonically, so each setting must
+be measured. All runs replay exits from the feature bank, so a run costs agent steps, not ViT passes.
+
+Search (``search="descent"``, the default): coordinate descent over the three axes in the order k, A,
+LSH, starting from (largest k, A = 0, cache off). Each step measures every value of one axis with the
+other two fixed and moves to the cheapest setting within budget on that axis (smallest k, largest A,
+loosest threshold when GMACs are monotone); rounds repeat until a round moves nothing (at most
+``max_rounds``). The current point is always on the scanned axis, so the descent never gets more
+expensive. Finally the answer is the cheapest within-budget setting among *all* measured ones, which is
+never worse than the descent's end point, and is itself a measured run (the "final check" is the
+measurement). Typically 15-30 runs instead of the 150 of the full grid; ``search="grid"`` runs the
+full grid when the non-separable interactions matter more than the time.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import shlex
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+from tqdm import tqdm
+
+from .evaluation import EvalConfig, Evaluator, MethodParams
+
+K_VALUES = (1, 2, 3, 4, 5, 6)
+A_VALUES = (0.0, 0.007, 0.009, 0.015, 0.022)
+LSH_VALUES: tuple[float | None, ...] = (None, 0.8, 0.85, 0.9, 0.95)
+SEARCHES = ("descent", "grid")
+#: tolerance of the budget comparison (SR fractions come from a few dozen episodes; exact ties count)
+EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One point of the search space; ``aggressiveness == 0`` and ``lsh_threshold is None`` switch the
+    exit and cache mechanisms off entirely (no MuE/hashing overhead)."""
+
+    k: int
+    aggressiveness: float = 0.0
+    lsh_threshold: float | None = None
+
+    @property
+    def method(self) -> str:
+        parts = ["kext"]
+        if self.aggressiveness > 0:
+            parts.append("thresholds")
+        if self.lsh_threshold is not None:
+            parts.append("lsh")
+        return "+".join(parts)
+
+    @property
+    def label(self) -> str:
+        lsh = "off" if self.lsh_threshold is None else f"{self.lsh_threshold:g}"
+        return f"k={self.k},A={self.aggressiveness:g},lsh={lsh}"
+
+    def params(self, base: MethodParams | None = None) -> MethodParams:
+        """Harness parameters: ``base`` (default ``MethodParams()``) with this setting's knobs."""
+        base = base or MethodParams()
+        return replace(base, k=self.k, aggressiveness=self.aggressiveness,
+                       lsh_threshold=base.lsh_threshold if self.lsh_threshold is None else self.lsh_threshold)
+
+    def eval_flags(self) -> list[str]:
+        """The mechanism flags of ``avln eval`` for this setting (method plus its parameters)."""
+        flags = ["--methods", f"base,{self.method}", "--k", str(self.k)]
+        if self.aggressiveness > 0:
+            flags += ["--aggressiveness", repr(float(self.aggressiveness))]
+        if self.lsh_threshold is not None:
+            flags += ["--lsh-threshold", repr(float(self.lsh_threshold))]
+        return flags
+
+
+@dataclass(frozen=True)
+class Budget:
+    """SR may drop by at most ``max_drop`` below base: an absolute fraction (0.05 = 5 SR points) or,
+    with ``relative``, a fraction of base SR. SR values are percentages, as the harness reports them."""
+
+    base_sr: float
+    max_drop: float
+    relative: bool = False
+
+    def drop(self, sr: float) -> float:
+        if self.relative:
+            return (self.base_sr - sr) / self.base_sr if self.base_sr > 0 else 0.0
+        return (self.base_sr - sr) / 100.0
+
+    def within(self, sr: float) -> bool:
+        return self.drop(sr) <= self.max_drop + EPS
+
+    @property
+    def min_sr(self) -> float:
+        """Lowest SR (%) within budget."""
+        return self.base_sr * (1 - self.max_drop) if self.relative else self.base_sr - 100.0 * self.max_drop
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    world_dir: str
+    max_sr_drop: float = 0.05
+    relative: bool = False
+    split: str = "val_seen"
+    dataset: str = "r2r"
+    limit: int | None = None
+    checkpoint: str | None = None
+    seed: int = 0
+    search: str = "descent"
+    k_values: tuple[int, ...] = K_VALUES
+    a_values: tuple[float, ...] = A_VALUES
+    lsh_values: tuple[float | None, ...] = LSH_VALUES
+    max_rounds: int = 3
+    params: MethodParams = field(default_factory=MethodParams)
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.max_sr_drop, (int, float)) and 0.0 <= self.max_sr_drop <= 1.0):
+            raise ValueError(f"max SR drop is a fraction in [0, 1] (0.05 = 5 points), got {self.max_sr_drop!r}")
+        if self.limit is not None and self.limit < 1:
+            raise ValueError(f"limit must be a positive number of instructions, got {self.limit}")
+        if self.search not in SEARCHES:
+            raise ValueError(f"unknown search {self.search!r}; valid: {', '.join(SEARCHES)}")
+        if not self.k_values or any(k < 1 for k in self.k_values):
+            raise ValueError(f"k values must be >= 1, got {self.k_values}")
+        if not self.a_values or any(a < 0 for a in self.a_values):
+            raise ValueError(f"A values must be >= 0, got {self.a_values}")
+        if not self.lsh_values or any(t is not None and not 0 < t <= 1 for t in self.lsh_values):
+            raise ValueError(f"LSH thresholds must be in (0, 1] or off, got {self.lsh_values}")
+        if self.max_rounds < 1:
+            raise ValueError(f"max_rounds must be >= 1, got {self.max_rounds}")
+
+
+Measure = Callable[[Setting], dict]
+
+
+class Runs:
+    """Memoised measurements in the order they were made; ``measure`` returns a harness summary."""
+
+    def __init__(self, measure: Measure, budget: Budget):
+        self.measure, self.budget = measure, budget
+        self.records: dict[Setting, dict] = {}
+
+    def __call__(self, s: Setting, step: str) -> dict:
+        if s not in self.records:
+            summary = self.measure(s)
+            self.records[s] = {"setting": s, "step": step, "SR": summary["SR"], "GMACs": summary["GMACs"],
+                               "summary": summary, "within_budget": self.budget.within(summary["SR"])}
+        return self.records[s]
+
+    def cheapest(self, settings: Iterable[Setting]) -> Setting | None:
+        """Cheapest within-budget setting among ``settings`` (ties: higher SR, then first measured)."""
+        ok = [self.records[s] for s in settings if self.records[s]["within_budget"]]
+        if not ok:
+            return None
+        return min(ok, key=lambda r: (r["GMACs"], -r["SR"]))["setting"]
+
+
+def coordinate_descent(runs: Runs, k_values: Sequence[int], a_values: Sequence[float],
+                       lsh_values: Sequence[float | None], max_rounds: int = 3) -> Setting | None:
+    """Descend axis by axis (k, then A, then LSH) to the cheapest within-budget value; see module doc."""
+    current = Setting(max(k_values), 0.0 if 0.0 in a_values else min(a_values),
+                      None if None in lsh_values else max(lsh_values))
+    axes = (("k", k_values), ("aggressiveness", a_values), ("lsh_threshold", lsh_values))
+    for rnd in range(1, max_rounds + 1):
+        moved = False
+        for name, values in axes:
+            candidates = [replace(current, **{name: v}) for v in values]
+            for s in candidates:
+                runs(s, f"round {rnd}: {name}")
+            best = runs.cheapest(candidates)
+            if best is None:  # nothing on this axis is within budget (only possible before any move)
+                continue
+            moved |= best != current
+            current = best
+        if not moved:
+            break
+    return current if runs.records.get(current, {}).get("within_budget") else None
+
+
+def grid_search(runs: Runs, k_values: Sequence[int], a_values: Sequence[float],
+                lsh_values: Sequence[float | None]) -> None:
+    for k, a, t in itertools.product(k_values, a_values, lsh_values):
+        runs(Setting(k, a, t), "grid")
+
+
+def pareto(records: Sequence[dict]) -> list[dict]:
+    """Records no other record beats on both GMACs (lower) and SR (higher), cheapest first."""
+    front, best_sr = [], -math.inf
+    for r in sorted(records, key=lambda r: (r["GMACs"], -r["SR"])):
+        if r["SR"] > best_sr:
+            front.append(r)
+            best_sr = r["SR"]
+    return front
+
+
+def eval_command(cfg: CalibrationConfig, s: Setting) -> list[str]:
+    """``avln eval`` arguments that reproduce a setting's numbers (same world, split, limit, seed)."""
+    args = ["--world", str(cfg.world_dir), "--split", cfg.split]
+    if cfg.dataset != "r2r":
+        args += ["--dataset", cfg.dataset]
+    args += s.eval_flags()
+    if cfg.limit:
+        args += ["--limit", str(cfg.limit)]
+    if cfg.checkpoint:
+        args += ["--checkpoint", str(cfg.checkpoint)]
+    if cfg.seed:
+        args += ["--seed", str(cfg.seed)]
+    return args
+
+
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str], None] = _stderr,
+              evaluator: Evaluator | None = None) -> dict:
+    """Measure base, search, and return the report dict (``chosen`` is None when nothing fits)."""
+    if not Path(cfg.world_dir).is_dir():
+        raise FileNotFoundError(
+            f"world {cfg.world_dir} not found: build it with `avln world build --out {cfg.world_dir}`")
+    t0 = time.perf_counter()
+    ev = evaluator or Evaluator(EvalConfig(cfg.world_dir, split=cfg.split, dataset=cfg.dataset, methods=("base",),
+                                           params=cfg.params, limit=cfg.limit, use_bank=True,
+                                           checkpoint=cfg.checkpoint, seed=cfg.seed), progress=progress)
+    if ev.bank is None:
+        raise ValueError("calibration replays exits from the feature bank; pass an Evaluator with use_bank=True "
+                         "and no image transform")
+    n_grid = len(cfg.k_values) * len(cfg.a_values) * len(cfg.lsh_values)
+    log(f"calibrate: {len(ev.items)} instructions of {cfg.dataset}/{cfg.split}, {cfg.search} search "
+        f"(full grid: {n_grid} settings), bank mode")
+    bar = tqdm(desc="calibrate", unit="run", disable=not progress)
+    base, _ = ev.evaluate("base", cfg.params, online=False)
+    bar.update()
+    budget = Budget(base["SR"], cfg.max_sr_drop, cfg.relative)
+
+    def measure(s: Setting) -> dict:
+        bar.set_postfix_str(s.label)
+        summary, _ = ev.evaluate(s.method, s.params(cfg.params), online=False)
+        bar.update()
+        return summary
+
+    runs = Runs(measure, budget)
+    if cfg.search == "grid":
+        grid_search(runs, cfg.k_values, cfg.a_values, cfg.lsh_values)
+        endpoint = None
+    else:
+        endpoint = coordinate_descent(runs, cfg.k_values, cfg.a_values, cfg.lsh_values, cfg.max_rounds)
+    bar.close()
+    chosen = runs.cheapest(list(runs.records))
+    front = {id(r) for r in pareto(list(runs.records.values()))}
+    records = []
+    for r in runs.records.values():
+        s: Setting = r["setting"]
+        records.append({
+            "label": s.label, "k": s.k, "aggressiveness": s.aggressiveness, "lsh_threshold": s.lsh_threshold,
+            "method": s.method, "step": r["step"], "SR": r["SR"], "SPL": r["summary"]["SPL"], "GMACs": r["GMACs"],
+            "GMACs_reduction": base["GMACs"] / r["GMACs"] if r["GMACs"] else math.inf,
+            "SR_drop": budget.drop(r["SR"]), "within_budget": r["within_budget"], "pareto": id(r) in front,
+            "chosen": s == chosen, "summary": r["summary"],
+        })
+    report = {
+        "config": {**asdict(cfg), "params": asdict(cfg.params)},
+        "agent": ev.meta,
+        "episodes": len(ev.items),
+        "base": {"SR": base["SR"], "SPL": base["SPL"], "GMACs": base["GMACs"], "summary": base},
+        "budget": {"max_sr_drop": cfg.max_sr_drop, "relative": cfg.relative, "min_SR": budget.min_sr},
+        "search": {"name": cfg.search, "runs": len(records), "grid_size": n_grid,
+                   "descent_endpoint": None if endpoint is None else endpoint.label},
+        "records": records,
+        "chosen": None,
+        "seconds": time.perf_counter() - t0,
+    }
+    if chosen is not None:
+        rec = next(r for r in records if r["chosen"])
+        args = eval_command(cfg, chosen)
+        report["chosen"] = {**{k: v for k, v in rec.items() if k != "summary"}, "eval_args": args,
+                            "eval_command": shlex.join(["avln", "eval", *args])}
+    return report
+
+
+def markdown(report: dict) -> str:
+    """The chosen setting, then every setting tried (cheapest first); * = Pareto frontier."""
+    b, budget = report["base"], report["budget"]
+    kind = "relative" if budget["relative"] else "absolute"
+    search = report["search"]
+    lines = [f"# Calibration ({report['episodes']} instructions, {report['config']['split']}, "
+             f"{search['name']} search: {search['runs']} of {search['grid_size']} settings)",
+             "", f"base: SR {b['SR']:.1f}, {b['GMACs']:.2f} GMACs/trajectory; budget: {kind} SR drop <= "
+             f"{budget['max_sr_drop']:g} (SR >= {budget['min_SR']:.1f})", ""]
+    ch = report["chosen"]
+    if ch is None:
+        lines.append("**no setting within budget** (run base)")
+    else:
+        lines += [f"**chosen: {ch['label']}** ({ch['method']}): SR {ch['SR']:.1f}, {ch['GMACs']:.2f} GMACs "
+                  f"({ch['GMACs_reduction']:.2f}x less than base)", "", f"    {ch['eval_command']}"]
+    lines += ["", "| setting | method | SR | SPL | SR drop | GMACs | MACs red. | within | frontier |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for r in sorted(report["records"], key=lambda r: (r["GMACs"], -r["SR"])):
+        name = f"**{r['label']}**" if r["chosen"] else r["label"]
+        lines.append(f"| {name} | {r['method']} | {r['SR']:.1f} | {r['SPL']:.1f} | {r['SR_drop']:+.3f} | "
+                     f"{r['GMACs']:.2f} | {r['GMACs_reduction']:.2f}x | {'yes' if r['within_budget'] else 'no'} | "
+                     f"{'*' if r['pareto'] else ''} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(report: dict, out_png: str | Path) -> Path:
+    """GMACs vs SR of every setting tried, the frontier, the budget line, base and the chosen point."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.5, 4.5))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    recs = report["records"]
+    for ok, colour, name in ((False, "0.6", "over budget"), (True, "tab:blue", "within budget")):
+        pts = [r for r in recs if r["within_budget"] == ok]
+        if pts:
+            ax.scatter([r["GMACs"] for r in pts], [r["SR"] for r in pts], s=18, c=colour, label=name)
+    front = sorted((r for r in recs if r["pareto"]), key=lambda r: r["GMACs"])
+    ax.plot([r["GMACs"] for r in front], [r["SR"] for r in front], "-", c="tab:blue", lw=1, alpha=0.6, label="frontier")
+    b = report["base"]
+    ax.scatter([b["GMACs"]], [b["SR"]], marker="s", s=50, c="k", label="base")
+    ax.axhline(report["budget"]["min_SR"], ls="--", c="tab:red", lw=1, label="SR budget")
+    if report["chosen"]:
+        c = report["chosen"]
+        ax.scatter([c["GMACs"]], [c["SR"]], marker="*", s=220, facecolors="none", edgecolors="tab:red", lw=1.5,
+                   label=f"chosen {c['label']}")
+    ax.set_xlabel("GMACs per trajectory (paper convention)")
+    ax.set_ylabel("SR (%)")
+    ax.set_title(f"Calibration: {report['config']['split']} ({report['episodes']} instr.)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=130)
+    return out_png
+
+
+def write_calibration(report: dict, out_json: str | Path) -> dict[str, Path]:
+    """JSON + markdown table + GMACs-vs-SR plot beside it."""
+    out_json = Path(out_json)
+    out_json.parent.mkdir(parents=True, exist_ok=True)
+    out_json.write_text(json.dumps(report, indent=2, default=str))
+    md = out_json.with_suffix(".md")
+    md.write_text(markdown(report))
+    return {"json": out_json, "markdown": md, "plot": plot(report, out_json.with_suffix(".png"))}

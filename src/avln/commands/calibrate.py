@@ -1,0 +1,85 @@
+"""``avln calibrate``: the cheapest k / A / LSH setting within an SR budget (see :mod:`avln.calibrate`).
+
+Prints the chosen setting as ``avln eval`` flags; ``--json`` also writes the frontier (JSON, markdown, plot).
+Exit status 1 when no setting fits the budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+DEFAULT_WORLD = "worlds/default"
+#: the search space of :mod:`avln.calibrate` as argparse defaults (parsed by the types below; kept here so
+#: registering the command imports nothing heavy; tests check they match the module's constants)
+DEFAULT_K = "1..6"
+DEFAULT_A = "0,0.007,0.009,0.015,0.022"
+DEFAULT_LSH = "off,0.8,0.85,0.9,0.95"
+SEARCHES = ("descent", "grid")
+
+
+def _list(kind: type, allow_off: bool = False):
+    """argparse type for comma lists (ints also accept ranges 'a..b'; 'off' = None where allowed)."""
+
+    def parse(text: str) -> tuple:
+        out: list = []
+        try:
+            for part in (p.strip() for p in text.split(",")):
+                if not part:
+                    continue
+                if allow_off and part.lower() in ("off", "none"):
+                    out.append(None)
+                elif kind is int and ".." in part:
+                    lo, hi = part.split("..")
+                    out += list(range(int(lo), int(hi) + 1))
+                else:
+                    out.append(kind(part))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a comma list of {kind.__name__}s, got {text!r}") from None
+        if not out:
+            raise argparse.ArgumentTypeError(f"empty list {text!r}")
+        return tuple(out)
+
+    return parse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("calibrate", help="cheapest adaptive setting whose SR drop vs base is within a budget")
+    p.add_argument("--world", default=DEFAULT_WORLD, help="embedded world directory (avln world build)")
+    p.add_argument("--max-sr-drop", type=float, required=True,
+                   help="allowed SR drop vs base as a fraction: 0.05 = 5 SR points (or 5%% of base with --relative)")
+    p.add_argument("--relative", action="store_true", help="the drop is relative to base SR")
+    p.add_argument("--split", default="val_seen")
+    p.add_argument("--dataset", default="r2r", choices=["r2r", "r2r_back", "r2r_last"])
+    p.add_argument("--limit", type=int, default=None, help="first N instructions only")
+    p.add_argument("--checkpoint", default=None, help="reference checkpoint (default: the shipped one)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--search", choices=SEARCHES, default="descent",
+                   help="descent: coordinate descent k -> A -> LSH (default); grid: every combination")
+    p.add_argument("--k-values", type=_list(int), default=DEFAULT_K, help=f"k candidates (default {DEFAULT_K})")
+    p.add_argument("--a-values", type=_list(float), default=DEFAULT_A,
+                   help=f"A candidates; 0 = no early exit (default {DEFAULT_A})")
+    p.add_argument("--lsh-values", type=_list(float, allow_off=True), default=DEFAULT_LSH,
+                   help=f"LSH threshold candidates; off = no cache (default {DEFAULT_LSH})")
+    p.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md table, .png plot)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..calibrate import CalibrationConfig, calibrate, markdown, write_calibration
+
+    cfg = CalibrationConfig(world_dir=args.world, max_sr_drop=args.max_sr_drop, relative=args.relative,
+                            split=args.split, dataset=args.dataset, limit=args.limit, checkpoint=args.checkpoint,
+                            seed=args.seed, search=args.search, k_values=args.k_values, a_values=args.a_values,
+                            lsh_values=args.lsh_values)
+    report = calibrate(cfg, progress=not args.no_progress)
+    print(markdown(report))
+    if args.out:
+        paths = write_calibration(report, args.out)
+        print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
+    if report["chosen"] is None:
+        print("avln: no setting within the SR budget; base is the only option", file=sys.stderr)
+        return 1
+    print(report["chosen"]["eval_command"])
+    return 0

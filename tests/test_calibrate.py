@@ -1,0 +1,278 @@
+"""Calibration: the search on synthetic landscapes (where the optimum is known), then on a tiny embedded
+world with an untrained agent (budget respected on the runs made, cheapest of those within budget, the
+reported ``avln eval`` flags reproduce the numbers), and the CLI's errors."""
+
+import functools
+import itertools
+import json
+import os
+
+import pytest
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import avln.evaluation as evaluation
+from avln.calibrate import (
+    A_VALUES,
+    K_VALUES,
+    LSH_VALUES,
+    Budget,
+    CalibrationConfig,
+    Runs,
+    Setting,
+    calibrate,
+    coordinate_descent,
+    grid_search,
+    pareto,
+    write_calibration,
+)
+from avln.evaluation import EvalConfig, Evaluator, MethodParams
+
+BASE_SR, BASE_GMACS = 60.0, 100.0
+
+
+def _gmacs(s: Setting) -> float:
+    """Monotone cost: fewer views with small k, more exits with large A, more hits with a loose threshold."""
+    lsh = 1.0 if s.lsh_threshold is None else 0.4 + 0.6 * (s.lsh_threshold - 0.75) / 0.25
+    return BASE_GMACS * (0.1 + 0.15 * s.k) * (1 - 20 * s.aggressiveness) * lsh
+
+
+def _separable_sr(s: Setting) -> float:
+    loose = s.lsh_threshold is not None and s.lsh_threshold < 0.85
+    return BASE_SR - 10 * (s.k < 3) - 8 * (s.aggressiveness > 0.01) - 6 * loose
+
+
+def _coupled_sr(s: Setting) -> float:
+    """Small k is fine alone but not with aggressive exits: the axes interact."""
+    return BASE_SR - 12 * (s.k <= 2 and s.aggressiveness >= 0.009) - 3 * (s.lsh_threshold == 0.8)
+
+
+class FakeEvaluator:
+    """Duck-typed Evaluator: a synthetic SR/GMACs landscape, counting the runs it is asked for."""
+
+    def __init__(self, sr=_separable_sr, episodes: int = 10):
+        self.sr, self.items, self.meta, self.bank, self.calls = sr, [None] * episodes, {}, object(), []
+
+    def evaluate(self, name: str, params: MethodParams, online: bool):
+        assert not online
+        self.calls.append((name, params))
+        if name == "base":
+            return {"SR": BASE_SR, "SPL": BASE_SR / 2, "GMACs": BASE_GMACS}, []
+        s = Setting(params.k, params.aggressiveness if "thresholds" in name else 0.0,
+                    params.lsh_threshold if "lsh" in name else None)
+        assert s.method == name
+        return {"SR": self.sr(s), "SPL": self.sr(s) / 2, "GMACs": _gmacs(s)}, []
+
+
+def _brute_force(sr, budget: Budget) -> Setting:
+    grid = [Setting(k, a, t) for k, a, t in itertools.product(K_VALUES, A_VALUES, LSH_VALUES)]
+    return min((s for s in grid if budget.within(sr(s))), key=_gmacs)
+
+
+def test_budget_absolute_and_relative():
+    b = Budget(60.0, 0.05)
+    assert b.within(55.0) and not b.within(54.9) and b.min_sr == pytest.approx(55.0)
+    assert b.drop(50.0) == pytest.approx(0.10) and b.within(70.0)
+    r = Budget(60.0, 0.05, relative=True)
+    assert r.within(57.0) and not r.within(56.9) and r.min_sr == pytest.approx(57.0)
+    assert Budget(0.0, 0.0, relative=True).within(0.0)  # base never succeeds: nothing can drop
+
+
+@pytest.mark.parametrize("max_drop", [0.0, 0.05, 0.1, 0.2])
+def test_descent_finds_the_grid_optimum_on_a_separable_landscape(max_drop):
+    budget = Budget(BASE_SR, max_drop)
+    runs = Runs(lambda s: {"SR": _separable_sr(s), "GMACs": _gmacs(s)}, budget)
+    end = coordinate_descent(runs, K_VALUES, A_VALUES, LSH_VALUES)
+    assert end == runs.cheapest(list(runs.records)) == _brute_force(_separable_sr, budget)
+    assert len(runs.records) < 40  # vs 150 for the grid
+
+
+def test_search_never_picks_over_budget_and_picks_the_cheapest_it_measured():
+    for sr, max_drop, relative in itertools.product((_separable_sr, _coupled_sr), (0.0, 0.05, 0.1), (False, True)):
+        budget = Budget(BASE_SR, max_drop, relative)
+        runs = Runs(lambda s, sr=sr: {"SR": sr(s), "GMACs": _gmacs(s)}, budget)
+        coordinate_descent(runs, K_VALUES, A_VALUES, LSH_VALUES)
+        chosen = runs.cheapest(list(runs.records))
+        ok = [s for s, r in runs.records.items() if budget.within(r["SR"])]
+        assert budget.within(sr(chosen)) and _gmacs(chosen) == min(_gmacs(s) for s in ok)
+        grid = Runs(runs.measure, budget)
+        grid_search(grid, K_VALUES, A_VALUES, LSH_VALUES)
+        best = grid.cheapest(list(grid.records))
+        assert len(grid.records) == 150 and best == _brute_force(sr, budget)
+        assert _gmacs(best) <= _gmacs(chosen)
+
+
+def test_nothing_within_budget():
+    runs = Runs(lambda s: {"SR": 0.0, "GMACs": _gmacs(s)}, Budget(BASE_SR, 0.05))
+    assert coordinate_descent(runs, K_VALUES, A_VALUES, LSH_VALUES) is None
+    assert runs.cheapest(list(runs.records)) is None
+
+
+def test_calibrate_report_on_a_synthetic_landscape(tmp_path):
+    ev = FakeEvaluator(_coupled_sr)
+    report = calibrate(CalibrationConfig("/", max_sr_drop=0.05), progress=False, log=lambda m: None, evaluator=ev)
+    names = [(n, p) for n, p in ev.calls]
+    assert len(names) == len(set(names)) == report["search"]["runs"] + 1  # memoised; +1 for base
+    recs = report["records"]
+    ch = report["chosen"]
+    assert ch["within_budget"] and ch["SR"] >= report["budget"]["min_SR"] - 1e-9
+    assert ch["GMACs"] == min(r["GMACs"] for r in recs if r["within_budget"])
+    assert sum(r["chosen"] for r in recs) == 1 and ch["GMACs_reduction"] == pytest.approx(BASE_GMACS / ch["GMACs"])
+    front = pareto(recs)
+    assert all(r["pareto"] == (r in front) for r in recs)
+    assert all(not (o["GMACs"] <= f["GMACs"] and o["SR"] > f["SR"]) for f in front for o in recs)
+    assert ch["eval_command"].startswith("avln eval --world / --split val_seen --methods base,")
+    paths = write_calibration(report, tmp_path / "cal.json")
+    assert json.loads(paths["json"].read_text())["chosen"]["label"] == ch["label"]
+    assert f"**chosen: {ch['label']}**" in paths["markdown"].read_text()
+    assert paths["plot"].stat().st_size > 10_000
+
+
+def test_eval_flags_parse_back_to_the_setting():
+    import argparse
+
+    from avln.commands.eval import add_eval_arguments, build_config
+
+    for s in (Setting(3), Setting(1, 0.022), Setting(6, 0.0, 0.8), Setting(2, 0.009, 0.95)):
+        p = argparse.ArgumentParser()
+        add_eval_arguments(p)
+        cfg = build_config(p.parse_args(s.eval_flags()))
+        assert cfg.methods == ("base", s.method) and not cfg.sweeps
+        assert evaluation.method_config(s.method, cfg.params) == evaluation.method_config(s.method, s.params())
+
+
+def test_cli_defaults_are_the_module_search_space():
+    from avln.cli import build_parser
+
+    args = build_parser().parse_args(["calibrate", "--max-sr-drop", "0.05"])
+    assert (args.k_values, args.a_values, args.lsh_values) == (K_VALUES, A_VALUES, LSH_VALUES)
+    assert args.split == "val_seen" and args.search == "descent" and not args.relative
+
+
+# ----------------------------------------------------------------------------- on a tiny world
+
+LIMIT = 6  # instructions come three per path: six give two paths
+SPACE = dict(k_values=(1, 2, 4), a_values=(0.0, 0.009, 0.022), lsh_values=(None, 0.8, 0.9))
+
+
+@pytest.fixture(scope="module")
+def _fast_cpu():
+    """One torch thread (shared machine: oversubscription is ~20x slower) and one ViT-B/16 cost model per
+    module instead of one instantiated ViT-B/16 per Evaluator (identical numbers)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(evaluation, "_vitb16_cost", functools.lru_cache(maxsize=1)(evaluation._vitb16_cost))
+        yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def world(_fast_cpu, tmp_path_factory):
+    pytest.importorskip("mujoco")
+    from avln.world import WorldConfig, build_world
+
+    out = tmp_path_factory.mktemp("tiny_world")
+    build_world(WorldConfig.from_preset("tiny", seed=5), out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def checkpoint(world, tmp_path_factory):
+    """An untrained agent (tiny ViT) that walks and succeeds on some but not all instructions, so SR
+    budgets could bind: the first of a few init seeds that does so, else seed 0.
+    Seeds are probed by swapping the agent of one Evaluator (the bank depends on the ViT only)."""
+    from avln.agent.checkpoint import save_reference
+    from avln.agent.model import AgentConfig, NavAgent
+    from avln.agent.tokenizer import Tokenizer
+    from avln.datasets import load_dataset
+    from avln.models.vit import vit_tiny
+
+    torch.manual_seed(0)
+    vit = vit_tiny(img_size=32)
+    tok = Tokenizer.build([i.instruction for i in load_dataset("r2r", "train", world)], min_count=1)
+
+    def agent(seed: int) -> NavAgent:
+        torch.manual_seed(seed)
+        cfg = AgentConfig(vocab_size=len(tok), img_dim=192, hidden=32, heads=2, lang_layers=1, xmodal_layers=1)
+        return NavAgent(cfg, tok).eval()
+
+    path = tmp_path_factory.mktemp("ckpt") / "ref.pt"
+    save_reference(path, vit, agent(0), {"note": "untrained, for tests", "seed": 0}, fp16=False)
+    probe = Evaluator(EvalConfig(str(world), split="val_seen", limit=LIMIT, checkpoint=str(path)), progress=False)
+    for seed in range(1, 12):
+        probe.agent = agent(seed)
+        s, _ = probe.evaluate("base", MethodParams(), online=False)
+        if s["panoramas_per_trajectory"] > 2 and 0 < s["SR"] < 100:
+            save_reference(path, vit, probe.agent, {"note": "untrained, for tests", "seed": seed}, fp16=False)
+            break
+    return path
+
+
+@pytest.fixture(scope="module")
+def evaluator(world, checkpoint):
+    return Evaluator(EvalConfig(str(world), split="val_seen", limit=LIMIT, checkpoint=str(checkpoint)), progress=False)
+
+
+@pytest.mark.parametrize("max_drop", [0.0, 0.34])
+def test_calibrate_on_a_world_respects_the_budget(world, checkpoint, evaluator, max_drop):
+    kw = dict(world_dir=str(world), max_sr_drop=max_drop, limit=LIMIT, checkpoint=str(checkpoint), **SPACE)
+    report = calibrate(CalibrationConfig(**kw), progress=False, log=lambda m: None, evaluator=evaluator)
+    base_sr, recs = report["base"]["SR"], report["records"]
+    for r in recs:  # the verdict is the budget applied to the SR that run measured
+        assert r["within_budget"] == ((base_sr - r["SR"]) / 100 <= max_drop + 1e-9)
+    ok = [r for r in recs if r["within_budget"]]
+    ch = report["chosen"]
+    if ch is None:
+        assert not ok
+    else:
+        assert ch["within_budget"] and ch["GMACs"] == min(r["GMACs"] for r in ok)
+    grid = calibrate(CalibrationConfig(search="grid", **kw), progress=False, log=lambda m: None, evaluator=evaluator)
+    assert grid["search"]["runs"] == 27 > report["search"]["runs"]
+    by_label = {r["label"]: r for r in grid["records"]}
+    for r in recs:  # bank replay is deterministic: the same setting measures the same in both searches
+        assert (r["SR"], r["GMACs"]) == (by_label[r["label"]]["SR"], by_label[r["label"]]["GMACs"])
+    if ch is not None:  # the full grid can only do as well or better
+        assert grid["chosen"]["GMACs"] <= ch["GMACs"]
+
+
+def test_cli_end_to_end_and_reproducible_with_avln_eval(world, checkpoint, tmp_path, capsys):
+    from avln.cli import main
+
+    out = tmp_path / "cal.json"
+    rc = main(["calibrate", "--world", str(world), "--checkpoint", str(checkpoint), "--limit", str(LIMIT),
+               "--max-sr-drop", "0.05", "--k-values", "1,4", "--a-values", "0,0.022", "--lsh-values", "off,0.9",
+               "--json", str(out), "--no-progress"])
+    report = json.loads(out.read_text())
+    assert rc == (0 if report["chosen"] else 1)
+    assert out.with_suffix(".md").is_file() and out.with_suffix(".png").stat().st_size > 10_000
+    assert report["budget"] == {"max_sr_drop": 0.05, "relative": False, "min_SR": report["base"]["SR"] - 5.0}
+    if report["chosen"] is None:
+        return
+    ch = report["chosen"]
+    assert capsys.readouterr().out.strip().endswith(ch["eval_command"])
+    ev_out = tmp_path / "eval.json"
+    assert main(["eval", *ch["eval_args"], "--json", str(ev_out)]) == 0
+    base, chosen = json.loads(ev_out.read_text())["results"]
+    assert (base["SR"], base["GMACs"]) == (report["base"]["SR"], report["base"]["GMACs"])
+    assert (chosen["method"], chosen["SR"], chosen["GMACs"]) == (ch["method"], ch["SR"], ch["GMACs"])
+
+
+def test_cli_bad_arguments(world, checkpoint, tmp_path, capsys):
+    from avln.cli import main
+
+    common = ["calibrate", "--world", str(world), "--checkpoint", str(checkpoint)]
+    for extra, words in ((["--max-sr-drop", "5"], "fraction"), (["--max-sr-drop", "-0.1"], "fraction"),
+                         (["--max-sr-drop", "0.05", "--limit", "0"], "limit"),
+                         (["--max-sr-drop", "0.05", "--k-values", "0,2"], "k values"),
+                         (["--max-sr-drop", "0.05", "--lsh-values", "off,1.5"], "LSH thresholds"),
+                         (["--max-sr-drop", "0.05", "--a-values", "-0.01"], "A values")):
+        assert main(common + extra) == 2
+        assert words in capsys.readouterr().err
+    assert main(["calibrate", "--world", str(tmp_path / "nope"), "--max-sr-drop", "0.05"]) == 2
+    assert "avln world build" in capsys.readouterr().err
+    for extra in ([], ["--max-sr-drop", "0.05", "--a-values", "fast"], ["--max-sr-drop", "0.05", "--search", "random"]):
+        with pytest.raises(SystemExit) as exc:  # argparse: required flag, malformed list, unknown search
+            main(common + extra)
+        assert exc.value.code == 2
