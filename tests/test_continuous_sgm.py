@@ -267,3 +267,14 @@ def test_shipped_checkpoint_loads_with_its_metrics():
     for k in ("val_loss", "precision@1m", "recall@1m"):
         assert k in m.extra
     assert m(torch.zeros(1, 4, 24, 48)).shape == (1, 24, 48)
+
+
+def test_cli_wiring():
+    from avln.cli import build_parser
+
+    args = build_parser().parse_args(["train", "sgm", "--world", "w", "--epochs", "1", "--train-poses", "10"])
+    assert args.epochs == 1 and args.train_poses == 10 and callable(args.func)
+    from avln.continuous import evaluate
+
+    assert evaluate._methods("base,mue,kext") == ["base", "sgm", "sgm+lsh"]  # the discrete default list
+    assert evaluate._methods("sgm,random") == ["sgm", "random"]

@@ -1,10 +1,11 @@
-"""Imitation training of the continuous agent's policy (cheap: one oracle rollout per path).
+"""Imitation training of the continuous agent's policy (cheap: oracle rollouts per path).
 
 An oracle walks every training path in the continuous world: at each decision the SGM proposes subgoals,
 their views are rendered and encoded by the (frozen) CNN, and the label is the subgoal with the smallest
 geodesic distance to the goal -- or STOP when the agent is within ``stop_radius`` of the goal or no
 subgoal gets it ``min_progress`` closer. With probability ``explore`` the oracle walks to a random subgoal
-instead (the label stays the best one), so the policy also sees off-path states. All instructions of a
+instead (the label stays the best one), so the policy also sees off-path states; a second rollout per
+path explores more. All instructions of a
 path share its rollout. The policy is then trained with cross-entropy over the recorded decisions,
 carrying its recurrent state along each rollout (teacher forcing).
 """
@@ -41,7 +42,9 @@ class ImitationConfig:
     stop_radius: float = 1.0
     min_progress: float = 0.5
     explore: float = 0.2
-    epochs: int = 30
+    rollouts_per_path: int = 2  # the first with ``explore``, the others with ``explore_more``
+    explore_more: float = 0.5
+    epochs: int = 25
     batch_size: int = 16
     lr: float = 1e-3
     seed: int = 0
@@ -65,7 +68,8 @@ def oracle_rollouts(agent: ContinuousAgent, world_dir, split: str, cfg: Imitatio
     env = open_env(world_dir, agent.config.view_size)
     encoder = make_encoder("sgm", agent.backbone)
     out = []
-    for eps in tqdm(paths, desc="oracle rollouts", unit="path", disable=not progress):
+    jobs = [(eps, cfg.explore if rep == 0 else cfg.explore_more) for rep in range(cfg.rollouts_per_path) for eps in paths]
+    for eps, explore in tqdm(jobs, desc="oracle rollouts", unit="rollout", disable=not progress):
         ep = eps[0]
         env.reset(ep)
         r = Rollout([e.instruction for e in eps], [], [], [])
@@ -81,7 +85,7 @@ def oracle_rollouts(agent: ContinuousAgent, world_dir, split: str, cfg: Imitatio
             r.labels.append(0 if stop else best + 1)
             if stop:
                 break
-            go = int(rng.integers(len(targets))) if rng.random() < cfg.explore else best
+            go = int(rng.integers(len(targets))) if rng.random() < explore else best
             go_to(env, targets[go], agent.config.max_actions)
         out.append(r)
     env.close()
@@ -152,6 +156,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=str(DEFAULT_AGENT_CHECKPOINT))
     parser.add_argument("--paths", type=int, default=None, help="first N training paths only")
     parser.add_argument("--epochs", type=int, default=d.epochs)
+    parser.add_argument("--rollouts-per-path", type=int, default=d.rollouts_per_path)
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--cnn-epochs", type=int, default=2, help="CNN pretraining on view labels (0: random frozen CNN)")
     parser.add_argument("--threads", type=int, default=1)
@@ -161,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     t0 = time.perf_counter()
-    cfg = ImitationConfig(epochs=args.epochs, seed=args.seed)
+    cfg = ImitationConfig(epochs=args.epochs, seed=args.seed, rollouts_per_path=args.rollouts_per_path)
     acfg = AgentConfig()
     cnn = ResNet(acfg.cnn).eval()
     cnn_info = {"pretrained": False}
