@@ -287,3 +287,16 @@ def test_label_specs_and_pretrain_steps():
     bank = extract_features(vit, store, [("s", "a")], layers=(6,))
     assert bank.data.shape == (1, 2, NUM_VIEWS, 192) and bank.layers == (6, 12)
     assert bank("s", "a").shape == (NUM_VIEWS, 192)
+
+
+def test_api_rollouts_match_batched_evaluation(world):
+    """The harness path (start/act, one episode at a time) and the batched training evaluation agree."""
+    from avln.agent.evaluate import evaluate_api
+
+    conn, bank, items = world
+    agent = tiny_agent(items).eval()
+    batched = evaluate(agent, items[:12], conn, bank, batch_size=5)
+    api = evaluate_api(agent, items[:12], conn, bank)
+    assert batched["steps"] > 1  # the untrained policy moves, so the comparison is not trivial
+    for k in ("success", "nav_error", "steps", "path_length"):
+        assert api[k] == pytest.approx(batched[k], abs=1e-5)
