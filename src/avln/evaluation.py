@@ -9,6 +9,7 @@ Data flows one way: dataset item -> environment (graph) -> panorama images (stor
 
 from __future__ import annotations
 
+import copy
 import itertools
 import json
 import math
@@ -29,7 +30,7 @@ from .mechanisms.early_exit import ExitConfig
 from .mechanisms.kext import KExtConfig
 from .mechanisms.lsh import LSHConfig
 from .metrics import PERCENT_METRICS, aggregate, episode_metrics
-from .models.vit import vit_base_patch16_224
+from .models.vit import VIT_B16_CONFIG
 
 MECHANISMS = ("kext", "thresholds", "lsh", "mue")
 PAPER_METHODS = ("base", "mue", "kext", "kext+lsh", "kext+thresholds", "all")
@@ -144,7 +145,7 @@ class EpisodeLog:
 
 
 def _vitb16_cost() -> ViTCost:
-    return ViTCost.from_config(vit_base_patch16_224().cfg)
+    return ViTCost.from_config(VIT_B16_CONFIG)
 
 
 def run_episode(item, graph, store_panorama: Callable[[str, str], np.ndarray], encoder: AdaptivePanoramaEncoder,
@@ -246,6 +247,15 @@ class Evaluator:
         self.b16 = _vitb16_cost()
         self._graphs: dict[str, object] = {}
         self._panos: dict[tuple[str, str], np.ndarray] = {}
+
+    def with_transform(self, transform: ImageTransform | None) -> "Evaluator":
+        """An evaluator for another image condition sharing this one's world, models and panorama cache
+        (panoramas are cached before the transform). The bank holds clean features, so any transform drops it."""
+        ev = copy.copy(self)
+        ev.transform = transform
+        if transform is not None:
+            ev.bank = None
+        return ev
 
     def graph(self, scan: str):
         if scan not in self._graphs:

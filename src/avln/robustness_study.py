@@ -16,7 +16,6 @@ Everything here returns plain dicts; ``avln robustness`` only parses arguments a
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 import sys
@@ -167,18 +166,9 @@ def planned_runs(cfg: StudyConfig) -> list[tuple[Condition, str]]:
 
 
 def derived_evaluator(proto: Evaluator, transform: ImageTransform | None) -> Evaluator:
-    """An Evaluator for another image condition that shares ``proto``'s loaded world, agent and caches.
-
-    Why not a fresh ``Evaluator``: its constructor instantiates a full ViT-B/16 for a cost model and
-    re-reads the checkpoint (~10 s each on a CPU), once per condition. Clean panoramas are cached
-    before the transform is applied, so sharing that cache is safe; the bank is dropped for any
-    transform because it holds clean features.
-    """
-    ev = copy.copy(proto)
-    ev.transform = transform
-    if transform is not None:
-        ev.bank = None
-    return ev
+    """An Evaluator for another image condition that shares ``proto``'s loaded world, agent and caches
+    (a fresh one would re-read the checkpoint once per condition)."""
+    return proto.with_transform(transform)
 
 
 def _probe_seconds(ev: Evaluator, transforms: list[ImageTransform | None]) -> tuple[float, list[float]]:

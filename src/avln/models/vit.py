@@ -13,7 +13,7 @@ threshold leave the batch, so later blocks run on fewer rows.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -221,9 +221,13 @@ def vit_small_patch16_224(**kw) -> VisionTransformer:
     return VisionTransformer(ViTConfig(img_size=224, embed_dim=384, depth=12, num_heads=6, **kw))
 
 
+#: HAMT's visual encoder; also the yardstick for B/16-equivalent compute.
+VIT_B16_CONFIG = ViTConfig(img_size=224, embed_dim=768, depth=12, num_heads=12)
+
+
 def vit_base_patch16_224(**kw) -> VisionTransformer:
     """ViT-B/16 at 224 px, HAMT's visual encoder."""
-    return VisionTransformer(ViTConfig(img_size=224, embed_dim=768, depth=12, num_heads=12, **kw))
+    return VisionTransformer(replace(VIT_B16_CONFIG, **kw))
 
 
 MODELS = {"vit-tiny": vit_tiny, "vit-small": vit_small_patch16_224, "vit-b16": vit_base_patch16_224}
