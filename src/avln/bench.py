@@ -113,7 +113,9 @@ def run_bench(cfg: BenchConfig, progress: bool = True) -> BenchResult:
     torch.manual_seed(cfg.seed)
     model = create_model(cfg.model)
     if cfg.weights:
-        model.load_state_dict(torch.load(cfg.weights, map_location="cpu"), strict=False)
+        state = torch.load(cfg.weights, map_location="cpu", weights_only=False)
+        state = state.get("vit", state)  # a reference checkpoint, or a plain timm-layout state dict
+        model.load_state_dict({k: v.float() for k, v in state.items()})
     model.eval()
     cost = ViTCost.from_config(model.cfg)
     size = model.cfg.img_size
