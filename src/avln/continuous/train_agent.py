@@ -6,7 +6,8 @@ geodesic distance to the goal -- or STOP when the agent is within ``stop_radius`
 subgoal gets it ``min_progress`` closer. With probability ``explore`` the oracle walks to a random subgoal
 instead (the label stays the best one), so the policy also sees off-path states; a second rollout per
 path explores more. All instructions of a
-path share its rollout. The policy is then trained with cross-entropy over the recorded decisions,
+path share its rollouts. Then (DAgger) the trained policy itself walks each path once, the teacher labels
+the states it reaches, and training continues on all rollouts. The policy is then trained with cross-entropy over the recorded decisions,
 carrying its recurrent state along each rollout (teacher forcing).
 """
 
@@ -43,6 +44,8 @@ class ImitationConfig:
     min_progress: float = 0.5
     explore: float = 0.2
     rollouts_per_path: int = 2  # the first with ``explore``, the others with ``explore_more``
+    dagger_rounds: int = 1  # student rollouts + continued training, after the teacher-forced training
+    dagger_epochs: int = 10
     explore_more: float = 0.5
     epochs: int = 25
     batch_size: int = 16
@@ -59,8 +62,11 @@ class Rollout:
 
 
 def oracle_rollouts(agent: ContinuousAgent, world_dir, split: str, cfg: ImitationConfig, limit: int | None = None,
-                    progress: bool = True) -> list[Rollout]:
-    rng = np.random.default_rng(cfg.seed)
+                    progress: bool = True, student: bool = False) -> list[Rollout]:
+    """Teacher-labelled rollouts. ``student=False``: the teacher walks (``rollouts_per_path`` per path, all
+    instructions share them). ``student=True`` (DAgger): the agent's current policy walks one random
+    instruction per path, and stops when it chooses to; every visited state gets the teacher's label."""
+    rng = np.random.default_rng(cfg.seed + (7 if student else 0))
     by_path: dict[str, list[Episode]] = defaultdict(list)
     for ep in load_episodes(world_dir, split):
         by_path[ep.episode_id.rsplit("_", 1)[0]].append(ep)
@@ -68,11 +74,14 @@ def oracle_rollouts(agent: ContinuousAgent, world_dir, split: str, cfg: Imitatio
     env = open_env(world_dir, agent.config.view_size)
     encoder = make_encoder("sgm", agent.backbone)
     out = []
-    jobs = [(eps, cfg.explore if rep == 0 else cfg.explore_more) for rep in range(cfg.rollouts_per_path) for eps in paths]
-    for eps, explore in tqdm(jobs, desc="oracle rollouts", unit="rollout", disable=not progress):
-        ep = eps[0]
+    reps = 1 if student else cfg.rollouts_per_path
+    jobs = [(eps, cfg.explore if rep == 0 else cfg.explore_more) for rep in range(reps) for eps in paths]
+    agent.policy.eval()
+    for eps, explore in tqdm(jobs, desc="student rollouts" if student else "oracle rollouts", unit="rollout", disable=not progress):
+        ep = eps[int(rng.integers(len(eps)))] if student else eps[0]
         env.reset(ep)
-        r = Rollout([e.instruction for e in eps], [], [], [])
+        r = Rollout([ep.instruction] if student else [e.instruction for e in eps], [], [], [])
+        text, state = agent.encode_text(ep.instruction), agent.policy.initial_state(1)
         for step in range(agent.config.max_decisions):
             dec = agent.observe(env, encoder, step)
             d0 = env.geodesic_to_goal()
@@ -83,9 +92,20 @@ def oracle_rollouts(agent: ContinuousAgent, world_dir, split: str, cfg: Imitatio
             r.feats.append(dec.features)
             r.geos.append(dec.geo)
             r.labels.append(0 if stop else best + 1)
-            if stop:
-                break
-            go = int(rng.integers(len(targets))) if rng.random() < explore else best
+            if student:
+                if not targets:
+                    break
+                with torch.no_grad():
+                    logits, state = agent.policy(text, state, dec.features[None], dec.geo[None],
+                                                 torch.ones(1, len(targets), dtype=torch.bool), step)
+                choice = int(logits[0].argmax())
+                if choice == 0:
+                    break
+                go = choice - 1
+            else:
+                if stop:
+                    break
+                go = int(rng.integers(len(targets))) if rng.random() < explore else best
             go_to(env, targets[go], agent.config.max_actions)
         out.append(r)
     env.close()
@@ -107,16 +127,20 @@ def _batch(rollouts: list[Rollout], t: int, dim: int):
 
 
 def train_policy(rollouts: list[Rollout], tokenizer: Tokenizer, visual_dim: int, cfg: ImitationConfig,
-                 max_text: int = 80, progress: bool = True) -> tuple[CrossModalPolicy, list[float]]:
+                 max_text: int = 80, progress: bool = True, policy: CrossModalPolicy | None = None,
+                 epochs: int | None = None) -> tuple[CrossModalPolicy, list[float]]:
+    """Cross-entropy on the recorded decisions; continues training ``policy`` when given."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    policy = CrossModalPolicy(PolicyConfig(len(tokenizer), visual_dim, max_text=max_text))
+    policy = policy or CrossModalPolicy(PolicyConfig(len(tokenizer), visual_dim, max_text=max_text))
+    epochs = cfg.epochs if epochs is None else epochs
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=1e-2)
     n_batches = math.ceil(len(rollouts) / cfg.batch_size)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.epochs * n_batches, pct_start=0.1)
+    total = epochs * n_batches
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=total, pct_start=0.1) if total >= 20 else None
     losses = []
-    bar = tqdm(total=cfg.epochs * n_batches, desc="policy", unit="batch", disable=not progress)
-    for _ in range(cfg.epochs):
+    bar = tqdm(total=epochs * n_batches, desc="policy", unit="batch", disable=not progress)
+    for _ in range(epochs):
         policy.train()
         order = rng.permutation(len(rollouts))
         epoch_loss = []
@@ -140,7 +164,8 @@ def train_policy(rollouts: list[Rollout], tokenizer: Tokenizer, visual_dim: int,
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
             opt.step()
-            sched.step()
+            if sched is not None:
+                sched.step()
             epoch_loss.append(loss.item())
             bar.update(1)
             bar.set_postfix(loss=f"{loss.item():.3f}")
@@ -157,6 +182,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--paths", type=int, default=None, help="first N training paths only")
     parser.add_argument("--epochs", type=int, default=d.epochs)
     parser.add_argument("--rollouts-per-path", type=int, default=d.rollouts_per_path)
+    parser.add_argument("--dagger-rounds", type=int, default=d.dagger_rounds)
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--cnn-epochs", type=int, default=2, help="CNN pretraining on view labels (0: random frozen CNN)")
     parser.add_argument("--threads", type=int, default=1)
@@ -166,7 +192,8 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     t0 = time.perf_counter()
-    cfg = ImitationConfig(epochs=args.epochs, seed=args.seed, rollouts_per_path=args.rollouts_per_path)
+    cfg = ImitationConfig(epochs=args.epochs, seed=args.seed, rollouts_per_path=args.rollouts_per_path,
+                          dagger_rounds=args.dagger_rounds)
     acfg = AgentConfig()
     cnn = ResNet(acfg.cnn).eval()
     cnn_info = {"pretrained": False}
@@ -177,11 +204,16 @@ def run(args: argparse.Namespace) -> int:
     tok = Tokenizer.build([e.instruction for e in train_eps], min_count=2)
     agent = ContinuousAgent(load_sgm(args.sgm), cnn, CrossModalPolicy(PolicyConfig(len(tok), cnn.feature_dim)), tok, acfg)
     rollouts = oracle_rollouts(agent, args.world, "train", cfg, args.paths)
-    labels = [l for r in rollouts for l in r.labels]
     t_data = time.perf_counter() - t0
     policy, losses = train_policy(rollouts, tok, cnn.feature_dim, cfg, acfg.max_text)
     agent.policy = policy
-    extra = {"train_paths": len(rollouts), "decisions": len(labels), "stop_fraction": float(np.mean(np.array(labels) == 0)),
+    for _ in range(cfg.dagger_rounds):
+        rollouts += oracle_rollouts(agent, args.world, "train", cfg, args.paths, student=True)
+        policy, more = train_policy(rollouts, tok, cnn.feature_dim, cfg, acfg.max_text, policy=policy, epochs=cfg.dagger_epochs)
+        losses += more
+        agent.policy = policy
+    labels = [l for r in rollouts for l in r.labels]
+    extra = {"rollouts": len(rollouts), "decisions": len(labels), "stop_fraction": float(np.mean(np.array(labels) == 0)),
              "losses": losses, "data_seconds": round(t_data, 1), "seconds": round(time.perf_counter() - t0, 1),
              "imitation": asdict(cfg), "world": str(args.world), "cnn": cnn_info}
     out = Path(args.out)
