@@ -35,6 +35,9 @@ class PretrainConfig:
     #: cheaper on CPU); the rest at full resolution. 0 disables.
     low_res: int = 64
     low_res_fraction: float = 0.6
+    #: stage 2: more full-resolution steps with a fresh optimiser (0 = none)
+    finetune_steps: int = 0
+    finetune_lr: float = 5e-4
     batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 0.05
@@ -171,40 +174,21 @@ def forward_with_exits(vit: VisionTransformer, x: Tensor, layers: Sequence[int])
     return out
 
 
-def pretrain(store: PanoramaSource, vps: Sequence[tuple[str, str]], cfg: PretrainConfig,
-             specs: Sequence[LabelSpec] | None = None, log=print) -> tuple[VisionTransformer, LabelHeads, dict]:
-    """Train a ViT-Tiny on ``vps``' views; returns the model, its label heads and a summary dict."""
-    torch.manual_seed(cfg.seed)
-    rng = random.Random(cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    if specs is None:
-        sample = [store.labels(*vp) for vp in rng.sample(list(vps), min(len(vps), 256))]
-        specs = infer_label_specs(sample)
-        # a sample may miss the rarest room type: take the class count from the store when it says
-        n_rooms = len(getattr(store, "room_types", ()))
-        specs = [replace(s, size=max(s.size, n_rooms)) if s.name == "room" and s.kind == "class" else s
-                 for s in specs]
-    if not specs:
-        raise ValueError("the panorama store gives no per-view numeric labels to pretrain on")
-    head_specs = [*specs, LabelSpec(THUMBNAIL, "vector", 3 * THUMB * THUMB)] if cfg.thumbnail else list(specs)
-    log("pretraining targets: " + ", ".join(f"{s.name}({s.kind},{s.size})" for s in head_specs))
-    vit = vit_tiny(img_size=cfg.img_size)
-    heads = LabelHeads(vit.embed_dim, head_specs)
+def _optimise(vit: VisionTransformer, heads: LabelHeads, batches, gen: torch.Generator, cfg: PretrainConfig,
+              steps: int, lr_fn, low_res_steps: int, desc: str) -> tuple[list[dict], float | None]:
+    """One optimisation stage (fresh AdamW) over ``steps`` batches; returns loss history and final loss."""
     params = list(vit.parameters()) + list(heads.parameters())
-    decay = [p for p in params if p.ndim >= 2]
-    no_decay = [p for p in params if p.ndim < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
-    batches = view_batches(store, vps, specs, cfg, rng)
+    opt = torch.optim.AdamW([{"params": [p for p in params if p.ndim >= 2], "weight_decay": cfg.weight_decay},
+                             {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}], lr=lr_fn(0))
     deep = [l for l in cfg.deep_supervision if 1 <= l < vit.depth]
-    t0, history, smooth = time.time(), [], None
-    low_res_steps = int(round(cfg.low_res_fraction * cfg.steps)) if cfg.low_res else 0
+    history, smooth = [], None
     vit.train()
-    bar = tqdm(range(cfg.steps), desc="pretrain vit", unit="step", dynamic_ncols=True)
+    heads.train()
+    bar = tqdm(range(steps), desc=desc, unit="step", dynamic_ncols=True)
     for step in bar:
         images, targets = next(batches)
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, cfg)
+            g["lr"] = lr_fn(step)
         geo = augment_geometry(images.permute(0, 3, 1, 2).float().div_(255.0), gen)
         if step < low_res_steps:
             geo = F.interpolate(geo, size=(cfg.low_res, cfg.low_res), mode="bilinear", antialias=True,
@@ -222,14 +206,67 @@ def pretrain(store: PanoramaSource, vps: Sequence[tuple[str, str]], cfg: Pretrai
         opt.step()
         lv = float(loss.detach())
         smooth = lv if smooth is None else 0.98 * smooth + 0.02 * lv
-        if step % 50 == 0 or step == cfg.steps - 1:
+        if step % 50 == 0 or step == steps - 1:
             history.append({"step": step, "loss": smooth, **parts})
             bar.set_postfix(loss=f"{smooth:.3f}", px=int(x.shape[-1]))
-    summary = {"config": asdict(cfg), "targets": [s.to_dict() for s in head_specs], "history": history,
-               "final_loss": smooth, "wall_s": time.time() - t0, "views_seen": cfg.steps * cfg.batch_size}
     vit.eval()
     heads.eval()
+    return history, smooth
+
+
+def pretrain(store: PanoramaSource, vps: Sequence[tuple[str, str]], cfg: PretrainConfig,
+             specs: Sequence[LabelSpec] | None = None, log=print) -> tuple[VisionTransformer, LabelHeads, dict]:
+    """Stage 1 (mixed resolution) then, if ``cfg.finetune_steps``, stage 2 (full resolution, see
+    :func:`finetune`). Returns the model, its label heads and a summary dict."""
+    torch.manual_seed(cfg.seed)
+    rng = random.Random(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    if specs is None:
+        sample = [store.labels(*vp) for vp in rng.sample(list(vps), min(len(vps), 256))]
+        specs = infer_label_specs(sample)
+        # a sample may miss the rarest room type: take the class count from the store when it says
+        n_rooms = len(getattr(store, "room_types", ()))
+        specs = [replace(s, size=max(s.size, n_rooms)) if s.name == "room" and s.kind == "class" else s
+                 for s in specs]
+    if not specs:
+        raise ValueError("the panorama store gives no per-view numeric labels to pretrain on")
+    head_specs = [*specs, LabelSpec(THUMBNAIL, "vector", 3 * THUMB * THUMB)] if cfg.thumbnail else list(specs)
+    log("pretraining targets: " + ", ".join(f"{s.name}({s.kind},{s.size})" for s in head_specs))
+    vit = vit_tiny(img_size=cfg.img_size)
+    heads = LabelHeads(vit.embed_dim, head_specs)
+    t0 = time.time()
+    low_res_steps = int(round(cfg.low_res_fraction * cfg.steps)) if cfg.low_res else 0
+    history, smooth = _optimise(vit, heads, view_batches(store, vps, specs, cfg, rng), gen, cfg, cfg.steps,
+                                lambda i: lr_at(i, cfg), low_res_steps, "pretrain vit")
+    summary = {"config": asdict(cfg), "targets": [s.to_dict() for s in head_specs], "history": history,
+               "final_loss": smooth, "stage1_wall_s": time.time() - t0, "wall_s": time.time() - t0,
+               "views_seen": cfg.steps * cfg.batch_size}
+    if cfg.finetune_steps:
+        finetune(vit, heads, store, vps, cfg, summary)
     return vit, heads, summary
+
+
+def finetune(vit: VisionTransformer, heads: LabelHeads, store: PanoramaSource, vps: Sequence[tuple[str, str]],
+             cfg: PretrainConfig, summary: dict) -> None:
+    """Stage 2: ``finetune_steps`` more steps at full resolution with a fresh optimiser and its own seed
+    (seed + 1), so resuming from a saved stage-1 model gives exactly the same result as one long run."""
+    rng = random.Random(cfg.seed + 1)
+    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    torch.manual_seed(cfg.seed + 1)
+    specs = [s for s in heads.specs if s.name != THUMBNAIL]
+    t0 = time.time()
+    warm = min(50, cfg.finetune_steps // 5)
+
+    def lr_fn(i: int) -> float:
+        if i < warm:
+            return cfg.finetune_lr * (i + 1) / warm
+        return cfg.finetune_lr * 0.5 * (1 + math.cos(math.pi * (i - warm) / max(1, cfg.finetune_steps - warm)))
+
+    history, smooth = _optimise(vit, heads, view_batches(store, vps, specs, cfg, rng), gen, cfg,
+                                cfg.finetune_steps, lr_fn, 0, "finetune vit")
+    summary.update({"finetune_history": history, "final_loss": smooth, "stage2_wall_s": time.time() - t0,
+                    "wall_s": summary.get("stage1_wall_s", 0.0) + time.time() - t0,
+                    "views_seen": (cfg.steps + cfg.finetune_steps) * cfg.batch_size, "config": asdict(cfg)})
 
 
 @torch.no_grad()
@@ -258,6 +295,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=d.lr)
     parser.add_argument("--low-res", type=int, default=d.low_res, help="px of the cheap first phase (0: off)")
     parser.add_argument("--low-res-fraction", type=float, default=d.low_res_fraction)
+    parser.add_argument("--finetune-steps", type=int, default=d.finetune_steps,
+                        help="stage 2: extra full-resolution steps (fresh optimiser, seed + 1)")
+    parser.add_argument("--finetune-lr", type=float, default=d.finetune_lr)
+    parser.add_argument("--resume-stage1", action="store_true",
+                        help="reuse OUT/vit_stage1.pt if its stage-1 config matches, and run stage 2 only")
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--threads", type=int, default=d.threads, help="torch threads (results are seeded per "
                         "thread count)")
@@ -265,7 +307,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> PretrainConfig:
     return PretrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                          threads=args.threads, low_res=args.low_res, low_res_fraction=args.low_res_fraction)
+                          threads=args.threads, low_res=args.low_res, low_res_fraction=args.low_res_fraction,
+                          finetune_steps=args.finetune_steps, finetune_lr=args.finetune_lr)
 
 
 def train_scans(world_dir: str | Path) -> list[str]:
@@ -280,7 +323,31 @@ def run(args: argparse.Namespace) -> int:
     store = open_store(args.world)
     vps = scan_viewpoints(args.world, train_scans(args.world))
     print(f"pretraining on {len(vps)} train-house viewpoints ({len(vps) * 36} views)")
-    vit, heads, summary = pretrain(store, vps, cfg)
+    stage1 = out / "vit_stage1.pt"
+    stage1_cfg = {k: v for k, v in asdict(cfg).items() if k not in ("finetune_steps", "finetune_lr")}
+    resumed = False
+    if getattr(args, "resume_stage1", False) and stage1.is_file():
+        state = torch.load(stage1, map_location="cpu", weights_only=False)
+        saved = json.loads(json.dumps({k: v for k, v in state["summary"]["config"].items() if k in stage1_cfg}))
+        if saved == json.loads(json.dumps(stage1_cfg)):
+            vit = vit_tiny(img_size=cfg.img_size)
+            vit.load_state_dict(state["vit"])
+            heads = LabelHeads(vit.embed_dim, [LabelSpec(**t) for t in state["summary"]["targets"]])
+            heads.load_state_dict(state["heads"])
+            summary = dict(state["summary"])
+            print(f"resuming from stage 1 in {stage1}")
+            if cfg.finetune_steps:
+                finetune(vit, heads, store, vps, cfg, summary)
+            resumed = True
+        else:
+            print(f"{stage1} was trained with another stage-1 config; training from scratch")
+    if not resumed:
+        stage2_steps = cfg.finetune_steps
+        vit, heads, summary = pretrain(store, vps, replace(cfg, finetune_steps=0))
+        torch.save({"vit": vit.state_dict(), "heads": heads.state_dict(), "summary": summary}, stage1)
+        if stage2_steps:
+            finetune(vit, heads, store, vps, cfg, summary)
+    summary["config"] = asdict(cfg)
     torch.save({"vit": vit.state_dict(), "heads": heads.state_dict(), "summary": summary}, out / "vit.pt")
     (out / "vit_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {out / 'vit.pt'} ({summary['wall_s']:.0f} s, final loss {summary['final_loss']:.3f})")

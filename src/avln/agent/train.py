@@ -45,9 +45,9 @@ class AgentTrainConfig:
     dropout: float = 0.1
     min_word_count: int = 2
     batch_size: int = 32
-    teacher_iters: int = 400
-    mixed_iters: int = 600  # teacher + student forcing
-    lr: float = 5e-4
+    teacher_iters: int = 800
+    mixed_iters: int = 700  # teacher + student forcing
+    lr: float = 8e-4
     weight_decay: float = 0.01
     warmup: int = 100
     label_smoothing: float = 0.05
@@ -57,7 +57,7 @@ class AgentTrainConfig:
     p_random_drop: float = 0.15  # sample zeroes a random fraction (<= 60%) of non-navigable views
     p_exit: float = 0.3  # sample replaces non-navigable views by intermediate-block features
     aug_paths: int = 150  # generated paths per train house on top of R2R_train (see augment.py)
-    eval_every: int = 300
+    eval_every: int = 500
     eval_items: int = 400  # per split during training (0 = all)
     seed: int = 0
     threads: int = 1
@@ -405,9 +405,18 @@ def run(args: argparse.Namespace, vit_summary: dict | None = None) -> int:
     agent, summary = train_agent(train_items, conn, bank, cfg, val)
     final = {s: evaluate(agent, v, conn, bank, desc=f"eval {s}") for s, v in val.items()}
     print(json.dumps({s: {k: round(x, 4) for k, x in r.items()} for s, r in final.items()}, indent=1))
+    import hashlib
+    import sys
+
+    world_json = Path(args.world) / "world.json"
     meta = {
         "trained_with": "avln train all" if vit_summary is not None else "avln train agent",
+        "command": "avln " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("avln") else None,
         "world": str(args.world),
+        "world_json_sha256": hashlib.sha256(world_json.read_bytes()).hexdigest() if world_json.is_file() else None,
+        "torch": torch.__version__,
+        "threads": cfg.threads,
+        "fp16_weights": True,
         "seed": cfg.seed,
         "vit_pretraining": {k: v for k, v in (vit_summary or vsum).items() if k != "history"},
         "features": {"layers": list(bank.layers), "viewpoints": len(bank), "wall_s": round(t_feat, 1)},
