@@ -95,3 +95,12 @@ def test_bad_panorama_is_a_clear_error(model, pano):
         enc.encode(pano[:35], NAV)
     with pytest.raises(ValueError, match="view index"):
         enc.encode(pano, [36])
+
+
+def test_cache_may_serve_navigable_views_when_asked(model, pano):
+    cfg = AdaptiveConfig(kext=KExtConfig(k=0), lsh=LSHConfig(threshold=0.85), cache_navigable=True)
+    enc = AdaptivePanoramaEncoder(model, cfg)
+    first = enc.encode(pano, NAV)
+    second = enc.encode(pano, NAV)
+    assert (first.status[NAV] == ViewStatus.FULL).all()
+    assert (second.status[NAV] == ViewStatus.CACHED).all() and (second.layers == 0).all()

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import random
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -130,7 +130,7 @@ def run_bench(cfg: BenchConfig, progress: bool = True) -> BenchResult:
     for name, mc in _methods(cfg).items():
         variants.append((name, "fp32", mc))
         if cfg.bf16:
-            variants.append((name, "bf16", AdaptiveConfig(mc.kext, mc.exit, mc.lsh, autocast=torch.bfloat16)))
+            variants.append((name, "bf16", replace(mc, autocast=torch.bfloat16)))
     encoders = [AdaptivePanoramaEncoder(model, v) for _, _, v in variants]
     times = [[] for _ in variants]
     macs = [[] for _ in variants]

@@ -47,6 +47,9 @@ class AdaptiveConfig:
     batched: bool = True
     #: autocast dtype for the backbone on CPU (``torch.bfloat16``) or None for fp32
     autocast: torch.dtype | None = None
+    #: let the cache serve navigable views too. Off in discrete VLN (the views the agent chooses between
+    #: are always fresh); on in continuous VLN, where the subgoal views are the only views encoded.
+    cache_navigable: bool = False
 
     @property
     def name(self) -> str:
@@ -144,7 +147,7 @@ class AdaptivePanoramaEncoder:
             for j, v in enumerate(kept):
                 keys[v] = key_list[j]
                 probes[v] = self.cache.probe_for(flat[j], images.shape[1:])
-                if nav[v]:
+                if nav[v] and not self.config.cache_navigable:
                     continue
                 hit = self.cache.lookup(keys[v], probes[v])
                 if hit is not None:

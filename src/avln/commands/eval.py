@@ -51,6 +51,8 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--denoise", default=None, help="median5: median filter before encoding")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--continuous", action="store_true", help="continuous VLN: SGM-predicted views (see avln.continuous)")
+    p.add_argument("--sgm", default=None, help="--continuous: SGM checkpoint (default: the shipped one)")
+    p.add_argument("--per-path", type=int, default=None, help="--continuous: episodes per path (default: all)")
     p.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md table, .png plot)")
 
 

@@ -1,4 +1,4 @@
-"""``avln train {vit,agent,all,sgm}``: reproduce the shipped checkpoints."""
+"""``avln train {vit,agent,all,sgm,ce}``: reproduce the shipped checkpoints."""
 
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ SUBCOMMANDS = {
     "agent": ("train the reference agent by imitation", "avln.agent.train", "add_arguments", "run"),
     "all": ("vit, then features, then agent: the shipped checkpoint", "avln.agent.train", "add_all_arguments", "run_all"),
     "sgm": ("train the scan-only subgoal module", "avln.continuous.train_sgm", "add_arguments", "run"),
+    "ce": ("train the continuous (VLN-CE-style) agent", "avln.continuous.train_agent", "add_arguments", "run"),
 }
 
 

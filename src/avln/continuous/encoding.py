@@ -4,9 +4,9 @@
 * ``sgm``: only the views holding an SGM subgoal (k-extension with k = 0 around them), others zero;
 * ``sgm+lsh``: the same views, each first looked up in the episode's LSH cache over raw RGB (0.95).
 
-``AdaptivePanoramaEncoder`` never looks navigable views up in its cache (in discrete VLN they must be
-fresh). Here the SGM views are the *only* views, so ``SubgoalViewEncoder`` hands them to the encoder as
-kept-but-not-navigable views, which the cache does serve. Views that are not encoded are never rendered.
+In discrete VLN navigable views are never served from the cache (they must be fresh). Here the SGM views
+are the *only* views, so ``sgm+lsh`` sets ``AdaptiveConfig(cache_navigable=True)``. Views that are not
+encoded are never rendered.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from ..encoder import AdaptiveConfig, AdaptivePanoramaEncoder, PanoramaResult
-from ..geometry import NUM_VIEWS, view_mask
+from ..geometry import NUM_VIEWS
 from ..mechanisms.kext import KExtConfig
 from ..mechanisms.lsh import LSHConfig
 from ..models.resnet import ResNet, resnet
@@ -71,14 +71,6 @@ def r152_view_macs() -> int:
         return resnet("resnet152").macs(480, 640)
 
 
-class SubgoalViewEncoder(AdaptivePanoramaEncoder):
-    """Encodes exactly the given views; with an LSH config every one of them may be served by the cache."""
-
-    def plan(self, navigable):
-        keep = view_mask(navigable) if self.config.kext is not None else np.ones(NUM_VIEWS, bool)
-        return keep, np.zeros(NUM_VIEWS, bool), np.ones(NUM_VIEWS, np.float32)
-
-
 def make_encoder(method: str, backbone: CNNBackbone, lsh_threshold: float = CE_LSH_THRESHOLD) -> AdaptivePanoramaEncoder:
     """The encoder of a method; ``encoder.method`` tells the agent which views to render."""
     if method == "base":
@@ -86,7 +78,9 @@ def make_encoder(method: str, backbone: CNNBackbone, lsh_threshold: float = CE_L
     elif method == "sgm":
         enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig(kext=KExtConfig(k=0)))
     elif method == "sgm+lsh":
-        enc = SubgoalViewEncoder(backbone, AdaptiveConfig(kext=KExtConfig(k=0), lsh=LSHConfig(threshold=lsh_threshold)))
+        # the subgoal views are the only views encoded, so every one of them may come from the cache
+        enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig(kext=KExtConfig(k=0), lsh=LSHConfig(threshold=lsh_threshold),
+                                                               cache_navigable=True))
     else:
         raise ValueError(f"unknown continuous method {method!r}; choose from {METHODS}")
     enc.method = method  # type: ignore[attr-defined]
