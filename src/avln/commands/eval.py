@@ -50,6 +50,8 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--severity", type=int, default=3)
     p.add_argument("--denoise", default=None, help="median5: median filter before encoding")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's; 1 is much faster on a machine shared with other jobs)")
     p.add_argument("--continuous", action="store_true", help="continuous VLN: SGM-predicted views (see avln.continuous)")
     p.add_argument("--sgm", default=None, help="--continuous: SGM checkpoint (default: the shipped one)")
     p.add_argument("--per-path", type=int, default=None, help="--continuous: episodes per path (default: all)")
@@ -96,6 +98,10 @@ def build_config(args: argparse.Namespace):
 
 
 def run_eval(args: argparse.Namespace) -> int:
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     if args.continuous:
         from ..continuous import evaluate as ce
 
