@@ -27,6 +27,7 @@ class FeatureBank:
     layers: tuple[int, ...]  # stored blocks (1-based), the last one is full depth
     index: dict[tuple[str, str], int] = field(default_factory=dict)
     data: np.ndarray | None = None  # (N, len(layers), 36, D) float16
+    source: str = ""  # fingerprint of the ViT that produced the features (see :func:`vit_fingerprint`)
 
     def __call__(self, scan: str, vp: str) -> np.ndarray:
         return self.data[self.index[(scan, vp)], -1].astype(np.float32)
@@ -46,14 +47,26 @@ class FeatureBank:
             f.create_dataset("features", data=self.data)
             f.create_dataset("keys", data=np.array([f"{s}/{v}" for s, v in self.index], dtype="S"))
             f.attrs["layers"] = np.array(self.layers, dtype=np.int64)
+            f.attrs["source"] = self.source
 
     @classmethod
     def load(cls, path: str | Path) -> "FeatureBank":
         with h5py.File(path, "r") as f:
             keys = [k.decode().split("/", 1) for k in f["keys"][()]]
             bank = cls(tuple(int(l) for l in f.attrs["layers"]), {(s, v): i for i, (s, v) in enumerate(keys)},
-                       f["features"][()])
+                       f["features"][()], str(f.attrs.get("source", "")))
         return bank
+
+
+def vit_fingerprint(vit: VisionTransformer) -> str:
+    """SHA-256 of the ViT's weights, so a cached bank is never reused with another model."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for k, v in sorted(vit.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
 
 
 @torch.no_grad()
@@ -70,4 +83,4 @@ def extract_features(vit: VisionTransformer, store: PanoramaSource, vps: Sequenc
         else:
             per_layer, _ = vit.forward_layers(x)  # (36, depth, D)
             data[i] = per_layer[:, [l - 1 for l in keep]].permute(1, 0, 2).numpy()
-    return FeatureBank(keep, {key: i for i, key in enumerate(vps)}, data)
+    return FeatureBank(keep, {key: i for i, key in enumerate(vps)}, data, vit_fingerprint(vit))

@@ -353,7 +353,7 @@ def _feature_layers(args: argparse.Namespace) -> tuple[int, ...]:
 def ensure_features(vit, world: str | Path, out: Path, layers: Sequence[int]) -> FeatureBank:
     """Feature bank of every train / val house viewpoint, cached as ``out/features.h5``."""
     from .data import load_items, open_store, scan_viewpoints
-    from .features import extract_features
+    from .features import extract_features, vit_fingerprint
 
     path = out / "features.h5"
     scans = sorted({it.scan for split in ("train", "val_seen", "val_unseen") for it in load_items(world, split)})
@@ -361,7 +361,7 @@ def ensure_features(vit, world: str | Path, out: Path, layers: Sequence[int]) ->
     if path.is_file():
         bank = FeatureBank.load(path)
         want = tuple(sorted({l for l in layers if 1 <= l < vit.depth})) + (vit.depth,)
-        if bank.layers == want and all(k in bank for k in vps):
+        if bank.layers == want and all(k in bank for k in vps) and bank.source in ("", vit_fingerprint(vit)):
             print(f"using cached features {path} ({len(bank)} viewpoints)")
             return bank
     bank = extract_features(vit, open_store(world), vps, layers)
