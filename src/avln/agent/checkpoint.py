@@ -8,6 +8,7 @@ agent's config and vocabulary, and a ``meta`` dict (training settings, SR number
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -65,7 +66,8 @@ def save_reference(path: str | Path, vit: VisionTransformer, agent: NavAgent, me
         "agent_config": agent.cfg.to_dict(),
         "agent": half_state(agent) if fp16 else agent.state_dict(),
         "tokenizer": agent.tokenizer.state_dict(),
-        "meta": dict(meta or {}),
+        # plain JSON types only, so the file loads with torch.load(weights_only=True)
+        "meta": json.loads(json.dumps(dict(meta or {}), default=str)),
     }
     torch.save(state, path)
     return path

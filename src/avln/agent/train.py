@@ -414,7 +414,7 @@ def run(args: argparse.Namespace, vit_summary: dict | None = None) -> int:
         "command": "avln " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("avln") else None,
         "world": str(args.world),
         "world_json_sha256": hashlib.sha256(world_json.read_bytes()).hexdigest() if world_json.is_file() else None,
-        "torch": torch.__version__,
+        "torch": str(torch.__version__),
         "threads": cfg.threads,
         "fp16_weights": True,
         "seed": cfg.seed,
