@@ -40,7 +40,8 @@ def test_thresholds_of_one_equal_full_compute(model, pano):
     torch.testing.assert_close(never.features, base.features, atol=1e-6, rtol=0)
     assert (never.layers == 12).all()
     cost = ViTCost.from_config(model.cfg)
-    assert never.macs(cost) - never.overhead_macs == base.macs(cost)
+    assert never.overhead_macs == 0  # no view may exit, so no exit check is made
+    assert never.macs(cost) == base.macs(cost)
 
 
 def test_masked_views_are_zero_and_free(model, pano):

@@ -166,8 +166,9 @@ class AdaptivePanoramaEncoder:
             features[todo] = feats.float()
             layers[todo] = exit_layers
             status[todo] = np.where(exit_layers < self.backbone.depth, ViewStatus.EXITED, ViewStatus.FULL)
-            if self.config.exit is not None:
-                # one similarity check per active view after every block but the last
+            if self.config.exit is not None and bool((thresholds[todo] < 1.0).any()):
+                # one similarity check per active view after every block but the last (none are made
+                # when no view may exit)
                 checks = sum(block_rows[self.config.exit.min_layers - 1 : self.backbone.depth - 1])
                 overhead += checks * self.cost.exit_check_macs()
             if self.cache is not None:
