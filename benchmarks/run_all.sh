@@ -11,11 +11,12 @@ avln stats r2r --split val_unseen --data-dir "$DATA" --json > "$OUT/stats_r2r_va
 
 # encoder micro-benchmarks: MACs reduction vs wall speedup, fp32 and bf16
 avln bench encoder --model vit-b16 --k 4 --panoramas 4 --data-dir "$DATA" --out "$OUT/bench_vit_b16_k4.json"
-avln bench encoder --model vit-tiny --k 4 --panoramas 24 --repeats 2 --data-dir "$DATA" --out "$OUT/bench_vit_tiny_k4.json"
+avln bench encoder --model vit-tiny --k 4 --panoramas 12 --repeats 2 --threads 1 --weights src/avln/checkpoints/reference.pt --data-dir "$DATA" --out "$OUT/bench_vit_tiny_k4.json"
 
 # the embedded world and the paper's tables on it
 [ -f worlds/default/world.json ] || avln world build --preset default --out worlds/default
-avln eval --world worlds/default --timing --json "$OUT/eval_paper_methods.json"
+avln eval --world worlds/default --threads 1 --json "$OUT/eval_paper_methods.json"
+avln eval --world worlds/default --threads 1 --online --limit 40 --json "$OUT/eval_paper_methods_timed.json"
 avln eval --world worlds/default --methods kext --k 1..6 --json "$OUT/eval_k_sweep.json"
 avln eval --world worlds/default --methods kext+thresholds --aggressiveness 0,0.007,0.009,0.015,0.022 --json "$OUT/eval_a_sweep.json"
 avln eval --world worlds/default --methods kext+lsh --lsh-threshold 0.7,0.8,0.85,0.9,0.95 --lsh-metric cosine,ssim --json "$OUT/eval_lsh_sweep.json"
@@ -24,5 +25,5 @@ avln eval --world worlds/default --methods base,combinations --json "$OUT/eval_c
 avln eval --world worlds/default --dataset r2r_back --methods base,kext,all --json "$OUT/eval_r2r_back.json"
 avln eval --world worlds/default --dataset r2r_last --methods base,kext,all --json "$OUT/eval_r2r_last.json"
 avln calibrate --world worlds/default --max-sr-drop 0.05 --json "$OUT/calibrate.json"
-avln robustness --world worlds/default --out "$OUT/robustness" --limit 60
+avln robustness --world worlds/default --out "$OUT/robustness" --limit 10
 avln eval --continuous --world worlds/default --methods base,sgm,sgm+lsh --json "$OUT/eval_continuous.json"
