@@ -2,7 +2,6 @@
 world with an untrained agent (budget respected on the runs made, cheapest of those within budget, the
 reported ``avln eval`` flags reproduce the numbers), and the CLI's errors."""
 
-import functools
 import itertools
 import json
 import os
@@ -28,6 +27,7 @@ from avln.calibrate import (
     write_calibration,
 )
 from avln.evaluation import EvalConfig, Evaluator, MethodParams
+from tiny_setup import build_tiny_world, untrained_checkpoint
 
 BASE_SR, BASE_GMACS = 60.0, 100.0
 
@@ -158,56 +158,24 @@ SPACE = dict(k_values=(1, 2, 4), a_values=(0.0, 0.009, 0.022), lsh_values=(None,
 
 @pytest.fixture(scope="module")
 def _fast_cpu():
-    """One torch thread (shared machine: oversubscription is ~20x slower) and one ViT-B/16 cost model per
-    module instead of one instantiated ViT-B/16 per Evaluator (identical numbers)."""
+    """One torch thread (shared machine: oversubscription is ~20x slower)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(evaluation, "_vitb16_cost", functools.lru_cache(maxsize=1)(evaluation._vitb16_cost))
-        yield
+    yield
     torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
 def world(_fast_cpu, tmp_path_factory):
     pytest.importorskip("mujoco")
-    from avln.world import WorldConfig, build_world
-
-    out = tmp_path_factory.mktemp("tiny_world")
-    build_world(WorldConfig.from_preset("tiny", seed=5), out, progress=False)
-    return out
+    return build_tiny_world(tmp_path_factory.mktemp("tiny_world"))
 
 
 @pytest.fixture(scope="module")
 def checkpoint(world, tmp_path_factory):
-    """An untrained agent (tiny ViT) that walks and succeeds on some but not all instructions, so SR
-    budgets could bind: the first of a few init seeds that does so, else seed 0.
-    Seeds are probed by swapping the agent of one Evaluator (the bank depends on the ViT only)."""
-    from avln.agent.checkpoint import save_reference
-    from avln.agent.model import AgentConfig, NavAgent
-    from avln.agent.tokenizer import Tokenizer
-    from avln.datasets import load_dataset
-    from avln.models.vit import vit_tiny
-
-    torch.manual_seed(0)
-    vit = vit_tiny(img_size=32)
-    tok = Tokenizer.build([i.instruction for i in load_dataset("r2r", "train", world)], min_count=1)
-
-    def agent(seed: int) -> NavAgent:
-        torch.manual_seed(seed)
-        cfg = AgentConfig(vocab_size=len(tok), img_dim=192, hidden=32, heads=2, lang_layers=1, xmodal_layers=1)
-        return NavAgent(cfg, tok).eval()
-
-    path = tmp_path_factory.mktemp("ckpt") / "ref.pt"
-    save_reference(path, vit, agent(0), {"note": "untrained, for tests", "seed": 0}, fp16=False)
-    probe = Evaluator(EvalConfig(str(world), split="val_seen", limit=LIMIT, checkpoint=str(path)), progress=False)
-    for seed in range(1, 12):
-        probe.agent = agent(seed)
-        s, _ = probe.evaluate("base", MethodParams(), online=False)
-        if s["panoramas_per_trajectory"] > 2 and 0 < s["SR"] < 100:
-            save_reference(path, vit, probe.agent, {"note": "untrained, for tests", "seed": seed}, fp16=False)
-            break
-    return path
+    """An untrained agent that walks and succeeds on some but not all instructions, so SR budgets could bind."""
+    return untrained_checkpoint(world, tmp_path_factory.mktemp("ckpt") / "ref.pt", limit=LIMIT,
+                                accept=lambda s: s["panoramas_per_trajectory"] > 2 and 0 < s["SR"] < 100)
 
 
 @pytest.fixture(scope="module")

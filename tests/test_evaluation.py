@@ -18,34 +18,19 @@ from avln.evaluation import (
 )
 from avln.graph import NavGraph, Viewpoint
 from avln.metrics import dtw, episode_metrics, ndtw
+from tiny_setup import build_tiny_world, untrained_checkpoint
 
 pytest.importorskip("mujoco")
 
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    from avln.world import WorldConfig, build_world
-
-    out = tmp_path_factory.mktemp("tiny_world")
-    build_world(WorldConfig.from_preset("tiny", seed=5), out, progress=False)
-    return out
+    return build_tiny_world(tmp_path_factory.mktemp("tiny_world"))
 
 
 @pytest.fixture(scope="module")
 def checkpoint(world, tmp_path_factory):
-    from avln.agent.checkpoint import save_reference
-    from avln.agent.model import AgentConfig, NavAgent
-    from avln.agent.tokenizer import Tokenizer
-    from avln.datasets import load_dataset
-    from avln.models.vit import vit_tiny
-
-    torch.manual_seed(0)
-    texts = [i.instruction for i in load_dataset("r2r", "train", world)]
-    tok = Tokenizer.build(texts, min_count=1)
-    agent = NavAgent(AgentConfig(vocab_size=len(tok), img_dim=192, hidden=32, heads=2, lang_layers=1, xmodal_layers=1), tok)
-    path = tmp_path_factory.mktemp("ckpt") / "ref.pt"
-    save_reference(path, vit_tiny(img_size=32), agent.eval(), {"note": "untrained, for tests"}, fp16=False)
-    return path
+    return untrained_checkpoint(world, tmp_path_factory.mktemp("ckpt") / "ref.pt")
 
 
 PARAMS = MethodParams(k=2, aggressiveness=0.02, mue_threshold=0.97, lsh_threshold=0.85)

@@ -2,7 +2,6 @@
 change what the encoder sees, the study's numbers are the harness's numbers for those images, the
 tables are complete, and ``avln robustness`` runs end to end with clear errors for bad arguments."""
 
-import functools
 import json
 import os
 
@@ -12,10 +11,10 @@ import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import avln.evaluation as evaluation
 from avln.encoder import AdaptiveConfig, AdaptivePanoramaEncoder
 from avln.evaluation import COMBINATIONS, EvalConfig, Evaluator, MethodParams, method_config, run_episode, summarise
 from avln.robustness import CORRUPTIONS, CorruptionConfig
+from tiny_setup import build_tiny_world, untrained_checkpoint
 from avln.robustness_study import (
     Condition,
     MeasuredTransform,
@@ -37,55 +36,23 @@ LIMIT, STEPS = 2, 3
 
 @pytest.fixture(scope="module", autouse=True)
 def _fast_cpu():
-    """One torch thread (the machine is shared; oversubscribed threads are ~20x slower here) and one
-    ViT-B/16 cost model per module instead of one instantiated model per Evaluator (same numbers)."""
+    """One torch thread (the machine is shared; oversubscribed threads are ~20x slower here)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(evaluation, "_vitb16_cost", functools.lru_cache(maxsize=1)(evaluation._vitb16_cost))
-        yield
+    yield
     torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    from avln.world import WorldConfig, build_world
-
-    out = tmp_path_factory.mktemp("tiny_world")
-    build_world(WorldConfig.from_preset("tiny", seed=5), out, progress=False)
-    return out
+    return build_tiny_world(tmp_path_factory.mktemp("tiny_world"))
 
 
 @pytest.fixture(scope="module")
 def checkpoint(world, tmp_path_factory):
-    """An untrained agent (tiny ViT) that walks rather than stopping at once, so the LSH cache has a
-    history: the first of a few init seeds that does so, else seed 0.
-    Seeds are probed by swapping the agent of one Evaluator (the bank depends on the ViT only)."""
-    from avln.agent.checkpoint import save_reference
-    from avln.agent.model import AgentConfig, NavAgent
-    from avln.agent.tokenizer import Tokenizer
-    from avln.datasets import load_dataset
-    from avln.models.vit import vit_tiny
-
-    torch.manual_seed(0)
-    vit = vit_tiny(img_size=32)
-    tok = Tokenizer.build([i.instruction for i in load_dataset("r2r", "train", world)], min_count=1)
-
-    def agent(seed: int) -> NavAgent:
-        torch.manual_seed(seed)
-        cfg = AgentConfig(vocab_size=len(tok), img_dim=192, hidden=32, heads=2, lang_layers=1, xmodal_layers=1)
-        return NavAgent(cfg, tok).eval()
-
-    path = tmp_path_factory.mktemp("ckpt") / "ref.pt"
-    save_reference(path, vit, agent(0), {"note": "untrained, for tests", "seed": 0}, fp16=False)
-    probe = Evaluator(EvalConfig(str(world), split="val_seen", limit=LIMIT, checkpoint=str(path)), progress=False)
-    for seed in range(1, 12):
-        probe.agent = agent(seed)
-        s, _ = probe.evaluate("base", MethodParams(), online=False)
-        if s["panoramas_per_trajectory"] > 2:
-            save_reference(path, vit, probe.agent, {"note": "untrained, for tests", "seed": seed}, fp16=False)
-            break
-    return path
+    """An untrained agent that walks rather than stopping at once, so the LSH cache has a history."""
+    return untrained_checkpoint(world, tmp_path_factory.mktemp("ckpt") / "ref.pt", limit=LIMIT,
+                                accept=lambda s: s["panoramas_per_trajectory"] > 2)
 
 
 def _study(world, checkpoint, **kw) -> StudyConfig:
