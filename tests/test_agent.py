@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -15,7 +16,7 @@ from avln.agent import (AgentConfig, NavAgent, NavEnv, R2RTask, STOP, Tokenizer,
 from avln.agent.checkpoint import default_checkpoint_path, load_hamt_vit
 from avln.agent.data import infer_label_specs, label_targets
 from avln.agent.features import FeatureBank, extract_features
-from avln.agent.pretrain_vit import PretrainConfig, pretrain
+from avln.agent.pretrain_vit import PretrainConfig, augment_geometry, label_mix, pretrain
 from avln.agent.train import AgentTrainConfig, Trainer, build_agent, evaluate, perturb_panorama
 from avln.geometry import NUM_VIEWS
 from avln.graph import load_graph
@@ -287,6 +288,35 @@ def test_label_specs_and_pretrain_steps():
     bank = extract_features(vit, store, [("s", "a")], layers=(6,))
     assert bank.data.shape == (1, 2, NUM_VIEWS, 192) and bank.layers == (6, 12)
     assert bank("s", "a").shape == (NUM_VIEWS, 192)
+
+
+class DenseFakeStore(FakeStore):
+    """FakeStore plus per-pixel label maps whose class is the image's red channel // 64 (learnable)."""
+
+    dense_sizes = {"seg_class": 4}
+
+    def dense_labels(self, scan: str, vp: str) -> dict:
+        pano = self.panorama(scan, vp)
+        return {"seg_class": np.ascontiguousarray(pano[:, ::7, ::7, 0] // 64)}  # (36, 16, 16)
+
+
+def test_dense_maps_get_the_image_warp_and_train_patch_heads():
+    gen = torch.Generator().manual_seed(0)
+    ids = torch.randint(0, 4, (3, 16, 16))
+    image = (ids.float() / 3).unsqueeze(1).repeat(1, 3, 1, 1)  # a picture of its own label map
+    warped_img, (warped_mix,) = augment_geometry(image, gen, [label_mix(ids, 4)])
+    # the warped label mix, read as expected class value, is the warped picture
+    expect = (warped_mix * torch.arange(4.0).view(1, 4, 1, 1)).sum(1) / 3
+    torch.testing.assert_close(expect, warped_img[:, 0], atol=1e-5, rtol=0)
+    assert torch.allclose(warped_mix.sum(1), torch.ones(3, 16, 16), atol=1e-5)
+    store = DenseFakeStore()
+    cfg = PretrainConfig(steps=3, batch_size=8, views_per_panorama=4, group_panoramas=2, warmup=1, low_res=0)
+    vit, heads, summary = pretrain(store, [("s", "a"), ("s", "b")], cfg, log=lambda *_: None)
+    assert "seg_class" in heads.heads and heads.heads["seg_class"].out_features == 4
+    assert {"seg_class", "objects"} <= set(summary["history"][-1])
+    assert np.isfinite(summary["history"][-1]["seg_class"])
+    no_dense = pretrain(store, [("s", "a"), ("s", "b")], replace(cfg, dense=False, steps=1), log=lambda *_: None)[1]
+    assert "seg_class" not in no_dense.heads
 
 
 def test_api_rollouts_match_batched_evaluation(world):

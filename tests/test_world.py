@@ -20,7 +20,8 @@ from avln.world.continuous import Action, ContinuousEnv, Pose
 from avln.world.house import generate_house, load_house, wall_boxes
 from avln.world.navgraph import build_navgraph, connectivity_json
 from avln.world.render import Scene, camera_frame, render_panorama
-from avln.world.store import PanoramaStore
+from avln.world.furniture import COLOURS
+from avln.world.store import PanoramaStore, dense_classes
 from avln.world.tasks import sample_tasks
 
 TINY = WorldConfig.from_preset("tiny")
@@ -339,6 +340,40 @@ def test_store_panoramas_and_labels(world):
     vp = layout["viewpoints"][0]
     fresh = render_panorama(Scene(house), (vp["x"], vp["y"], 1.5), meta["image_size"])
     assert np.array_equal(fresh, store.panorama("house00", vp["id"]))
+
+
+def test_store_dense_label_maps_agree_with_view_labels(world):
+    """seg_class ids name what the per-view labels say is visible; looking down shows the room's floor kind."""
+    store = PanoramaStore(world)
+    meta = json.loads((world / "world.json").read_text())
+    house = load_house(world / "houses" / "house00.json")
+    classes = dense_classes()
+    n_cat = len(meta["object_categories"])
+    rooms = {r.id: r for r in house.rooms}
+    floor_ok = floor_total = 0
+    layout = json.loads((world / "houses" / "house00.json").read_text())
+    for v in layout["viewpoints"]:
+        dense = store.dense_labels("house00", v["id"])
+        lab = store.labels("house00", v["id"])
+        size = meta["label_size"]
+        assert dense["seg_class"].shape == (NUM_VIEWS, size, size) and dense["seg_colour"].dtype == np.uint8
+        assert dense["seg_class"].max() < len(classes) and dense["seg_colour"].max() <= len(COLOURS)
+        thresh = max(1, int(0.01 * size * size))
+        for i in range(NUM_VIEWS):
+            counts = np.bincount(dense["seg_class"][i].ravel(), minlength=len(classes))[1:1 + n_cat]
+            np.testing.assert_array_equal(counts >= thresh, lab["objects"][i])
+            # every object pixel has a colour, no structure pixel has one
+            is_obj = (dense["seg_class"][i] >= 1) & (dense["seg_class"][i] <= n_cat)
+            assert np.array_equal(is_obj, dense["seg_colour"][i] > 0)
+        if v["room"] >= 0:
+            want = classes.index(f"floor:{rooms[v['room']].floor.kind}")
+            floors = [i for i in range(len(classes)) if classes[i].startswith("floor:")]
+            for i in range(12):  # looking down: of the floor pixels, most are this room's floor kind
+                counts = np.bincount(dense["seg_class"][i].ravel(), minlength=len(classes))[floors]
+                if counts.sum():
+                    floor_ok += int(floors[int(counts.argmax())] == want)
+                    floor_total += 1
+    assert floor_total > 0 and floor_ok / floor_total > 0.7
 
 
 def test_store_errors(world, tmp_path):

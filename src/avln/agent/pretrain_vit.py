@@ -1,7 +1,9 @@
 """``avln train vit``: pretrain the reference ViT-Tiny from scratch on rendered views of training houses.
 
 The world labels every view for free (room type, visible object categories, mean depth ...); each label
-becomes a linear head on the CLS feature. The same heads are also applied, with a smaller weight, to the
+becomes a linear head on the CLS feature. Where the store also has per-pixel label maps (object category /
+floor / wall kind, object colour), a linear head on every normed patch token predicts the label mix under
+that patch: dense targets give a from-scratch ViT far more signal per view than one label per image. The same heads are also applied, with a smaller weight, to the
 normed CLS token of intermediate blocks (deep supervision): MuE-style early exit reads exactly those
 features, so making them linearly compatible with the final ones keeps the agent's SR drop small.
 """
@@ -30,7 +32,7 @@ from .data import IGNORE, LabelSpec, PanoramaSource, infer_label_specs, label_ta
 @dataclass
 class PretrainConfig:
     img_size: int = 112
-    steps: int = 1500
+    steps: int = 4000
     #: the first ``low_res_fraction`` of the steps run at ``low_res`` px (16 tokens instead of 49: ~3x
     #: cheaper on CPU); the rest at full resolution. 0 disables.
     low_res: int = 64
@@ -41,12 +43,14 @@ class PretrainConfig:
     batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 0.05
-    warmup: int = 150
+    warmup: int = 200
     views_per_panorama: int = 12  # views drawn from each loaded panorama per batch
     group_panoramas: int = 32  # panoramas loaded together (views shuffled across them)
     deep_supervision: tuple[int, ...] = (4, 6, 8, 10)  # intermediate blocks with auxiliary losses
     deep_weight: float = 0.3
     thumbnail: bool = True  # also regress the 4x4 colour layout (colours are named in instructions)
+    dense: bool = True  # per-patch heads on the store's dense label maps (when it has them)
+    dense_weight: float = 1.0
     seed: int = 0
     threads: int = 1
 
@@ -60,8 +64,11 @@ class LabelHeads(nn.Module):
         self.heads = nn.ModuleDict({s.name: nn.Linear(dim, s.size) for s in self.specs})
 
     def loss(self, feat: Tensor, targets: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        """Loss of the per-view heads on CLS features ``feat`` (B, D)."""
         total, parts = feat.new_zeros(()), {}
         for s in self.specs:
+            if s.kind == "dense":
+                continue
             out, y = self.heads[s.name](feat), targets[s.name]
             if s.kind == "class":
                 l = F.cross_entropy(out, y, ignore_index=IGNORE) if bool((y != IGNORE).any()) else out.sum() * 0
@@ -75,9 +82,23 @@ class LabelHeads(nn.Module):
             parts[s.name] = float(l.detach())
         return total, parts
 
+    def dense_loss(self, tokens: Tensor, targets: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        """Soft cross-entropy of the per-patch heads on normed patch tokens (B, g*g, D) against label
+        mixes (B, C, g, g) (fractions of each id under each patch)."""
+        total, parts = tokens.new_zeros(()), {}
+        for s in self.specs:
+            if s.kind != "dense":
+                continue
+            mix = targets[s.name].flatten(2).transpose(1, 2)  # (B, g*g, C)
+            l = -(mix * F.log_softmax(self.heads[s.name](tokens), -1)).sum(-1).mean()
+            total = total + l
+            parts[s.name] = float(l.detach())
+        return total, parts
 
-def augment_geometry(x: Tensor, gen: torch.Generator) -> Tensor:
-    """Random scale/shift crop and horizontal flip (the labels are left/right symmetric) of (N,3,H,W)."""
+
+def augment_geometry(x: Tensor, gen: torch.Generator, maps: Sequence[Tensor] = ()) -> tuple[Tensor, list[Tensor]]:
+    """Random scale/shift crop and horizontal flip (the labels are left/right symmetric) of (N,3,H,W);
+    float label maps (N,C,S,S) in ``maps`` get the same warp. Returns (images, warped maps)."""
     n = x.shape[0]
     scale = torch.empty(n).uniform_(0.75, 1.0, generator=gen)
     tx = (torch.rand(n, generator=gen) * 2 - 1) * (1 - scale)
@@ -87,7 +108,15 @@ def augment_geometry(x: Tensor, gen: torch.Generator) -> Tensor:
     theta[:, 0, 0], theta[:, 0, 2] = scale * flip, tx
     theta[:, 1, 1], theta[:, 1, 2] = scale, ty
     grid = F.affine_grid(theta, list(x.shape), align_corners=False)
-    return F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
+    out = F.grid_sample(x, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
+    warped = [F.grid_sample(m, F.affine_grid(theta, list(m.shape), align_corners=False), mode="bilinear",
+                            padding_mode="reflection", align_corners=False) for m in maps]
+    return out, warped
+
+
+def label_mix(ids: Tensor, classes: int) -> Tensor:
+    """(B, S, S) integer label map -> (B, C, S, S) one-hot floats (warped and pooled into patch mixes)."""
+    return F.one_hot(ids.long().clamp_(0, classes - 1), classes).permute(0, 3, 1, 2).float()
 
 
 def augment_photometric(x: Tensor, gen: torch.Generator) -> Tensor:
@@ -127,9 +156,12 @@ def view_batches(store: PanoramaSource, vps: Sequence[tuple[str, str]], specs: S
             order += rng.sample(list(vps), len(vps))
         group, order = order[: cfg.group_panoramas], order[cfg.group_panoramas:]
         imgs, tgts = [], {s.name: [] for s in specs}
+        view_specs = [s for s in specs if s.kind != "dense"]
         for scan, vp in group:
             pano = np.asarray(store.panorama(scan, vp))
-            lab = label_targets(store.labels(scan, vp), specs)
+            lab = label_targets(store.labels(scan, vp), view_specs)
+            if len(view_specs) < len(specs):
+                lab.update(store.dense_labels(scan, vp))
             pick = rng.sample(range(pano.shape[0]), min(cfg.views_per_panorama, pano.shape[0]))
             imgs.append(pano[pick])
             for s in specs:
@@ -163,15 +195,16 @@ def embed_any_size(vit: VisionTransformer, x: Tensor) -> Tensor:
     return torch.cat([cls, tokens + grid], dim=1)
 
 
-def forward_with_exits(vit: VisionTransformer, x: Tensor, layers: Sequence[int]) -> dict[int, Tensor]:
-    """Normed CLS features after the given blocks (1-based) and after the last block."""
+def forward_with_exits(vit: VisionTransformer, x: Tensor, layers: Sequence[int]) -> tuple[dict[int, Tensor], Tensor]:
+    """Normed CLS features after the given blocks (1-based) and after the last block, and the normed
+    patch tokens of the last block (B, tokens, D)."""
     want = set(layers) | {vit.depth}
     h, out = embed_any_size(vit, x), {}
     for li, blk in enumerate(vit.blocks, start=1):
         h = blk(h)
         if li in want:
             out[li] = vit.cls_feature(h)
-    return out
+    return out, vit.norm(h[:, 1:])
 
 
 def _optimise(vit: VisionTransformer, heads: LabelHeads, batches, gen: torch.Generator, cfg: PretrainConfig,
@@ -189,15 +222,22 @@ def _optimise(vit: VisionTransformer, heads: LabelHeads, batches, gen: torch.Gen
         images, targets = next(batches)
         for g in opt.param_groups:
             g["lr"] = lr_fn(step)
-        geo = augment_geometry(images.permute(0, 3, 1, 2).float().div_(255.0), gen)
+        dense = [s for s in heads.specs if s.kind == "dense"]
+        geo, maps = augment_geometry(images.permute(0, 3, 1, 2).float().div_(255.0), gen,
+                                     [label_mix(targets[s.name], s.size) for s in dense])
         if step < low_res_steps:
             geo = F.interpolate(geo, size=(cfg.low_res, cfg.low_res), mode="bilinear", antialias=True,
                                 align_corners=False)
         if cfg.thumbnail:
             targets = {**targets, THUMBNAIL: thumbnail(geo)}
+        g = geo.shape[-1] // vit.cfg.patch_size
+        targets = {**targets, **{s.name: F.adaptive_avg_pool2d(m, g) for s, m in zip(dense, maps)}}
         x = normalise(augment_photometric(geo, gen))
-        feats = forward_with_exits(vit, x, deep)
+        feats, tokens = forward_with_exits(vit, x, deep)
         loss, parts = heads.loss(feats[vit.depth], targets)
+        if dense:
+            dl, dparts = heads.dense_loss(tokens, targets)
+            loss, parts = loss + cfg.dense_weight * dl, {**parts, **dparts}
         for l in deep:
             loss = loss + cfg.deep_weight / len(deep) * heads.loss(feats[l], targets)[0]
         opt.zero_grad(set_to_none=True)
@@ -230,6 +270,8 @@ def pretrain(store: PanoramaSource, vps: Sequence[tuple[str, str]], cfg: Pretrai
                  for s in specs]
     if not specs:
         raise ValueError("the panorama store gives no per-view numeric labels to pretrain on")
+    if cfg.dense and hasattr(store, "dense_labels") and store.dense_labels(*vps[0]):
+        specs = [*specs, *(LabelSpec(name, "dense", size) for name, size in store.dense_sizes.items())]
     head_specs = [*specs, LabelSpec(THUMBNAIL, "vector", 3 * THUMB * THUMB)] if cfg.thumbnail else list(specs)
     log("pretraining targets: " + ", ".join(f"{s.name}({s.kind},{s.size})" for s in head_specs))
     vit = vit_tiny(img_size=cfg.img_size)

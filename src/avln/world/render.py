@@ -13,9 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import CAMERA_VFOV, NUM_VIEWS, view_elevation, view_heading
-from .furniture import OBJECT_CATEGORIES, ROOM_TYPES
+from .furniture import COLOURS, OBJECT_CATEGORIES, ROOM_TYPES
 from .house import House
 from .mjcf import house_mjcf
+from .store import dense_classes  # noqa: F401  (re-exported: the ids geom_dense uses)
+from .textures import FLOOR_KINDS, WALL_KINDS
 
 
 
@@ -53,6 +55,11 @@ class Labels:
     room: np.ndarray  # (36,) int8
     objects: np.ndarray  # (36, len(OBJECT_CATEGORIES)) bool
     depth: np.ndarray  # (36,) float32
+    #: (36, S, S) uint8 per-pixel class: 0 none, then object categories, floor kinds, wall kinds
+    #: (see :func:`dense_classes`); dense targets give a from-scratch ViT ~S*S times more signal per view
+    seg_class: np.ndarray | None = None
+    #: (36, S, S) uint8 per-pixel object colour: 0 none, 1 + index into COLOURS
+    seg_colour: np.ndarray | None = None
 
 
 class Scene:
@@ -80,16 +87,28 @@ class Scene:
         cat_ix = {c: i for i, c in enumerate(OBJECT_CATEGORIES)}
         self.geom_room_type = np.full(n, -1, np.int32)
         self.geom_category = np.full(n, -1, np.int32)
+        self.geom_dense = np.zeros(n, np.uint8)  # seg_class id per geom
+        self.geom_colour = np.zeros(n, np.uint8)  # seg_colour id per geom
+        n_cat, floor_ix = len(OBJECT_CATEGORIES), {k: i for i, k in enumerate(FLOOR_KINDS)}
+        wall_ix, colour_ix = {k: i for i, k in enumerate(WALL_KINDS)}, {c: i for i, c in enumerate(COLOURS)}
         for g in range(n):
             name = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
             head = name.split("_")[0]
             if head.startswith("r"):
                 self.geom_room[g] = int(head[1:])
+                room = rooms[int(head[1:])]
+                part = name.split("_")[1] if "_" in name else ""
+                if part == "floor":
+                    self.geom_dense[g] = 1 + n_cat + floor_ix[room.floor.kind]
+                elif part.startswith("wall"):
+                    self.geom_dense[g] = 1 + n_cat + len(FLOOR_KINDS) + wall_ix[room.wall.kind]
             elif head.startswith("o"):
                 o = objs[int(head[1:])]
                 self.geom_object[g] = o.id
                 self.geom_room[g] = o.room
                 self.geom_category[g] = cat_ix[o.category]
+                self.geom_dense[g] = 1 + cat_ix[o.category]
+                self.geom_colour[g] = 1 + colour_ix[o.colour] if o.colour in colour_ix else 0
             if self.geom_room[g] >= 0:
                 self.geom_room_type[g] = room_type_ix[rooms[int(self.geom_room[g])].type]
 
@@ -166,7 +185,11 @@ class Scene:
             cats = self.geom_category[ids]
             counts = np.bincount(cats[cats >= 0], minlength=len(OBJECT_CATEGORIES))
             objects[i] = counts >= thresh
-        return Labels(room, objects, depth.reshape(NUM_VIEWS, -1).mean(1).astype(np.float32))
+        valid = seg >= 0
+        safe = np.maximum(seg, 0)
+        seg_class = np.where(valid, self.geom_dense[safe], 0).astype(np.uint8)
+        seg_colour = np.where(valid, self.geom_colour[safe], 0).astype(np.uint8)
+        return Labels(room, objects, depth.reshape(NUM_VIEWS, -1).mean(1).astype(np.float32), seg_class, seg_colour)
 
     # ----------------------------------------------------------------------------------- ray casts
     def ray(self, start, direction, exclude_objects: bool = False) -> tuple[float, int]:

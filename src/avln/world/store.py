@@ -2,8 +2,10 @@
 
 Layout of ``DIR/panoramas/<scan>.h5``: ``viewpoints`` (N,) ids, ``rgb`` (N, 36, H, W, 3) uint8 chunked one
 panorama per chunk (lzf), ``room`` (N, 36) int8 room-type id (-1 none), ``objects`` (N, 36, B) uint8 bit-packed
-multi-hot object categories, ``depth`` (N, 36) float16 mean depth in metres. Attributes carry the
-vocabularies so a store can be read without world.json.
+multi-hot object categories, ``depth`` (N, 36) float16 mean depth in metres, and (format 2) dense
+``seg_class`` / ``seg_colour`` (N, 36, S, S) uint8 label maps at the label size (see
+``avln.world.render.dense_classes``). Attributes carry the vocabularies so a store can be read without
+world.json; format-1 stores (no dense maps) still read.
 """
 
 from __future__ import annotations
@@ -15,9 +17,18 @@ import numpy as np
 
 from ..geometry import NUM_VIEWS
 from ..graph import DataError
-from .furniture import OBJECT_CATEGORIES, ROOM_TYPES
+from .furniture import COLOURS, OBJECT_CATEGORIES, ROOM_TYPES
+from .textures import FLOOR_KINDS, WALL_KINDS
 
-FORMAT_VERSION = 1
+#: dense per-pixel label maps of a format-2 store
+DENSE_LABELS = ("seg_class", "seg_colour")
+
+FORMAT_VERSION = 2
+
+
+def dense_classes() -> tuple[str, ...]:
+    """Names of the ``seg_class`` ids (id 0 = nothing labelled: ceiling, background)."""
+    return ("none", *OBJECT_CATEGORIES, *(f"floor:{k}" for k in FLOOR_KINDS), *(f"wall:{k}" for k in WALL_KINDS))
 
 
 class StoreWriter:
@@ -40,12 +51,21 @@ class StoreWriter:
         nbytes = (len(OBJECT_CATEGORIES) + 7) // 8
         self.objects = self.f.create_dataset("objects", (n, NUM_VIEWS, nbytes), np.uint8)
         self.depth = self.f.create_dataset("depth", (n, NUM_VIEWS), np.float16)
+        ls = label_size
+        self.f.attrs.update({"dense_classes": json.dumps(dense_classes()), "colours": json.dumps(list(COLOURS))})
+        self.dense = {name: self.f.create_dataset(name, (n, NUM_VIEWS, ls, ls), np.uint8,
+                                                  chunks=(1, NUM_VIEWS, ls, ls), compression="lzf")
+                      for name in DENSE_LABELS}
 
-    def write(self, i: int, rgb: np.ndarray, room: np.ndarray, objects: np.ndarray, depth: np.ndarray) -> None:
+    def write(self, i: int, rgb: np.ndarray, room: np.ndarray, objects: np.ndarray, depth: np.ndarray,
+              seg_class: np.ndarray | None = None, seg_colour: np.ndarray | None = None) -> None:
         self.rgb[i] = rgb
         self.room[i] = room
         self.objects[i] = np.packbits(objects.astype(bool), axis=-1)
         self.depth[i] = depth
+        for name, value in zip(DENSE_LABELS, (seg_class, seg_colour)):
+            if value is not None:
+                self.dense[name][i] = value
 
     def close(self) -> None:
         self.f.close()
@@ -104,6 +124,16 @@ class PanoramaStore:
         f, i = self._file(scan), self._row(scan, vp)
         objects = np.unpackbits(f["objects"][i], axis=-1)[:, : len(OBJECT_CATEGORIES)].astype(bool)
         return {"room": f["room"][i].astype(np.int64), "objects": objects, "depth": f["depth"][i].astype(np.float32)}
+
+    def dense_labels(self, scan: str, vp: str) -> dict[str, np.ndarray]:
+        """Per-pixel label maps {'seg_class', 'seg_colour'}: (36, S, S) uint8 each; {} for a format-1 store."""
+        f, i = self._file(scan), self._row(scan, vp)
+        return {name: f[name][i] for name in DENSE_LABELS if name in f}
+
+    @property
+    def dense_sizes(self) -> dict[str, int]:
+        """Number of ids of each dense label map (0 = nothing labelled)."""
+        return {"seg_class": len(dense_classes()), "seg_colour": 1 + len(COLOURS)}
 
     def close(self) -> None:
         for f in self._files.values():
