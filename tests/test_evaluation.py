@@ -12,7 +12,7 @@ import torch
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from avln.compute import ViTCost
-from avln.encoder import AdaptivePanoramaEncoder
+from avln.encoder import AdaptivePanoramaEncoder, ViewStatus
 from avln.evaluation import (
     EvalConfig, Evaluator, MethodParams, expand_runs, method_config, method_mechanisms, write_report,
 )
@@ -56,6 +56,32 @@ def test_bank_replays_online_encoding_exactly(evaluator):
             assert np.array_equal(a.status, b.status) and np.array_equal(a.layers, b.layers), name
             torch.testing.assert_close(a.features, b.features, atol=1e-5, rtol=1e-5)
             assert a.block_rows == b.block_rows and a.overhead_macs == b.overhead_macs
+
+
+def test_vit1_cache_metric_banked_equals_online_and_pays_for_its_probes(evaluator):
+    """First-layer-activation similarity: the bank's stored probes give what the online encoder computes,
+    each probed view costs a patch embedding plus one block, and repeated views hit the cache."""
+    scan = evaluator.items[0].scan
+    graph = evaluator.graph(scan)
+    params = MethodParams(k=2, lsh_metric="vit1", lsh_threshold=0.9)
+    online = AdaptivePanoramaEncoder(evaluator.vit, method_config("kext+lsh", params))
+    banked = AdaptivePanoramaEncoder(evaluator.vit, method_config("kext+lsh", params))
+    cost = ViTCost.from_config(evaluator.vit.cfg)
+    vps = list(graph.viewpoints)[:3]
+    for vp in vps + vps:  # second pass: the same panoramas again
+        images, nav = evaluator.panorama(scan, vp), graph.navigable_views(vp)
+        a = online.encode(images, nav)
+        b = banked.encode(images, nav, bank=evaluator.bank.get(scan, vp))
+        assert np.array_equal(a.status, b.status)
+        torch.testing.assert_close(a.features, b.features, atol=1e-5, rtol=1e-5)
+        kept = int((a.status != ViewStatus.MASKED).sum())
+        assert a.overhead_macs >= kept * (cost.patch_embed + cost.block("full"))
+    assert online.cache.stats.hits == banked.cache.stats.hits > 0
+    x = torch.from_numpy(evaluator.panorama(scan, vps[0])[:2])
+    from avln.models.vit import preprocess
+    vit = evaluator.vit
+    by_hand = vit.blocks[0](vit.embed(preprocess(x.numpy()))).mean(1)
+    torch.testing.assert_close(evaluator.bank.get(scan, vps[0]).probes[:2], by_hand, atol=1e-5, rtol=1e-5)
 
 
 def test_methods_agree_online_and_banked_and_account_compute(evaluator):

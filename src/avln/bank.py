@@ -31,6 +31,9 @@ def weights_digest(model: torch.nn.Module) -> str:
 @torch.inference_mode()
 def encode_layers(model: VisionTransformer, images: np.ndarray) -> BankEntry:
     """Bank entry of one panorama (36, H, W, 3) uint8."""
+    if hasattr(model, "first_layer_probe"):
+        feats, sims, probes = model.forward_layers(preprocess(images), with_probe=True)
+        return BankEntry(feats.float().clone(), sims.float().clone(), probes.float().clone())
     feats, sims = model.forward_layers(preprocess(images))
     return BankEntry(feats.float().clone(), sims.float().clone())
 
@@ -63,11 +66,15 @@ class FeatureBank:
         keys = list(self.entries)
         torch.save({"keys": keys,
                     "features": torch.stack([self.entries[k].features for k in keys]) if keys else None,
-                    "similarities": torch.stack([self.entries[k].similarities for k in keys]) if keys else None},
+                    "similarities": torch.stack([self.entries[k].similarities for k in keys]) if keys else None,
+                    "probes": torch.stack([self.entries[k].probes for k in keys])
+                    if keys and all(self.entries[k].probes is not None for k in keys) else None},
                    path)
 
     def load(self, path: str | Path) -> "FeatureBank":
         data = torch.load(path, weights_only=False)
+        probes = data.get("probes")
         for i, key in enumerate(data["keys"]):
-            self.entries[tuple(key)] = BankEntry(data["features"][i], data["similarities"][i])
+            self.entries[tuple(key)] = BankEntry(data["features"][i], data["similarities"][i],
+                                                 None if probes is None else probes[i])
         return self

@@ -27,7 +27,7 @@ from .compute import Convention, ViTCost, cost_model
 from .geometry import NUM_VIEWS, view_mask
 from .mechanisms.early_exit import ExitConfig, view_thresholds
 from .mechanisms.kext import KExtConfig, kext_keep, view_rank
-from .mechanisms.lsh import LSHCache, LSHConfig
+from .mechanisms.lsh import MODEL_METRICS, LSHCache, LSHConfig
 from .models.vit import preprocess
 
 
@@ -144,9 +144,10 @@ class AdaptivePanoramaEncoder:
             before = self.cache.stats.hash_macs + self.cache.stats.compare_macs
             kept = np.flatnonzero(keep)
             key_list, flat = self.cache.keys_for(images[kept])
+            model_probes = self._model_probes(images, kept, bank) if self.config.lsh.metric in MODEL_METRICS else None
             for j, v in enumerate(kept):
                 keys[v] = key_list[j]
-                probes[v] = self.cache.probe_for(flat[j], images.shape[1:])
+                probes[v] = model_probes[j] if model_probes is not None else self.cache.probe_for(flat[j], images.shape[1:])
                 if nav[v] and not self.config.cache_navigable:
                     continue
                 hit = self.cache.lookup(keys[v], probes[v])
@@ -175,6 +176,18 @@ class AdaptivePanoramaEncoder:
                 for j, v in enumerate(todo):
                     self.cache.insert(keys[v], probes[v], features[v])
         return PanoramaResult(features, status, layers, thresholds, int(overhead), block_rows, time.perf_counter() - start)
+
+    def _model_probes(self, images: np.ndarray, views: np.ndarray, bank: "BankEntry | None") -> Tensor:
+        """First-layer activations of ``views`` for the ``vit1`` cache metric; their MACs (patch embedding
+        and one block, counted with attention) are overhead: a miss then runs the encoder from the start."""
+        self.cache.stats.hash_macs += len(views) * (self.cost.patch_embed + self.cost.block("full"))
+        if bank is not None:
+            if bank.probes is None:
+                raise ValueError("this feature bank has no first-layer probes; rebuild it for lsh metric 'vit1'")
+            return bank.probes[torch.from_numpy(np.asarray(views, dtype=np.int64))]
+        if not hasattr(self.backbone, "first_layer_probe"):
+            raise ValueError(f"{type(self.backbone).__name__} has no first_layer_probe; use lsh metric 'cosine'")
+        return self.backbone.first_layer_probe(preprocess(images[views])).float()
 
     def _exit_min_layers(self) -> int | None:
         return None if self.config.exit is None else self.config.exit.min_layers
@@ -211,6 +224,7 @@ class BankEntry:
 
     features: Tensor
     similarities: Tensor
+    probes: Tensor | None = None  # (36, D) first-layer probes of the ``vit1`` cache metric
 
     def run(self, views: np.ndarray, thresholds: np.ndarray, min_layers: int | None) -> tuple[Tensor, np.ndarray, list[int]]:
         """What ``forward_early_exit`` would return for ``views`` (``min_layers`` None: no early exit)."""

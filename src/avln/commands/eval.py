@@ -40,7 +40,7 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kext-mode", choices=["index", "angular"], default="index")
     p.add_argument("--aggressiveness", type=_floats, default=(9e-4,), help="A in T = exp(-A R) (list sweeps)")
     p.add_argument("--lsh-threshold", type=_floats, default=(0.85,), help="cache similarity threshold (list sweeps)")
-    p.add_argument("--lsh-metric", type=_strs, default=("cosine",), help="cosine (raw RGB) or ssim (list sweeps)")
+    p.add_argument("--lsh-metric", type=_strs, default=("cosine",), help="cosine (raw RGB), ssim or vit1 (first-layer ViT activations) (list sweeps)")
     p.add_argument("--mue-threshold", type=_floats, default=(0.99,), help="plain MuE threshold (list sweeps)")
     p.add_argument("--limit", type=int, default=None, help="first N instructions only")
     p.add_argument("--online", action="store_true", help="run the real encoder for every method (no bank)")

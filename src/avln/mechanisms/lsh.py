@@ -18,7 +18,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-Metric = Literal["cosine", "ssim"]
+Metric = Literal["cosine", "ssim", "vit1"]
+#: metrics whose probe vectors the encoder computes (the cache cannot make them from pixels)
+MODEL_METRICS = ("vit1",)
 
 
 @dataclass(frozen=True)
@@ -27,8 +29,8 @@ class LSHConfig:
     threshold: float = 0.85
     seed: int = 0
     max_bytes: int = 64 * 2**20
-    #: similarity used for the check: cosine of raw RGB vectors, or global SSIM of grey images. (The
-    #: encoder can also hand the cache other probe vectors, e.g. first-layer ViT activations.)
+    #: similarity used for the check: cosine of raw RGB vectors, global SSIM of grey images, or cosine of
+    #: first-layer ViT activations (``vit1``: the encoder computes those probes and pays their MACs)
     metric: Metric = "cosine"
 
 
@@ -122,12 +124,15 @@ class LSHCache:
     def probe_for(self, flat_rgb: Tensor, image_shape: tuple[int, ...]) -> Tensor:
         if self.config.metric == "ssim":
             return flat_rgb.reshape(image_shape).mean(-1).reshape(-1)  # grey
+        if self.config.metric in MODEL_METRICS:
+            raise ValueError(f"LSH metric {self.config.metric!r} needs probe vectors from the model (the encoder "
+                             "makes them)")
         if self.config.metric != "cosine":
             raise ValueError(f"unknown LSH similarity metric {self.config.metric!r}")
         return flat_rgb
 
     def similarity(self, a: Tensor, b: Tensor) -> float:
-        self.stats.compare_macs += a.numel() * (3 if self.config.metric == "cosine" else 5)
+        self.stats.compare_macs += a.numel() * (5 if self.config.metric == "ssim" else 3)
         a, b = a.float(), b.float()
         if self.config.metric == "ssim":
             return _ssim_global(a, b)

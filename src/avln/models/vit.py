@@ -159,17 +159,26 @@ class VisionTransformer(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         return self.head(self.forward_features(x))
 
-    def forward_layers(self, x: Tensor) -> tuple[Tensor, Tensor]:
+    def forward_layers(self, x: Tensor, with_probe: bool = False) -> tuple[Tensor, ...]:
         """Every exit candidate at once: per-layer CLS features (N, depth, D) and the MuE similarity of
-        each block's output to its input (N, depth). Used to build feature banks for fast sweeps."""
+        each block's output to its input (N, depth); with ``with_probe`` also :meth:`first_layer_probe`'s
+        vectors (N, D). Used to build feature banks for fast sweeps."""
         h = self.embed(x)
-        feats, sims = [], []
-        for blk in self.blocks:
+        feats, sims, probe = [], [], None
+        for li, blk in enumerate(self.blocks):
             nh = blk(h)
             sims.append(F.cosine_similarity(nh.flatten(1), h.flatten(1), dim=1))
             feats.append(self.cls_feature(nh))
+            if li == 0:
+                probe = nh.mean(1)
             h = nh
-        return torch.stack(feats, 1), torch.stack(sims, 1)
+        out = (torch.stack(feats, 1), torch.stack(sims, 1))
+        return (*out, probe) if with_probe else out
+
+    def first_layer_probe(self, x: Tensor) -> Tensor:
+        """Token-mean of the first block's output (N, D): the LSH cache's "first-layer ViT activation"
+        similarity compares these (cheap: patch embedding + one block)."""
+        return self.blocks[0](self.embed(x)).mean(1)
 
     def forward_early_exit(self, x: Tensor, thresholds: Tensor, min_layers: int = 1) -> ExitResult:
         """MuE early exit with budgeted batching.
