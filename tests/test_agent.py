@@ -310,7 +310,8 @@ def test_dense_maps_get_the_image_warp_and_train_patch_heads():
     torch.testing.assert_close(expect, warped_img[:, 0], atol=1e-5, rtol=0)
     assert torch.allclose(warped_mix.sum(1), torch.ones(3, 16, 16), atol=1e-5)
     store = DenseFakeStore()
-    cfg = PretrainConfig(steps=3, batch_size=8, views_per_panorama=4, group_panoramas=2, warmup=1, low_res=0)
+    cfg = PretrainConfig(steps=3, batch_size=8, views_per_panorama=4, group_panoramas=2, warmup=1, low_res=0,
+                         dense=True)
     vit, heads, summary = pretrain(store, [("s", "a"), ("s", "b")], cfg, log=lambda *_: None)
     assert "seg_class" in heads.heads and heads.heads["seg_class"].out_features == 4
     assert {"seg_class", "objects"} <= set(summary["history"][-1])

@@ -32,7 +32,7 @@ from .data import IGNORE, LabelSpec, PanoramaSource, infer_label_specs, label_ta
 @dataclass
 class PretrainConfig:
     img_size: int = 112
-    steps: int = 4000
+    steps: int = 1500
     #: the first ``low_res_fraction`` of the steps run at ``low_res`` px (16 tokens instead of 49: ~3x
     #: cheaper on CPU); the rest at full resolution. 0 disables.
     low_res: int = 64
@@ -43,13 +43,15 @@ class PretrainConfig:
     batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 0.05
-    warmup: int = 200
+    warmup: int = 150
     views_per_panorama: int = 12  # views drawn from each loaded panorama per batch
     group_panoramas: int = 32  # panoramas loaded together (views shuffled across them)
     deep_supervision: tuple[int, ...] = (4, 6, 8, 10)  # intermediate blocks with auxiliary losses
     deep_weight: float = 0.3
     thumbnail: bool = True  # also regress the 4x4 colour layout (colours are named in instructions)
-    dense: bool = True  # per-patch heads on the store's dense label maps (when it has them)
+    #: per-patch heads on the store's dense label maps (format-2 stores); off by default: the shipped
+    #: checkpoint was trained without them, and with them (4000 steps, large world) unseen SR did not rise
+    dense: bool = False
     dense_weight: float = 1.0
     seed: int = 0
     threads: int = 1
@@ -340,6 +342,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--finetune-steps", type=int, default=d.finetune_steps,
                         help="stage 2: extra full-resolution steps (fresh optimiser, seed + 1)")
     parser.add_argument("--finetune-lr", type=float, default=d.finetune_lr)
+    parser.add_argument("--dense", action="store_true",
+                        help="also supervise patch tokens with the store's dense label maps (world store format 2)")
     parser.add_argument("--resume-stage1", action="store_true",
                         help="reuse OUT/vit_stage1.pt if its stage-1 config matches, and run stage 2 only")
     parser.add_argument("--seed", type=int, default=d.seed)
@@ -350,7 +354,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> PretrainConfig:
     return PretrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                           threads=args.threads, low_res=args.low_res, low_res_fraction=args.low_res_fraction,
-                          finetune_steps=args.finetune_steps, finetune_lr=args.finetune_lr)
+                          finetune_steps=args.finetune_steps, finetune_lr=args.finetune_lr,
+                          dense=getattr(args, "dense", False))
 
 
 def train_scans(world_dir: str | Path) -> list[str]:

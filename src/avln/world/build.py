@@ -20,9 +20,12 @@ from .furniture import COLOURS, OBJECT_CATEGORIES, ROOM_TYPES
 
 PRESETS: dict[str, dict] = {
     # 112 px is the reference agent's ViT input: 224 px would make CPU training/evaluation ~4x slower.
-    # 48 train houses: with 18 the reference agent reached 60% SR in seen houses but 24% in unseen ones.
-    "default": dict(train_houses=48, val_unseen_houses=8, image_size=112, label_size=32, house_size=(10.0, 8.5),
-                    rooms=(5, 7), train_paths=22, val_seen_paths=2, val_unseen_paths=11),
+    "default": dict(train_houses=18, val_unseen_houses=6, image_size=112, label_size=32, house_size=(10.0, 8.5),
+                    rooms=(5, 7), train_paths=22, val_seen_paths=4, val_unseen_paths=14),
+    # 2.7x the train houses (same generator): tried for the reference agent's unseen-house SR; it did not
+    # help (benchmarks/README.md, "Reference agent"), so the shipped agent stays on "default".
+    "large": dict(train_houses=48, val_unseen_houses=8, image_size=112, label_size=32, house_size=(10.0, 8.5),
+                  rooms=(5, 7), train_paths=22, val_seen_paths=2, val_unseen_paths=11),
     "tiny": dict(train_houses=2, val_unseen_houses=1, image_size=32, label_size=16, house_size=(7.0, 6.0),
                  rooms=(3, 4), train_paths=6, val_seen_paths=2, val_unseen_paths=6),
 }
@@ -34,15 +37,15 @@ class WorldConfig:
 
     preset: str = "default"
     seed: int = 0
-    train_houses: int = 48
-    val_unseen_houses: int = 8
+    train_houses: int = 18
+    val_unseen_houses: int = 6
     image_size: int = 112
     label_size: int = 32
     house_size: tuple[float, float] = (10.0, 8.5)
     rooms: tuple[int, int] = (5, 7)
     train_paths: int = 22  # per train house
-    val_seen_paths: int = 2  # per train house, different (start, goal) pairs
-    val_unseen_paths: int = 11  # per held-out house
+    val_seen_paths: int = 4  # per train house, different (start, goal) pairs
+    val_unseen_paths: int = 14  # per held-out house
     workers: int = field(default_factory=lambda: min(2, os.cpu_count() or 1))
 
     @staticmethod
