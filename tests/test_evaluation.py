@@ -75,7 +75,8 @@ def test_vit1_cache_metric_banked_equals_online_and_pays_for_its_probes(evaluato
         assert np.array_equal(a.status, b.status)
         torch.testing.assert_close(a.features, b.features, atol=1e-5, rtol=1e-5)
         kept = int((a.status != ViewStatus.MASKED).sum())
-        assert a.overhead_macs >= kept * (cost.patch_embed + cost.block("full"))
+        assert a.overhead_macs >= kept * (cost.patch_embed + cost.block("full")) == a.probe_macs(cost)
+        assert a.probe_views == b.probe_views == kept
     assert online.cache.stats.hits == banked.cache.stats.hits > 0
     x = torch.from_numpy(evaluator.panorama(scan, vps[0])[:2])
     from avln.models.vit import preprocess

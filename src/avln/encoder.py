@@ -68,6 +68,11 @@ class PanoramaResult:
     overhead_macs: int  # MuE checks + hashing + cache comparisons
     block_rows: list[int] = field(default_factory=list)  # rows per block (budgeted batch sizes)
     seconds: float = 0.0
+    probe_views: int = 0  # views that ran patch embedding + block 1 for the ``vit1`` cache metric
+
+    def probe_macs(self, cost: ViTCost) -> int:
+        """MACs of the ``vit1`` probes under another cost model (they are in ``overhead_macs`` already)."""
+        return self.probe_views * (cost.patch_embed + cost.block("full"))
 
     def macs(self, cost: ViTCost, convention: Convention = "paper") -> int:
         """Total MACs of this panorama under a cost model (any model: e.g. ViT-B/16 equivalents)."""
@@ -136,6 +141,7 @@ class AdaptivePanoramaEncoder:
         status = np.full(NUM_VIEWS, ViewStatus.MASKED, dtype=np.int64)
         layers = np.zeros(NUM_VIEWS, dtype=np.int64)
         overhead = 0
+        probe_views = 0
 
         # 1. cache lookups for kept, non-navigable views
         keys: dict[int, int] = {}
@@ -144,7 +150,9 @@ class AdaptivePanoramaEncoder:
             before = self.cache.stats.hash_macs + self.cache.stats.compare_macs
             kept = np.flatnonzero(keep)
             key_list, flat = self.cache.keys_for(images[kept])
-            model_probes = self._model_probes(images, kept, bank) if self.config.lsh.metric in MODEL_METRICS else None
+            model_probes = None
+            if self.config.lsh.metric in MODEL_METRICS:
+                model_probes, probe_views = self._model_probes(images, kept, bank), len(kept)
             for j, v in enumerate(kept):
                 keys[v] = key_list[j]
                 probes[v] = model_probes[j] if model_probes is not None else self.cache.probe_for(flat[j], images.shape[1:])
@@ -175,7 +183,8 @@ class AdaptivePanoramaEncoder:
             if self.cache is not None:
                 for j, v in enumerate(todo):
                     self.cache.insert(keys[v], probes[v], features[v])
-        return PanoramaResult(features, status, layers, thresholds, int(overhead), block_rows, time.perf_counter() - start)
+        return PanoramaResult(features, status, layers, thresholds, int(overhead), block_rows,
+                              time.perf_counter() - start, probe_views)
 
     def _model_probes(self, images: np.ndarray, views: np.ndarray, bank: "BankEntry | None") -> Tensor:
         """First-layer activations of ``views`` for the ``vit1`` cache metric; their MACs (patch embedding

@@ -173,7 +173,7 @@ def run_episode(item, graph, store_panorama: Callable[[str, str], np.ndarray], e
         macs_p += res.macs(encoder.cost, "paper")
         macs_f += res.macs(encoder.cost, "full")
         flops += sum(encoder.cost.flop_counter_flops(int(l)) for l in res.layers) + 2 * res.overhead_macs
-        b16_macs += sum(b16.view_macs(int(l), "paper") for l in res.layers)
+        b16_macs += sum(b16.view_macs(int(l), "paper") for l in res.layers) + res.probe_macs(b16)
         for k, v in res.counts().items():
             views[k] += v
         exit_layers += [int(l) for l, s in zip(res.layers, res.status) if s == ViewStatus.EXITED]
