@@ -272,8 +272,12 @@ def pretrain(store: PanoramaSource, vps: Sequence[tuple[str, str]], cfg: Pretrai
                  for s in specs]
     if not specs:
         raise ValueError("the panorama store gives no per-view numeric labels to pretrain on")
-    if cfg.dense and hasattr(store, "dense_labels") and store.dense_labels(*vps[0]):
-        specs = [*specs, *(LabelSpec(name, "dense", size) for name, size in store.dense_sizes.items())]
+    if cfg.dense:
+        if hasattr(store, "dense_labels") and store.dense_labels(*vps[0]):
+            specs = [*specs, *(LabelSpec(name, "dense", size) for name, size in store.dense_sizes.items())]
+        else:
+            log("dense pretraining asked for, but this panorama store has no dense label maps (world store "
+                "format 1: rebuild the world with `avln world build`); training the per-view heads only")
     head_specs = [*specs, LabelSpec(THUMBNAIL, "vector", 3 * THUMB * THUMB)] if cfg.thumbnail else list(specs)
     log("pretraining targets: " + ", ".join(f"{s.name}({s.kind},{s.size})" for s in head_specs))
     vit = vit_tiny(img_size=cfg.img_size)
