@@ -64,11 +64,13 @@ def _map(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from ..world.build import PRESETS  # light: no MuJoCo import
+
     parser = sub.add_parser("world", help="build / inspect the embedded MuJoCo world")
     wsub = parser.add_subparsers(dest="world_command", required=True)
     b = wsub.add_parser("build", help="build houses, graphs, panoramas and R2R tasks")
     b.add_argument("--out", required=True, help="output directory")
-    b.add_argument("--preset", default="default", choices=["default", "tiny"])
+    b.add_argument("--preset", default="default", choices=list(PRESETS))
     b.add_argument("--houses", type=int, default=None, help="number of houses (a quarter held out as val_unseen)")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--image-size", type=int, default=None, help="view size in pixels (preset: default 112, tiny 32)")
