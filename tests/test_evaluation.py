@@ -60,7 +60,8 @@ def test_bank_replays_online_encoding_exactly(evaluator):
 
 def test_vit1_cache_metric_banked_equals_online_and_pays_for_its_probes(evaluator):
     """First-layer-activation similarity: the bank's stored probes give what the online encoder computes,
-    each probed view costs a patch embedding plus one block, and repeated views hit the cache."""
+    each cache hit costs its probe (patch embedding plus one block), misses resume from the probe's block 1
+    and give the features of a plain encode, and repeated views hit the cache."""
     scan = evaluator.items[0].scan
     graph = evaluator.graph(scan)
     params = MethodParams(k=2, lsh_metric="vit1", lsh_threshold=0.9)
@@ -74,10 +75,18 @@ def test_vit1_cache_metric_banked_equals_online_and_pays_for_its_probes(evaluato
         b = banked.encode(images, nav, bank=evaluator.bank.get(scan, vp))
         assert np.array_equal(a.status, b.status)
         torch.testing.assert_close(a.features, b.features, atol=1e-5, rtol=1e-5)
-        kept = int((a.status != ViewStatus.MASKED).sum())
-        assert a.overhead_macs >= kept * (cost.patch_embed + cost.block("full")) == a.probe_macs(cost)
-        assert a.probe_views == b.probe_views == kept
+        cached = int((a.status == ViewStatus.CACHED).sum())  # misses reuse their probe's block 1
+        assert a.overhead_macs >= cached * (cost.patch_embed + cost.block("full")) == a.probe_macs(cost)
+        assert a.probe_views == b.probe_views == cached and a.overhead_macs == b.overhead_macs
     assert online.cache.stats.hits == banked.cache.stats.hits > 0
+    # resuming from the probe's block 1 gives what a fresh encode gives
+    for name in ("kext+lsh", "all"):
+        reuse = AdaptivePanoramaEncoder(evaluator.vit, method_config(name, params))
+        plain = AdaptivePanoramaEncoder(evaluator.vit, method_config(name.replace("+lsh", "").replace("all", "kext+thresholds"), params))
+        images, nav = evaluator.panorama(scan, vps[0]), graph.navigable_views(vps[0])
+        r, p = reuse.encode(images, nav), plain.encode(images, nav)  # empty cache: every view misses
+        assert np.array_equal(r.layers, p.layers) and r.block_rows == p.block_rows
+        torch.testing.assert_close(r.features, p.features, atol=1e-5, rtol=1e-5)
     x = torch.from_numpy(evaluator.panorama(scan, vps[0])[:2])
     from avln.models.vit import preprocess
     vit = evaluator.vit

@@ -131,7 +131,7 @@ class AdaptivePanoramaEncoder:
         is not run: exits are decided from the stored similarities, which gives the same result as online
         encoding (tested) at a fraction of the time. Images are still needed by the LSH cache.
         """
-        start = time.perf_counter()
+        t0 = time.perf_counter()
         if not isinstance(images, np.ndarray) or images.dtype != np.uint8 or images.ndim != 4 or images.shape[0] != NUM_VIEWS or images.shape[-1] != 3:
             got = f"{images.shape} {images.dtype}" if isinstance(images, np.ndarray) else type(images).__name__
             raise ValueError(f"expected a panorama of uint8 images (36, H, W, 3), got {got}")
@@ -142,17 +142,18 @@ class AdaptivePanoramaEncoder:
         layers = np.zeros(NUM_VIEWS, dtype=np.int64)
         overhead = 0
         probe_views = 0
+        kept = np.flatnonzero(keep)
+        probe_states: tuple[Tensor, Tensor] | None = None  # vit1: (tokens, block-1 output) of ``kept``
 
         # 1. cache lookups for kept, non-navigable views
         keys: dict[int, int] = {}
         probes: dict[int, Tensor] = {}
         if self.cache is not None:
             before = self.cache.stats.hash_macs + self.cache.stats.compare_macs
-            kept = np.flatnonzero(keep)
             key_list, flat = self.cache.keys_for(images[kept])
             model_probes = None
             if self.config.lsh.metric in MODEL_METRICS:
-                model_probes, probe_views = self._model_probes(images, kept, bank), len(kept)
+                model_probes, probe_states = self._model_probes(images, kept, bank)
             for j, v in enumerate(kept):
                 keys[v] = key_list[j]
                 probes[v] = model_probes[j] if model_probes is not None else self.cache.probe_for(flat[j], images.shape[1:])
@@ -171,7 +172,12 @@ class AdaptivePanoramaEncoder:
             if bank is not None:
                 feats, exit_layers, block_rows = bank.run(todo, thresholds[todo], self._exit_min_layers())
             else:
-                feats, exit_layers, block_rows = self._run(images[todo], thresholds[todo])
+                start = None
+                if probe_states is not None:  # block 1 already ran for the probe: reuse it
+                    row = {v: j for j, v in enumerate(kept)}
+                    sel = torch.tensor([row[v] for v in todo], dtype=torch.int64)
+                    start = (probe_states[0][sel], probe_states[1][sel])
+                feats, exit_layers, block_rows = self._run(images[todo], thresholds[todo], start)
             features[todo] = feats.float()
             layers[todo] = exit_layers
             status[todo] = np.where(exit_layers < self.backbone.depth, ViewStatus.EXITED, ViewStatus.FULL)
@@ -183,45 +189,59 @@ class AdaptivePanoramaEncoder:
             if self.cache is not None:
                 for j, v in enumerate(todo):
                     self.cache.insert(keys[v], probes[v], features[v])
+        if self.cache is not None and self.config.lsh.metric in MODEL_METRICS:
+            # a probed view that was then encoded reused its block 1; the probes of cache hits were extra work
+            probe_views = int(len(kept) - len(todo))
+            overhead += probe_views * (self.cost.patch_embed + self.cost.block("full"))
         return PanoramaResult(features, status, layers, thresholds, int(overhead), block_rows,
-                              time.perf_counter() - start, probe_views)
+                              time.perf_counter() - t0, probe_views)
 
-    def _model_probes(self, images: np.ndarray, views: np.ndarray, bank: "BankEntry | None") -> Tensor:
-        """First-layer activations of ``views`` for the ``vit1`` cache metric; their MACs (patch embedding
-        and one block, counted with attention) are overhead: a miss then runs the encoder from the start."""
-        self.cache.stats.hash_macs += len(views) * (self.cost.patch_embed + self.cost.block("full"))
+    def _model_probes(self, images: np.ndarray, views: np.ndarray, bank: "BankEntry | None"
+                      ) -> tuple[Tensor, tuple[Tensor, Tensor] | None]:
+        """First-layer activations of ``views`` for the ``vit1`` cache metric, and (online) the states a
+        miss resumes from. Probes cost a patch embedding and one block (counted with attention): views
+        that miss reuse that work, so only the probes of cache hits are overhead (see :meth:`encode`)."""
         if bank is not None:
             if bank.probes is None:
                 raise ValueError("this feature bank has no first-layer probes; rebuild it for lsh metric 'vit1'")
-            return bank.probes[torch.from_numpy(np.asarray(views, dtype=np.int64))]
-        if not hasattr(self.backbone, "first_layer_probe"):
-            raise ValueError(f"{type(self.backbone).__name__} has no first_layer_probe; use lsh metric 'cosine'")
-        return self.backbone.first_layer_probe(preprocess(images[views])).float()
+            return bank.probes[torch.from_numpy(np.asarray(views, dtype=np.int64))], None
+        if not hasattr(self.backbone, "first_layer_states"):
+            raise ValueError(f"{type(self.backbone).__name__} has no first_layer_states; use lsh metric 'cosine'")
+        h0, h1 = self.backbone.first_layer_states(preprocess(images[views]))
+        return h1.mean(1).float(), (h0, h1)
 
     def _exit_min_layers(self) -> int | None:
         return None if self.config.exit is None else self.config.exit.min_layers
 
-    def _run(self, images: np.ndarray, thresholds: np.ndarray) -> tuple[Tensor, np.ndarray, list[int]]:
-        """Backbone over the views to encode; batched, or one by one as the reference."""
+    def _run(self, images: np.ndarray, thresholds: np.ndarray, start: tuple[Tensor, Tensor] | None = None
+             ) -> tuple[Tensor, np.ndarray, list[int]]:
+        """Backbone over the views to encode; batched, or one by one as the reference. ``start``: their
+        (tokens, block-1 output) when a ``vit1`` probe computed them already."""
         x = preprocess(images)
         ctx = torch.autocast("cpu", dtype=self.config.autocast) if self.config.autocast is not None else nullcontext()
         thr = torch.from_numpy(thresholds)
         with ctx:
             if not self.config.batched:
-                outs = [self._run_one(x[i : i + 1], thr[i : i + 1]) for i in range(len(x))]
+                outs = [self._run_one(x[i : i + 1], thr[i : i + 1],
+                                      None if start is None else (start[0][i : i + 1], start[1][i : i + 1]))
+                        for i in range(len(x))]
                 rows = [sum(1 for _, l in outs if l >= b) for b in range(1, self.backbone.depth + 1)]
                 return torch.cat([f for f, _ in outs]), np.array([l for _, l in outs]), [r for r in rows if r]
-            return self._run_batch(x, thr)
+            return self._run_batch(x, thr, start)
 
-    def _run_batch(self, x: Tensor, thr: Tensor) -> tuple[Tensor, np.ndarray, list[int]]:
-        if self.config.exit is None:
+    def _run_batch(self, x: Tensor, thr: Tensor, start: tuple[Tensor, Tensor] | None = None
+                   ) -> tuple[Tensor, np.ndarray, list[int]]:
+        if self.config.exit is None and start is None:
             n = len(x)
             return self.backbone.forward_features(x), np.full(n, self.backbone.depth), [n] * self.backbone.depth
-        res = self.backbone.forward_early_exit(x, thr, self.config.exit.min_layers)
+        if self.config.exit is None:  # resume from block 1 without exits
+            res = self.backbone.forward_early_exit(x, torch.ones(len(x)), 1, start)
+        else:
+            res = self.backbone.forward_early_exit(x, thr, self.config.exit.min_layers, start)
         return res.features, res.exit_layer.numpy(), res.block_rows
 
-    def _run_one(self, x: Tensor, thr: Tensor) -> tuple[Tensor, int]:
-        feats, layers, _ = self._run_batch(x, thr)
+    def _run_one(self, x: Tensor, thr: Tensor, start: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, int]:
+        feats, layers, _ = self._run_batch(x, thr, start)
         return feats, int(layers[0])
 
 

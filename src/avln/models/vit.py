@@ -178,15 +178,23 @@ class VisionTransformer(nn.Module):
     def first_layer_probe(self, x: Tensor) -> Tensor:
         """Token-mean of the first block's output (N, D): the LSH cache's "first-layer ViT activation"
         similarity compares these (cheap: patch embedding + one block)."""
-        return self.blocks[0](self.embed(x)).mean(1)
+        return self.first_layer_states(x)[1].mean(1)
 
-    def forward_early_exit(self, x: Tensor, thresholds: Tensor, min_layers: int = 1) -> ExitResult:
+    def first_layer_states(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(embedded tokens, block-1 output) of ``x``: a probe whose view then misses the cache hands
+        them to :meth:`forward_early_exit` so that block 1 runs once."""
+        h0 = self.embed(x)
+        return h0, self.blocks[0](h0)
+
+    def forward_early_exit(self, x: Tensor, thresholds: Tensor, min_layers: int = 1,
+                           start: tuple[Tensor, Tensor] | None = None) -> ExitResult:
         """MuE early exit with budgeted batching.
 
         ``thresholds`` (N,): a view exits after block l (l >= ``min_layers``) once the cosine similarity of
         its flattened hidden state after and before that block exceeds its threshold; a threshold >= 1
         never exits (it runs all blocks). Exited rows are removed from the batch, so each later block runs
-        only on the views still active.
+        only on the views still active. ``start`` = (embedded tokens, block-1 output) of ``x`` when they
+        were computed already (the LSH cache's ``vit1`` probe): block 1 is then not run again.
         """
         n = x.shape[0]
         thresholds = torch.as_tensor(thresholds, dtype=torch.float32).reshape(-1)
@@ -195,7 +203,7 @@ class VisionTransformer(nn.Module):
         features = x.new_zeros(n, self.embed_dim)
         exit_layer = torch.full((n,), self.depth, dtype=torch.int64)
         block_rows: list[int] = []
-        h = self.embed(x)
+        h = self.embed(x) if start is None else start[0]
         active = torch.arange(n)
         thr = thresholds.clone()
         never = bool((thr >= 1.0).all())
@@ -203,7 +211,7 @@ class VisionTransformer(nn.Module):
             if active.numel() == 0:
                 break
             block_rows.append(int(active.numel()))
-            nh = blk(h)
+            nh = start[1] if li == 1 and start is not None else blk(h)
             if never or li == self.depth or li < min_layers:
                 h = nh
                 continue
