@@ -20,6 +20,7 @@ avln eval --world worlds/default --threads 1 --online --limit 40 --json "$OUT/ev
 avln eval --world worlds/default --methods kext --k 1..6 --json "$OUT/eval_k_sweep.json"
 avln eval --world worlds/default --methods kext+thresholds --aggressiveness 0,0.007,0.009,0.015,0.022 --json "$OUT/eval_a_sweep.json"
 avln eval --world worlds/default --methods kext+lsh --lsh-threshold 0.7,0.8,0.85,0.9,0.95 --lsh-metric cosine,ssim,vit1 --json "$OUT/eval_lsh_sweep.json"
+avln eval --world worlds/default --threads 1 --online --limit 20 --methods base,kext+lsh --lsh-metric cosine,vit1 --json "$OUT/eval_lsh_metric_timed.json"
 avln eval --world worlds/default --methods mue --mue-threshold 0.9,0.95,0.97,0.98,0.99,0.995 --json "$OUT/eval_mue_sweep.json"
 avln eval --world worlds/default --methods base,combinations --json "$OUT/eval_combinations.json"
 avln eval --world worlds/default --dataset r2r_back --methods base,kext,all --json "$OUT/eval_r2r_back.json"
