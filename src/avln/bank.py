@@ -2,13 +2,12 @@
 
 A sweep over k, A or cache thresholds re-encodes the same panoramas many times. The bank stores, per
 viewpoint, the CLS feature after each block and each block's MuE similarity, so any exit decision can be
-replayed without running the ViT (``encoder.BankEntry``). Banks are keyed by the encoder's weights and the
-world, and cached on disk.
+replayed without running the ViT (``encoder.BankEntry``). A bank is built lazily for one model and can be
+saved to and loaded from disk.
 """
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -18,14 +17,6 @@ from tqdm import tqdm
 
 from .encoder import BankEntry
 from .models.vit import VisionTransformer, preprocess
-
-
-def weights_digest(model: torch.nn.Module) -> str:
-    h = hashlib.sha1()
-    for k, v in sorted(model.state_dict().items()):
-        h.update(k.encode())
-        h.update(v.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()[:12]
 
 
 @torch.inference_mode()

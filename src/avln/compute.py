@@ -60,6 +60,10 @@ class ViTCost:
     def full_view_macs(self, convention: Convention = "paper", with_head: bool = False) -> int:
         return self.view_macs(self.depth, convention, with_head)
 
+    def first_layer_macs(self) -> int:
+        """Patch embedding plus one block with attention: what a ``vit1`` LSH probe costs per view."""
+        return self.patch_embed + self.block("full")
+
     def exit_check_macs(self) -> int:
         """One MuE cosine similarity over the flattened hidden state (dot product and two norms)."""
         return 3 * self.tokens * self.dim

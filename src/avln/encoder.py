@@ -72,7 +72,7 @@ class PanoramaResult:
 
     def probe_macs(self, cost: ViTCost) -> int:
         """MACs of the ``vit1`` probes under another cost model (they are in ``overhead_macs`` already)."""
-        return self.probe_views * (cost.patch_embed + cost.block("full"))
+        return self.probe_views * cost.first_layer_macs()
 
     def macs(self, cost: ViTCost, convention: Convention = "paper") -> int:
         """Total MACs of this panorama under a cost model (any model: e.g. ViT-B/16 equivalents)."""
@@ -143,7 +143,8 @@ class AdaptivePanoramaEncoder:
         overhead = 0
         probe_views = 0
         kept = np.flatnonzero(keep)
-        probe_states: tuple[Tensor, Tensor] | None = None  # vit1: (tokens, block-1 output) of ``kept``
+        model_metric = self.cache is not None and self.config.lsh.metric in MODEL_METRICS  # vit1
+        probe_states: tuple[Tensor, Tensor] | None = None  # vit1 online: (tokens, block-1 output) of ``kept``
 
         # 1. cache lookups for kept, non-navigable views
         keys: dict[int, int] = {}
@@ -152,7 +153,7 @@ class AdaptivePanoramaEncoder:
             before = self.cache.stats.hash_macs + self.cache.stats.compare_macs
             key_list, flat = self.cache.keys_for(images[kept])
             model_probes = None
-            if self.config.lsh.metric in MODEL_METRICS:
+            if model_metric:
                 model_probes, probe_states = self._model_probes(images, kept, bank)
             for j, v in enumerate(kept):
                 keys[v] = key_list[j]
@@ -189,10 +190,10 @@ class AdaptivePanoramaEncoder:
             if self.cache is not None:
                 for j, v in enumerate(todo):
                     self.cache.insert(keys[v], probes[v], features[v])
-        if self.cache is not None and self.config.lsh.metric in MODEL_METRICS:
+        if model_metric:
             # a probed view that was then encoded reused its block 1; the probes of cache hits were extra work
             probe_views = int(len(kept) - len(todo))
-            overhead += probe_views * (self.cost.patch_embed + self.cost.block("full"))
+            overhead += probe_views * self.cost.first_layer_macs()
         return PanoramaResult(features, status, layers, thresholds, int(overhead), block_rows,
                               time.perf_counter() - t0, probe_views)
 

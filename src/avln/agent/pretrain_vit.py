@@ -1,11 +1,12 @@
 """``avln train vit``: pretrain the reference ViT-Tiny from scratch on rendered views of training houses.
 
 The world labels every view for free (room type, visible object categories, mean depth ...); each label
-becomes a linear head on the CLS feature. Where the store also has per-pixel label maps (object category /
-floor / wall kind, object colour), a linear head on every normed patch token predicts the label mix under
-that patch: dense targets give a from-scratch ViT far more signal per view than one label per image. The same heads are also applied, with a smaller weight, to the
-normed CLS token of intermediate blocks (deep supervision): MuE-style early exit reads exactly those
-features, so making them linearly compatible with the final ones keeps the agent's SR drop small.
+becomes a linear head on the CLS feature. With ``--dense`` and a store that has per-pixel label maps
+(object category / floor / wall kind, object colour), a linear head on every normed patch token also
+predicts the label mix under that patch: far more signal per view than one label per image. The per-view
+heads are also applied, with a smaller weight, to the normed CLS token of intermediate blocks (deep
+supervision): MuE-style early exit reads exactly those features, so making them linearly compatible with
+the final ones keeps the agent's SR drop small.
 """
 
 from __future__ import annotations
@@ -153,12 +154,12 @@ def view_batches(store: PanoramaSource, vps: Sequence[tuple[str, str]], specs: S
     """Endless (images uint8 (B,H,W,3), targets) batches: groups of panoramas, a random subset of views
     of each, shuffled together."""
     order: list[tuple[str, str]] = []
+    view_specs = [s for s in specs if s.kind != "dense"]
     while True:
         if len(order) < cfg.group_panoramas:
             order += rng.sample(list(vps), len(vps))
         group, order = order[: cfg.group_panoramas], order[cfg.group_panoramas:]
         imgs, tgts = [], {s.name: [] for s in specs}
-        view_specs = [s for s in specs if s.kind != "dense"]
         for scan, vp in group:
             pano = np.asarray(store.panorama(scan, vp))
             lab = label_targets(store.labels(scan, vp), view_specs)
@@ -216,6 +217,7 @@ def _optimise(vit: VisionTransformer, heads: LabelHeads, batches, gen: torch.Gen
     opt = torch.optim.AdamW([{"params": [p for p in params if p.ndim >= 2], "weight_decay": cfg.weight_decay},
                              {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}], lr=lr_fn(0))
     deep = [l for l in cfg.deep_supervision if 1 <= l < vit.depth]
+    dense = [s for s in heads.specs if s.kind == "dense"]
     history, smooth = [], None
     vit.train()
     heads.train()
@@ -224,7 +226,6 @@ def _optimise(vit: VisionTransformer, heads: LabelHeads, batches, gen: torch.Gen
         images, targets = next(batches)
         for g in opt.param_groups:
             g["lr"] = lr_fn(step)
-        dense = [s for s in heads.specs if s.kind == "dense"]
         geo, maps = augment_geometry(images.permute(0, 3, 1, 2).float().div_(255.0), gen,
                                      [label_mix(targets[s.name], s.size) for s in dense])
         if step < low_res_steps:

@@ -16,8 +16,7 @@ from ..geometry import CAMERA_VFOV, NUM_VIEWS, view_elevation, view_heading
 from .furniture import COLOURS, OBJECT_CATEGORIES, ROOM_TYPES
 from .house import House
 from .mjcf import house_mjcf
-from .store import dense_classes  # noqa: F401  (re-exported: the ids geom_dense uses)
-from .textures import FLOOR_KINDS, WALL_KINDS
+from .store import dense_classes
 
 
 
@@ -89,8 +88,8 @@ class Scene:
         self.geom_category = np.full(n, -1, np.int32)
         self.geom_dense = np.zeros(n, np.uint8)  # seg_class id per geom
         self.geom_colour = np.zeros(n, np.uint8)  # seg_colour id per geom
-        n_cat, floor_ix = len(OBJECT_CATEGORIES), {k: i for i, k in enumerate(FLOOR_KINDS)}
-        wall_ix, colour_ix = {k: i for i, k in enumerate(WALL_KINDS)}, {c: i for i, c in enumerate(COLOURS)}
+        dense_ix = {name: i for i, name in enumerate(dense_classes())}
+        colour_ix = {c: i for i, c in enumerate(COLOURS)}
         for g in range(n):
             name = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
             head = name.split("_")[0]
@@ -99,15 +98,15 @@ class Scene:
                 room = rooms[int(head[1:])]
                 part = name.split("_")[1] if "_" in name else ""
                 if part == "floor":
-                    self.geom_dense[g] = 1 + n_cat + floor_ix[room.floor.kind]
+                    self.geom_dense[g] = dense_ix[f"floor:{room.floor.kind}"]
                 elif part.startswith("wall"):
-                    self.geom_dense[g] = 1 + n_cat + len(FLOOR_KINDS) + wall_ix[room.wall.kind]
+                    self.geom_dense[g] = dense_ix[f"wall:{room.wall.kind}"]
             elif head.startswith("o"):
                 o = objs[int(head[1:])]
                 self.geom_object[g] = o.id
                 self.geom_room[g] = o.room
                 self.geom_category[g] = cat_ix[o.category]
-                self.geom_dense[g] = 1 + cat_ix[o.category]
+                self.geom_dense[g] = dense_ix[o.category]
                 self.geom_colour[g] = 1 + colour_ix[o.colour] if o.colour in colour_ix else 0
             if self.geom_room[g] >= 0:
                 self.geom_room_type[g] = room_type_ix[rooms[int(self.geom_room[g])].type]

@@ -3,8 +3,8 @@
 Layout of ``DIR/panoramas/<scan>.h5``: ``viewpoints`` (N,) ids, ``rgb`` (N, 36, H, W, 3) uint8 chunked one
 panorama per chunk (lzf), ``room`` (N, 36) int8 room-type id (-1 none), ``objects`` (N, 36, B) uint8 bit-packed
 multi-hot object categories, ``depth`` (N, 36) float16 mean depth in metres, and (format 2) dense
-``seg_class`` / ``seg_colour`` (N, 36, S, S) uint8 label maps at the label size (see
-``avln.world.render.dense_classes``). Attributes carry the vocabularies so a store can be read without
+``seg_class`` / ``seg_colour`` (N, 36, S, S) uint8 label maps at the label size (ids: :func:`dense_classes`,
+and 1 + index into ``COLOURS``). Attributes carry the vocabularies so a store can be read without
 world.json; format-1 stores (no dense maps) still read.
 """
 
