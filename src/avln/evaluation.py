@@ -154,7 +154,7 @@ def run_episode(item, graph, store_panorama: Callable[[str, str], np.ndarray], e
     """One instruction, batch size 1: encode each panorama adaptively, let the agent act, score the path."""
     b16 = b16 or _vitb16_cost()
     encoder.reset_episode()
-    state = agent.start(item.instruction)
+    state = agent.start(item.instruction, item.path[0])
     vp, heading = item.path[0], float(item.heading)
     trajectory = [vp]
     macs_p = macs_f = flops = b16_macs = 0

@@ -4,7 +4,7 @@ Inference API used by the evaluation harness::
 
     from avln.agent import load_reference
     ref = load_reference()                      # ReferenceModels(vit, agent, meta)
-    state = ref.agent.start(item.instruction)
+    state = ref.agent.start(item.instruction, start_viewpoint)
     action = ref.agent.act(state, pano_features, candidates, heading, elevation)   # index or -1 = STOP
 """
 

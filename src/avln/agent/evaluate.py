@@ -45,7 +45,7 @@ def evaluate_api(agent, items, connectivity_dir: str | Path, features, desc: str
         task = R2RTask(it, load_graph(connectivity_dir, it.scan))
         env = NavEnv(connectivity_dir, features)
         obs = task.reset(env)
-        state = agent.start(it.instruction)
+        state = agent.start(it.instruction, it.path[0])
         while not env.done:
             a = agent.act(state, obs.features, obs.candidates, obs.heading, obs.elevation)
             obs = env.step(STOP if a == -1 else a)

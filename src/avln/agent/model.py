@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Sequence
+from typing import Collection, Sequence
 
 import numpy as np
 import torch
@@ -39,6 +39,15 @@ class AgentConfig:
     xmodal_layers: int = 3
     mlp_ratio: float = 2.0
     dropout: float = 0.1
+    #: dropout on the raw view features before projection (HAMT/EnvDrop use ~0.4 against overfitting the
+    #: few training houses); ``env_dropout`` shares one mask across all views of a sample, as if the whole
+    #: house looked different, instead of dropping each view's channels independently
+    feat_dropout: float = 0.0
+    env_dropout: bool = False
+    #: candidates leading to a viewpoint already visited in the episode get a learned embedding (as a
+    #: topological map marks visited nodes, DUET-style): without it a small agent oscillates between two
+    #: viewpoints until the step limit in unseen houses
+    visited_flag: bool = False
     max_instr_len: int = 80
     max_history: int = 16  # history positions (HAMT's step limit is 15)
 
@@ -63,6 +72,7 @@ class StepBatch:
     hist: Tensor  # (N, T, D)
     hist_angle: Tensor  # (N, T, 4)
     hist_mask: Tensor  # (N, T) bool
+    cand_visited: Tensor  # (N, C) bool: the candidate leads to a viewpoint visited before
 
 
 @dataclass
@@ -76,6 +86,7 @@ class StepInput:
     cand_angle: np.ndarray  # (C, 4)
     hist: np.ndarray  # (T, D)
     hist_angle: np.ndarray  # (T, 4)
+    cand_visited: np.ndarray  # (C,) bool
 
 
 _VIEW_ANGLES = view_angles()
@@ -99,7 +110,9 @@ def make_step_input(
     elevation: float,
     hist: np.ndarray,
     hist_angle: np.ndarray,
+    visited: Collection[str] = (),
 ) -> StepInput:
+    """``visited``: viewpoint ids the episode has been at (start included), for the visited flag."""
     pano = np.asarray(pano, dtype=np.float32)
     if pano.shape[0] != NUM_VIEWS or pano.ndim != 2:
         raise ValueError(f"expected ({NUM_VIEWS}, D) panorama features, got {pano.shape}")
@@ -113,8 +126,10 @@ def make_step_input(
         if candidates
         else np.zeros((0, ANGLE_DIM), np.float32)
     )
+    seen = np.array([c.viewpoint in visited for c in candidates], dtype=bool)
     return StepInput(pano, relative_angles(heading, elevation), nav, cand, cang,
-                     np.asarray(hist, np.float32).reshape(-1, d), np.asarray(hist_angle, np.float32).reshape(-1, ANGLE_DIM))
+                     np.asarray(hist, np.float32).reshape(-1, d), np.asarray(hist_angle, np.float32).reshape(-1, ANGLE_DIM),
+                     seen)
 
 
 def collate_steps(steps: Sequence[StepInput], episode: Sequence[int] | None = None) -> StepBatch:
@@ -126,12 +141,13 @@ def collate_steps(steps: Sequence[StepInput], episode: Sequence[int] | None = No
     cand = np.zeros((n, c_max, d), np.float32)
     cang = np.zeros((n, c_max, ANGLE_DIM), np.float32)
     cmask = np.zeros((n, c_max), bool)
+    cvisited = np.zeros((n, c_max), bool)
     hist = np.zeros((n, t_max, d), np.float32)
     hang = np.zeros((n, t_max, ANGLE_DIM), np.float32)
     hmask = np.zeros((n, t_max), bool)
     for i, s in enumerate(steps):
         k, t = s.cand.shape[0], s.hist.shape[0]
-        cand[i, :k], cang[i, :k], cmask[i, :k] = s.cand, s.cand_angle, True
+        cand[i, :k], cang[i, :k], cmask[i, :k], cvisited[i, :k] = s.cand, s.cand_angle, True, s.cand_visited
         hist[i, :t], hang[i, :t], hmask[i, :t] = s.hist, s.hist_angle, True
     ep = torch.arange(n) if episode is None else torch.as_tensor(list(episode), dtype=torch.int64)
     return StepBatch(
@@ -140,7 +156,7 @@ def collate_steps(steps: Sequence[StepInput], episode: Sequence[int] | None = No
         torch.from_numpy(np.stack([s.pano_angle for s in steps])),
         torch.from_numpy(np.stack([s.pano_nav for s in steps])),
         torch.from_numpy(cand), torch.from_numpy(cang), torch.from_numpy(cmask),
-        torch.from_numpy(hist), torch.from_numpy(hang), torch.from_numpy(hmask),
+        torch.from_numpy(hist), torch.from_numpy(hang), torch.from_numpy(hmask), torch.from_numpy(cvisited),
     )
 
 
@@ -211,13 +227,16 @@ class ViewEmbedding(nn.Module):
 
     def __init__(self, cfg: AgentConfig):
         super().__init__()
+        self.feat_dropout = nn.Dropout(cfg.feat_dropout)
         self.feat = nn.Sequential(nn.Linear(cfg.img_dim, cfg.hidden), nn.LayerNorm(cfg.hidden))
         self.angle = nn.Sequential(nn.Linear(ANGLE_DIM, cfg.hidden), nn.LayerNorm(cfg.hidden))
         self.missing = nn.Parameter(torch.zeros(cfg.hidden))
         nn.init.normal_(self.missing, std=0.02)
 
-    def forward(self, feat: Tensor, angle: Tensor) -> Tensor:
+    def forward(self, feat: Tensor, angle: Tensor, channel_mask: Tensor | None = None) -> Tensor:
+        """``channel_mask`` (N, 1, D), if given, replaces per-element feature dropout (env dropout)."""
         missing = (feat == 0).all(dim=-1, keepdim=True)
+        feat = feat * channel_mask if channel_mask is not None else self.feat_dropout(feat)
         return torch.where(missing, self.missing, self.feat(feat)) + self.angle(angle)
 
 
@@ -239,6 +258,8 @@ class NavAgent(nn.Module):
         self.view_embed = ViewEmbedding(cfg)
         self.type_embed = nn.Embedding(5, h)
         self.nav_embed = nn.Embedding(2, h)  # panorama view holds a candidate or not
+        if cfg.visited_flag:  # only then, so checkpoints trained without it keep their exact state dict
+            self.visited_embed = nn.Embedding(2, h)
         self.hist_pos = nn.Embedding(cfg.max_history + 1, h)
         self.hist_cls = nn.Parameter(torch.zeros(h))
         self.stop = nn.Parameter(torch.zeros(h))
@@ -274,15 +295,18 @@ class NavAgent(nn.Module):
         h = self.cfg.hidden
         te = self.type_embed.weight
         dev = b.pano.device
-        hist = self.view_embed(b.hist, b.hist_angle) + self.hist_pos(
+        mask = self._env_mask(n, b.pano.shape[-1], dev)
+        hist = self.view_embed(b.hist, b.hist_angle, mask) + self.hist_pos(
             torch.arange(1, t_len + 1, device=dev).clamp(max=self.cfg.max_history)) + te[TYPE_HISTORY]
         hcls = (self.hist_cls + self.hist_pos.weight[0] + te[TYPE_HISTORY_CLS]).expand(n, 1, h)
-        cand = self.view_embed(b.cand, b.cand_angle) + te[TYPE_CANDIDATE]
+        cand = self.view_embed(b.cand, b.cand_angle, mask) + te[TYPE_CANDIDATE]
+        if self.cfg.visited_flag:
+            cand = cand + self.visited_embed(b.cand_visited.long())
         stop = (self.stop + te[TYPE_STOP]).expand(n, 1, h)
         x = self.embed_drop(torch.cat([hcls, hist, cand, stop], dim=1))
         false = torch.zeros(n, 1, dtype=torch.bool, device=dev)
         pad = torch.cat([false, ~b.hist_mask, ~b.cand_mask, false], dim=1)
-        pano = self.embed_drop(self.view_embed(b.pano, b.pano_angle) + self.nav_embed(b.pano_nav.long()) + te[TYPE_VIEW])
+        pano = self.embed_drop(self.view_embed(b.pano, b.pano_angle, mask) + self.nav_embed(b.pano_nav.long()) + te[TYPE_VIEW])
         mem_pad = torch.cat([lang_pad[b.episode], torch.zeros(n, NUM_VIEWS, dtype=torch.bool, device=dev)], dim=1)
         for layer in self.layers:
             lk, lv = layer.memory(lang)  # per episode, then gathered per sample
@@ -293,22 +317,33 @@ class NavAgent(nn.Module):
         mask = torch.cat([b.cand_mask, ~false], dim=1)
         return logits.masked_fill(~mask, -math.inf)
 
+    def _env_mask(self, n: int, dim: int, device: torch.device) -> Tensor | None:
+        """One feature-channel dropout mask per sample (training with ``env_dropout`` only)."""
+        p = self.cfg.feat_dropout
+        if not (self.training and self.cfg.env_dropout and p > 0):
+            return None
+        return torch.bernoulli(torch.full((n, 1, dim), 1 - p, device=device)) / (1 - p)
+
     # ---------------------------------------------------------------- inference API
-    def start(self, instruction: str) -> "EpisodeState":
-        """Encode the instruction once; the returned state accumulates the history."""
+    def start(self, instruction: str, viewpoint: str | None = None) -> "EpisodeState":
+        """Encode the instruction once; the returned state accumulates the history.
+
+        ``viewpoint`` (the start viewpoint id) lets an agent with ``visited_flag`` know the way back is
+        a revisit; candidates' viewpoint ids are recorded as the agent moves."""
         ids = self.tokenizer.encode(instruction, self.cfg.max_instr_len)
         dev = self.word_embed.weight.device
         tok, pad = self.encode_ids([ids])
         with torch.no_grad():
             lang = self.encode_language(tok.to(dev), pad.to(dev))
         return EpisodeState(instruction, lang, pad.to(dev), np.zeros((0, self.cfg.img_dim), np.float32),
-                            np.zeros((0, ANGLE_DIM), np.float32))
+                            np.zeros((0, ANGLE_DIM), np.float32), visited={viewpoint} if viewpoint else set())
 
     @torch.no_grad()
     def logits(self, state: "EpisodeState", pano_features: Tensor | np.ndarray, candidates: Sequence[Candidate],
                heading: float, elevation: float = 0.0) -> Tensor:
         """(len(candidates) + 1,) logits; the last entry is STOP. Does not change ``state``."""
-        step = make_step_input(_to_numpy(pano_features), candidates, heading, elevation, state.hist, state.hist_angle)
+        step = make_step_input(_to_numpy(pano_features), candidates, heading, elevation, state.hist, state.hist_angle,
+                               state.visited)
         batch = _batch_to(collate_steps([step], [0]), self.word_embed.weight.device)
         out = self(state.lang, state.lang_pad, batch)[0]
         return out[: len(candidates) + 1] if candidates else out[-1:]
@@ -342,12 +377,14 @@ class EpisodeState:
     hist_angle: np.ndarray  # (T, 4)
     stopped: bool = False
     steps: int = field(default=0)
+    visited: set[str] = field(default_factory=set)  # viewpoint ids reached so far
 
     def record(self, pano: np.ndarray, cand: Candidate, heading: float, elevation: float) -> None:
         """Append the view moved through (its feature and the action angle) to the history."""
         feat = np.asarray(pano[cand.view_index], np.float32)[None]
         self.hist = np.concatenate([self.hist, feat])
         self.hist_angle = np.concatenate([self.hist_angle, candidate_angle(cand, heading, elevation)[None]])
+        self.visited.add(cand.viewpoint)
         self.steps += 1
 
 

@@ -43,6 +43,9 @@ class AgentTrainConfig:
     lang_layers: int = 2
     heads: int = 4
     dropout: float = 0.1
+    feat_dropout: float = 0.0  # see AgentConfig.feat_dropout
+    env_dropout: bool = False
+    visited_flag: bool = False  # see AgentConfig.visited_flag
     min_word_count: int = 2
     batch_size: int = 32
     teacher_iters: int = 800
@@ -101,7 +104,8 @@ class Episode:
         d = pano.shape[1]
         hist = np.stack(self.hist) if self.hist else np.zeros((0, d), np.float32)
         hang = np.stack(self.hist_angle) if self.hist_angle else np.zeros((0, ANGLE_DIM), np.float32)
-        return make_step_input(pano, self.obs.candidates, self.obs.heading, self.obs.elevation, hist, hang)
+        return make_step_input(pano, self.obs.candidates, self.obs.heading, self.obs.elevation, hist, hang,
+                               self.env.trajectory)
 
     def move(self, action: int, step: StepInput) -> None:
         if action != STOP:
@@ -244,7 +248,9 @@ def evaluate(agent: NavAgent, items: Sequence, connectivity_dir: str | Path, fea
 def build_agent(items: Sequence, cfg: AgentTrainConfig, img_dim: int) -> NavAgent:
     tok = Tokenizer.build((it.instruction for it in items), min_count=cfg.min_word_count)
     acfg = AgentConfig(vocab_size=len(tok), img_dim=img_dim, hidden=cfg.hidden, heads=cfg.heads,
-                       lang_layers=cfg.lang_layers, xmodal_layers=cfg.xmodal_layers, dropout=cfg.dropout)
+                       lang_layers=cfg.lang_layers, xmodal_layers=cfg.xmodal_layers, dropout=cfg.dropout,
+                       feat_dropout=cfg.feat_dropout, env_dropout=cfg.env_dropout,
+                       visited_flag=cfg.visited_flag)
     return NavAgent(acfg, tok)
 
 
@@ -312,6 +318,12 @@ def _add_agent_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hidden", type=int, default=d.hidden)
     parser.add_argument("--xmodal-layers", type=int, default=d.xmodal_layers)
     parser.add_argument("--eval-every", type=int, default=d.eval_every)
+    parser.add_argument("--feat-dropout", type=float, default=d.feat_dropout,
+                        help="dropout on view features before the agent projects them")
+    parser.add_argument("--env-dropout", action="store_true",
+                        help="one feature-dropout mask per sample, shared by all its views (EnvDrop-style)")
+    parser.add_argument("--visited-flag", action="store_true",
+                        help="mark candidates that lead back to a visited viewpoint (stops oscillation)")
     parser.add_argument("--aug-paths", type=int, default=d.aug_paths,
                         help="extra generated paths per train house (3 instructions each; 0 = R2R_train only)")
     parser.add_argument("--feature-layers", default="4,6,8,10",
@@ -342,7 +354,8 @@ def agent_config_from_args(args: argparse.Namespace) -> AgentTrainConfig:
     return AgentTrainConfig(teacher_iters=args.teacher_iters, mixed_iters=args.mixed_iters,
                             batch_size=args.agent_batch_size, lr=args.agent_lr, hidden=args.hidden,
                             xmodal_layers=args.xmodal_layers, eval_every=args.eval_every, seed=args.seed,
-                            aug_paths=args.aug_paths,
+                            aug_paths=args.aug_paths, feat_dropout=args.feat_dropout,
+                            env_dropout=args.env_dropout, visited_flag=args.visited_flag,
                             threads=args.threads)
 
 
