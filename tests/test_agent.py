@@ -331,3 +331,51 @@ def test_api_rollouts_match_batched_evaluation(world):
     assert batched["steps"] > 1  # the untrained policy moves, so the comparison is not trivial
     for k in ("success", "nav_error", "steps", "path_length"):
         assert api[k] == pytest.approx(batched[k], abs=1e-5)
+
+
+def test_visited_flag_marks_the_way_back_and_api_matches_batched(world):
+    """With ``visited_flag`` the candidate back to a visited viewpoint is marked (start included), the
+    flag changes the policy's input, and start/act still agrees with the batched training evaluation."""
+    from avln.agent.evaluate import evaluate_api
+    from avln.agent.model import make_step_input
+
+    conn, bank, items = world
+    env = NavEnv(conn, bank)
+    obs = env.reset("grid", "v11", 0.0)
+    step = make_step_input(obs.features, obs.candidates, 0.0, 0.0, np.zeros((0, D)), np.zeros((0, 4)), {"v11", "v01"})
+    assert step.cand_visited.tolist() == [c.viewpoint == "v01" for c in obs.candidates]
+    agent = tiny_agent(items, visited_flag=True).eval()
+    assert "visited_embed.weight" in agent.state_dict() and "visited_embed.weight" not in tiny_agent(items).state_dict()
+    state = agent.start(items[0].instruction, "v11")
+    a = agent.act(state, obs.features, obs.candidates, obs.heading)
+    if a != STOP:
+        assert state.visited == {"v11", obs.candidates[a].viewpoint}
+    with torch.no_grad():
+        agent.visited_embed.weight[1].add_(5.0)  # make the flag matter, then compare both evaluation paths
+    def logits(start_vp: str) -> torch.Tensor:
+        return agent.logits(agent.start(items[0].instruction, start_vp), obs.features, obs.candidates, 0.0)
+
+    # v01 is a neighbour of v11 (a candidate), v00 is not: only a visited *candidate* changes the decision
+    assert not torch.allclose(logits("v01"), logits("v11"))
+    torch.testing.assert_close(logits("v00"), logits("v11"), rtol=0, atol=0)
+    batched = evaluate(agent, items[:12], conn, bank, batch_size=5)
+    api = evaluate_api(agent, items[:12], conn, bank)
+    for k in ("success", "nav_error", "steps", "path_length"):
+        assert api[k] == pytest.approx(batched[k], abs=1e-5)
+
+
+def test_feature_dropout_is_training_only_and_env_dropout_shares_one_mask(world):
+    _, _, items = world
+    agent = tiny_agent(items, feat_dropout=0.5, env_dropout=True)
+    agent.train()
+    mask = agent._env_mask(3, D, torch.device("cpu"))
+    assert mask.shape == (3, 1, D) and set(torch.unique(mask).tolist()) <= {0.0, 2.0}
+    feat = torch.ones(3, 5, D)
+    out = agent.view_embed(feat, torch.zeros(3, 5, 4), mask)
+    for i in range(3):  # every view of a sample sees the same dropped channels: identical tokens
+        assert torch.allclose(out[i], out[i, :1].expand(5, -1))
+    agent.eval()
+    assert agent._env_mask(3, D, torch.device("cpu")) is None
+    plain = tiny_agent(items, feat_dropout=0.5).eval()
+    x = torch.randn(4, D)
+    torch.testing.assert_close(plain.view_embed(x, torch.zeros(4, 4)), plain.view_embed(x, torch.zeros(4, 4)))
