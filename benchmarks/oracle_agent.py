@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,17 @@ def label_features(store, scan: str, vp: str) -> np.ndarray:
     return np.concatenate(parts + [room, depth, np.ones((36, 1), np.float32)], axis=1)
 
 
+def instruction_style(text: str) -> str:
+    """Which of the generator's three styles an instruction reads like (a heuristic on its phrasing)."""
+    t = text.lower()
+    if re.search(r"\b(head|go|make your way) to the\b", t):
+        return "goal_first"
+    if re.search(r"\bleave the [^.,]* and enter the\b|\bgo from the\b|\bhead into the\b|\bstay in the\b|"
+                 r"\bwalk across the\b", t):
+        return "room_by_room"
+    return "step_by_step"
+
+
 def oracle_bank(world: str, vps) -> FeatureBank:
     store = open_store(world)
     feats = [label_features(store, s, v) for s, v in tqdm(vps, desc="label features", unit="pano")]
@@ -66,10 +78,18 @@ def main() -> None:
     conn = Path(args.world) / "connectivity"
     agent, summary = agent_train.train_agent(items, conn, bank, cfg, val)
     final = {s: agent_train.evaluate(agent, v, conn, bank, desc=f"eval {s}") for s, v in val.items()}
+    by_style = {}
+    for s, v in val.items():
+        for style in ("step_by_step", "room_by_room", "goal_first"):
+            part = [it for it in v if instruction_style(it.instruction) == style]
+            if part:
+                r = agent_train.evaluate(agent, part, conn, bank)
+                by_style[f"{s}/{style}"] = {"n": len(part), "success": r["success"], "oracle_success": r["oracle_success"]}
     result = {"features": "ground-truth labels", "feature_dim": int(bank.data.shape[-1]), "world": args.world,
-              "instructions": len(items), "training": summary, "eval": final}
+              "instructions": len(items), "training": summary, "eval": final, "by_style": by_style}
     write_json(out / "oracle_agent.json", result)
     print(json.dumps({s: round(r["success"], 4) for s, r in final.items()}))
+    print(json.dumps({k: round(r["success"], 3) for k, r in by_style.items()}))
 
 
 if __name__ == "__main__":
