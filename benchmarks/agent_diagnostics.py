@@ -22,29 +22,15 @@ import torch
 from avln.agent import train as agent_train
 from avln.agent.checkpoint import load_reference
 from avln.agent.data import load_items
-from avln.agent.env import MAX_STEPS, STOP, NavEnv, R2RTask
 from avln.agent.features import FeatureBank
-from avln.graph import load_graph
 
 
-@torch.no_grad()
-def rollouts(agent, items, conn: str, bank: FeatureBank) -> list[dict]:
-    """Greedy episodes, one at a time; per episode the metrics, whether it revisited, whether it timed out."""
-    out = []
-    for it in items:
-        task = R2RTask(it, load_graph(conn, it.scan))
-        env = NavEnv(conn, None, MAX_STEPS)
-        ep = agent_train.Episode(task, env, task.reset(env))
-        tok, pad = agent.encode_ids([agent.tokenizer.encode(it.instruction, agent.cfg.max_instr_len)])
-        lang = agent.encode_language(tok, pad)
-        while not env.done:
-            step = ep.step_input(bank(ep.obs.scan, ep.obs.viewpoint))
-            choice = int(agent(lang, pad, agent_train.collate_steps([step], [0])).argmax(-1))
-            ep.move(STOP if choice >= len(ep.obs.candidates) else choice, step)
-        m = task.metrics(env.trajectory)
-        out.append({"success": m["success"], "revisit": len(set(env.trajectory)) < len(env.trajectory),
-                    "step_limit": not env.stopped})
-    return out
+def episode_outcomes(agent, items, conn: str, bank: FeatureBank) -> list[dict]:
+    """Greedy episodes (``avln.agent.train.rollouts``); per episode: success, whether it revisited a
+    viewpoint, whether it ran out of steps instead of stopping."""
+    return [{"success": ep.task.metrics(ep.env.trajectory)["success"],
+             "revisit": len(set(ep.env.trajectory)) < len(ep.env.trajectory), "step_limit": not ep.env.stopped}
+            for ep in agent_train.rollouts(agent, items, conn, bank)]
 
 
 def summary(runs: list[dict]) -> dict:
@@ -75,7 +61,7 @@ def main() -> None:
         variants = {"real": items,
                     "shuffled": [dataclasses.replace(it, instruction=t) for it, t in zip(items, texts)],
                     "one_word": [dataclasses.replace(it, instruction="go") for it in items]}
-        report[split] = {name: summary(rollouts(agent, its, conn, bank)) for name, its in variants.items()}
+        report[split] = {name: summary(episode_outcomes(agent, its, conn, bank)) for name, its in variants.items()}
         print(split, json.dumps({k: {m: round(x, 3) for m, x in v.items()} for k, v in report[split].items()}))
 
 

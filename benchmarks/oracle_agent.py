@@ -21,8 +21,8 @@ import torch
 from tqdm import tqdm
 
 from avln.agent import train as agent_train
-from avln.agent.augment import augmented_items
-from avln.agent.data import load_items, open_store, scan_viewpoints, write_json
+from avln.agent.data import load_items, open_store, write_json
+from avln.agent.env import summarise
 from avln.agent.features import FeatureBank
 
 
@@ -69,21 +69,20 @@ def main() -> None:
     torch.set_num_threads(cfg.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    scans = sorted({it.scan for s in ("train", "val_seen", "val_unseen") for it in load_items(args.world, s)})
-    bank = oracle_bank(args.world, scan_viewpoints(args.world, scans))
-    items = load_items(args.world, "train")
-    if cfg.aug_paths > 0:
-        items = items + augmented_items(args.world, cfg.aug_paths, cfg.seed)
+    bank = oracle_bank(args.world, agent_train.world_viewpoints(args.world))
+    items, _ = agent_train.training_items(args.world, cfg)
     val = {s: load_items(args.world, s) for s in ("val_seen", "val_unseen")}
     conn = Path(args.world) / "connectivity"
     agent, summary = agent_train.train_agent(items, conn, bank, cfg, val)
-    final = {s: agent_train.evaluate(agent, v, conn, bank, desc=f"eval {s}") for s, v in val.items()}
-    by_style = {}
+    final, by_style = {}, {}
     for s, v in val.items():
+        metrics = [ep.task.metrics(ep.env.trajectory) for ep in agent_train.rollouts(agent, v, conn, bank,
+                                                                                   desc=f"eval {s}")]
+        final[s] = summarise(metrics)
         for style in ("step_by_step", "room_by_room", "goal_first"):
-            part = [it for it in v if instruction_style(it.instruction) == style]
+            part = [m for it, m in zip(v, metrics) if instruction_style(it.instruction) == style]
             if part:
-                r = agent_train.evaluate(agent, part, conn, bank)
+                r = summarise(part)
                 by_style[f"{s}/{style}"] = {"n": len(part), "success": r["success"], "oracle_success": r["oracle_success"]}
     result = {"features": "ground-truth labels", "feature_dim": int(bank.data.shape[-1]), "world": args.world,
               "instructions": len(items), "training": summary, "eval": final, "by_style": by_style}

@@ -214,12 +214,20 @@ class Trainer:
 
 
 # ------------------------------------------------------------------ evaluation
-@torch.no_grad()
 def evaluate(agent: NavAgent, items: Sequence, connectivity_dir: str | Path, features, batch_size: int = 64,
              desc: str | None = None) -> dict[str, float]:
     """Greedy rollouts with full features (batched); mean SR, SPL, NE, ... over ``items``."""
+    eps = rollouts(agent, items, connectivity_dir, features, batch_size, desc)
+    return summarise([ep.task.metrics(ep.env.trajectory) for ep in eps])
+
+
+@torch.no_grad()
+def rollouts(agent: NavAgent, items: Sequence, connectivity_dir: str | Path, features, batch_size: int = 64,
+             desc: str | None = None) -> list[Episode]:
+    """Greedy batched episodes with full features, finished, in the order of ``items`` (each episode's
+    ``env`` holds its trajectory and whether it stopped or ran out of steps)."""
     agent.eval()
-    metrics = []
+    done: list[Episode] = []
     chunks = range(0, len(items), batch_size)
     for start in tqdm(chunks, desc=desc, disable=desc is None, unit="batch", dynamic_ncols=True):
         chunk = items[start: start + batch_size]
@@ -240,8 +248,8 @@ def evaluate(agent: NavAgent, items: Sequence, connectivity_dir: str | Path, fea
             for row, i in enumerate(active):
                 n_c = len(eps[i].obs.candidates)
                 eps[i].move(STOP if choice[row] >= n_c else choice[row], steps[row])
-        metrics += [ep.task.metrics(ep.env.trajectory) for ep in eps]
-    return summarise(metrics)
+        done += eps
+    return done
 
 
 # ------------------------------------------------------------------ training loop
@@ -363,14 +371,36 @@ def _feature_layers(args: argparse.Namespace) -> tuple[int, ...]:
     return tuple(int(x) for x in str(args.feature_layers).split(",") if x.strip())
 
 
+def world_viewpoints(world: str | Path) -> list[tuple[str, str]]:
+    """(scan, viewpoint) of every house that a train or validation split uses: what a feature bank covers."""
+    from .data import load_items, scan_viewpoints
+
+    scans = sorted({it.scan for split in ("train", "val_seen", "val_unseen") for it in load_items(world, split)})
+    return scan_viewpoints(world, scans)
+
+
+def training_items(world: str | Path, cfg: AgentTrainConfig) -> tuple[list, int]:
+    """R2R_train of the world plus ``cfg.aug_paths`` generated paths per train house, and how many of
+    them are R2R_train's."""
+    from .data import load_items
+
+    items = load_items(world, "train")
+    n_r2r = len(items)
+    if cfg.aug_paths > 0:
+        from .augment import augmented_items
+
+        items = items + augmented_items(world, cfg.aug_paths, cfg.seed)
+    print(f"training on {len(items)} instructions ({n_r2r} R2R_train + {len(items) - n_r2r} generated)")
+    return items, n_r2r
+
+
 def ensure_features(vit, world: str | Path, out: Path, layers: Sequence[int]) -> FeatureBank:
     """Feature bank of every train / val house viewpoint, cached as ``out/features.h5``."""
-    from .data import load_items, open_store, scan_viewpoints
+    from .data import open_store
     from .features import extract_features, vit_fingerprint
 
     path = out / "features.h5"
-    scans = sorted({it.scan for split in ("train", "val_seen", "val_unseen") for it in load_items(world, split)})
-    vps = scan_viewpoints(world, scans)
+    vps = world_viewpoints(world)
     if path.is_file():
         bank = FeatureBank.load(path)
         want = tuple(sorted({l for l in layers if 1 <= l < vit.depth})) + (vit.depth,)
@@ -406,13 +436,7 @@ def run(args: argparse.Namespace, vit_summary: dict | None = None) -> int:
     vit, vsum = _load_run_vit(out)
     bank = ensure_features(vit, args.world, out, _feature_layers(args))
     t_feat = time.time() - t0
-    train_items = load_items(args.world, "train")
-    n_r2r = len(train_items)
-    if cfg.aug_paths > 0:
-        from .augment import augmented_items
-
-        train_items = train_items + augmented_items(args.world, cfg.aug_paths, cfg.seed)
-    print(f"training on {len(train_items)} instructions ({n_r2r} R2R_train + {len(train_items) - n_r2r} generated)")
+    train_items, n_r2r = training_items(args.world, cfg)
     val = {s: load_items(args.world, s) for s in ("val_seen", "val_unseen")}
     conn = Path(args.world) / "connectivity"
     agent, summary = train_agent(train_items, conn, bank, cfg, val)
