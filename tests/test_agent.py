@@ -379,3 +379,63 @@ def test_feature_dropout_is_training_only_and_env_dropout_shares_one_mask(world)
     plain = tiny_agent(items, feat_dropout=0.5).eval()
     x = torch.randn(4, D)
     torch.testing.assert_close(plain.view_embed(x, torch.zeros(4, 4)), plain.view_embed(x, torch.zeros(4, 4)))
+
+
+# ------------------------------------------------------------------ label readout
+def tiny_heads(seed: int = 0, thumbnail: bool = True):
+    """LabelHeads over D-wide features in the pretraining layout, plus a per-patch head the readout skips."""
+    from avln.agent.data import LabelSpec
+    from avln.agent.pretrain_vit import LabelHeads
+
+    torch.manual_seed(seed)
+    specs = [LabelSpec("room", "class", 5), LabelSpec("objects", "multi", 7), LabelSpec("depth", "scalar", 1),
+             LabelSpec("seg_class", "dense", 4)] + ([LabelSpec("_thumbnail", "vector", 6)] if thumbnail else [])
+    return LabelHeads(D, specs), [s.to_dict() for s in specs]
+
+
+def test_label_readout_equals_the_heads_it_was_built_from(world):
+    from avln.agent.model import LabelReadout
+
+    _, _, items = world
+    heads, targets = tiny_heads()
+    readout = LabelReadout.groups_and_weights(heads.state_dict(), targets)
+    assert readout[0] == (("class", 5), ("multi", 7), ("scalar", 1), ("vector", 6))  # dense head skipped
+    cfg = AgentTrainConfig(hidden=32, heads=2, xmodal_layers=1, lang_layers=1, min_word_count=1, readout="concat")
+    agent = build_agent(items, cfg, img_dim=D, readout=readout)
+    f = torch.randn(6, D)
+    h = heads.heads
+    slow = torch.cat([h["room"](f).softmax(-1), torch.sigmoid(h["objects"](f)), h["depth"](f), h["_thumbnail"](f)], -1)
+    torch.testing.assert_close(agent.view_embed.readout(f), slow.detach(), rtol=0, atol=1e-6)
+    assert agent.cfg.view_input_dim == D + 19
+    assert not any(p.requires_grad for p in agent.view_embed.readout.buffers())  # frozen: buffers, not params
+    with pytest.raises(ValueError, match="label heads"):
+        build_agent(items, AgentTrainConfig(min_word_count=1, readout="only"), img_dim=D)
+
+
+def test_readout_only_agent_sees_features_through_the_heads_and_round_trips(world, tmp_path):
+    from avln.agent.checkpoint import round_to_fp16_
+    from avln.agent.model import LabelReadout
+
+    conn, bank, items = world
+    heads, targets = tiny_heads(thumbnail=False)  # 13 outputs < D: the heads have a null space
+    readout = LabelReadout.groups_and_weights(heads.state_dict(), targets)
+    cfg = AgentTrainConfig(hidden=32, heads=2, xmodal_layers=1, lang_layers=1, dropout=0.0, min_word_count=1,
+                           readout="only")
+    torch.manual_seed(0)
+    agent = round_to_fp16_(build_agent(items, cfg, img_dim=D, readout=readout)).eval()
+    emb = agent.view_embed
+    w = emb.readout.weight
+    f = torch.randn(3, D)
+    null = torch.linalg.svd(w, full_matrices=True).Vh[w.shape[0]:]  # directions the heads cannot see
+    assert null.shape[0] == D - 13
+    torch.testing.assert_close(emb(f + 3 * null[0], torch.zeros(3, 4)), emb(f, torch.zeros(3, 4)), atol=1e-5, rtol=0)
+    assert not torch.allclose(emb(f + 3 * w[0] / w[0].norm(), torch.zeros(3, 4)), emb(f, torch.zeros(3, 4)), atol=1e-3)
+    zero = emb(torch.zeros(1, D), torch.zeros(1, 4))[0]  # the readout of zeros is not zero: "missing" must win
+    torch.testing.assert_close(zero, emb.missing + emb.angle(torch.zeros(4)))
+    path = save_reference(tmp_path / "ref.pt", round_to_fp16_(tiny_vit()), agent)
+    ref = load_reference(path)
+    assert ref.agent.cfg.readout == "only" and ref.agent.cfg.readout_groups == readout[0]
+    obs = NavEnv(conn, bank).reset("grid", "v11", 0.0)
+    a = agent.logits(agent.start(items[0].instruction), obs.features, obs.candidates, 0.0)
+    b = ref.agent.logits(ref.agent.start(items[0].instruction), obs.features, obs.candidates, 0.0)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)

@@ -48,11 +48,71 @@ class AgentConfig:
     #: topological map marks visited nodes, DUET-style): without it a small agent oscillates between two
     #: viewpoints until the step limit in unseen houses
     visited_flag: bool = False
+    #: the ViT's frozen pretraining label heads (room type, objects, depth, colour layout) read out of
+    #: every view feature: "concat" appends their predictions to the feature, "only" replaces the
+    #: feature by them, so words ground to named labels the heads learned from ~100k labelled views
+    #: instead of to CLS directions the agent would have to learn from ~1k instructions
+    readout: str = "off"
+    readout_groups: tuple[tuple[str, int], ...] = ()  # (label kind, size) of each head, in output order
     max_instr_len: int = 80
     max_history: int = 16  # history positions (HAMT's step limit is 15)
 
+    def __post_init__(self) -> None:
+        if self.readout not in READOUT_MODES:
+            raise ValueError(f"readout must be one of {READOUT_MODES}, got {self.readout!r}")
+        self.readout_groups = tuple((str(k), int(n)) for k, n in self.readout_groups)
+        if self.readout != "off" and not self.readout_groups:
+            raise ValueError(f"readout={self.readout!r} needs readout_groups (the label heads' kinds and sizes)")
+
+    @property
+    def readout_dim(self) -> int:
+        return sum(n for _, n in self.readout_groups)
+
+    @property
+    def view_input_dim(self) -> int:
+        """Width of what the view projection sees: the feature, the label readout, or both."""
+        return {"off": self.img_dim, "only": self.readout_dim, "concat": self.img_dim + self.readout_dim}[self.readout]
+
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+READOUT_MODES = ("off", "concat", "only")
+
+
+class LabelReadout(nn.Module):
+    """Frozen linear label heads on a view feature, each squashed like its training loss saw it
+    (softmax for a class, sigmoid for a multi-label set, raw for regressions)."""
+
+    def __init__(self, cfg: AgentConfig):
+        super().__init__()
+        self.groups = cfg.readout_groups
+        self.register_buffer("weight", torch.zeros(cfg.readout_dim, cfg.img_dim))
+        self.register_buffer("bias", torch.zeros(cfg.readout_dim))
+
+    def forward(self, feat: Tensor) -> Tensor:
+        out, parts, i = F.linear(feat, self.weight, self.bias), [], 0
+        for kind, n in self.groups:
+            z = out[..., i: i + n]
+            parts.append(z.softmax(-1) if kind == "class" else torch.sigmoid(z) if kind == "multi" else z)
+            i += n
+        return torch.cat(parts, dim=-1)
+
+    @staticmethod
+    def groups_and_weights(heads_state: dict[str, Tensor], targets: Sequence[dict]
+                           ) -> tuple[tuple[tuple[str, int], ...], Tensor, Tensor]:
+        """From a ``LabelHeads`` state dict and its target specs (``vit.pt``'s ``heads`` and
+        ``summary['targets']``): the groups and the stacked weight / bias. Per-patch heads are skipped
+        (they read patch tokens, which the agent never sees)."""
+        groups, ws, bs = [], [], []
+        for t in targets:
+            if t["kind"] == "dense":
+                continue
+            w, b = heads_state[f"heads.{t['name']}.weight"], heads_state[f"heads.{t['name']}.bias"]
+            groups.append((t["kind"], int(w.shape[0])))
+            ws.append(w.float())
+            bs.append(b.float())
+        return tuple(groups), torch.cat(ws), torch.cat(bs)
 
 
 @dataclass
@@ -228,14 +288,22 @@ class ViewEmbedding(nn.Module):
     def __init__(self, cfg: AgentConfig):
         super().__init__()
         self.feat_dropout = nn.Dropout(cfg.feat_dropout)
-        self.feat = nn.Sequential(nn.Linear(cfg.img_dim, cfg.hidden), nn.LayerNorm(cfg.hidden))
+        self.readout_mode = cfg.readout
+        if cfg.readout != "off":  # only then, so checkpoints trained without it keep their exact state dict
+            self.readout = LabelReadout(cfg)
+        self.feat = nn.Sequential(nn.Linear(cfg.view_input_dim, cfg.hidden), nn.LayerNorm(cfg.hidden))
         self.angle = nn.Sequential(nn.Linear(ANGLE_DIM, cfg.hidden), nn.LayerNorm(cfg.hidden))
         self.missing = nn.Parameter(torch.zeros(cfg.hidden))
         nn.init.normal_(self.missing, std=0.02)
 
     def forward(self, feat: Tensor, angle: Tensor, channel_mask: Tensor | None = None) -> Tensor:
-        """``channel_mask`` (N, 1, D), if given, replaces per-element feature dropout (env dropout)."""
+        """``channel_mask`` (N, 1, view_input_dim), if given, replaces per-element feature dropout (env
+        dropout)."""
         missing = (feat == 0).all(dim=-1, keepdim=True)
+        if self.readout_mode == "only":
+            feat = self.readout(feat)
+        elif self.readout_mode == "concat":
+            feat = torch.cat([feat, self.readout(feat)], dim=-1)
         feat = feat * channel_mask if channel_mask is not None else self.feat_dropout(feat)
         return torch.where(missing, self.missing, self.feat(feat)) + self.angle(angle)
 
@@ -295,7 +363,7 @@ class NavAgent(nn.Module):
         h = self.cfg.hidden
         te = self.type_embed.weight
         dev = b.pano.device
-        mask = self._env_mask(n, b.pano.shape[-1], dev)
+        mask = self._env_mask(n, self.cfg.view_input_dim, dev)
         hist = self.view_embed(b.hist, b.hist_angle, mask) + self.hist_pos(
             torch.arange(1, t_len + 1, device=dev).clamp(max=self.cfg.max_history)) + te[TYPE_HISTORY]
         hcls = (self.hist_cls + self.hist_pos.weight[0] + te[TYPE_HISTORY_CLS]).expand(n, 1, h)

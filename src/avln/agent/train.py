@@ -32,8 +32,11 @@ from ..graph import NavGraph, load_graph
 from ..mechanisms.kext import kext_keep, view_rank
 from .env import MAX_STEPS, STOP, NavEnv, Observation, R2RTask, summarise
 from .features import FeatureBank
-from .model import ANGLE_DIM, AgentConfig, NavAgent, StepInput, collate_steps, make_step_input
+from .model import ANGLE_DIM, AgentConfig, LabelReadout, NavAgent, StepInput, collate_steps, make_step_input
 from .tokenizer import Tokenizer
+
+#: (groups, weight, bias) of the ViT's label heads, see :meth:`LabelReadout.groups_and_weights`
+Readout = tuple[tuple[tuple[str, int], ...], torch.Tensor, torch.Tensor]
 
 
 @dataclass
@@ -46,6 +49,7 @@ class AgentTrainConfig:
     feat_dropout: float = 0.0  # see AgentConfig.feat_dropout
     env_dropout: bool = False
     visited_flag: bool = False  # see AgentConfig.visited_flag
+    readout: str = "off"  # see AgentConfig.readout ("off", "concat", "only")
     min_word_count: int = 2
     batch_size: int = 32
     teacher_iters: int = 800
@@ -253,13 +257,23 @@ def rollouts(agent: NavAgent, items: Sequence, connectivity_dir: str | Path, fea
 
 
 # ------------------------------------------------------------------ training loop
-def build_agent(items: Sequence, cfg: AgentTrainConfig, img_dim: int) -> NavAgent:
+def build_agent(items: Sequence, cfg: AgentTrainConfig, img_dim: int, readout: Readout | None = None) -> NavAgent:
+    """``readout``: the ViT's label heads as ``LabelReadout.groups_and_weights`` returns them (needed
+    when ``cfg.readout`` is not "off")."""
     tok = Tokenizer.build((it.instruction for it in items), min_count=cfg.min_word_count)
+    if cfg.readout != "off" and readout is None:
+        raise ValueError(f"readout={cfg.readout!r} needs the ViT's label heads (vit.pt from `avln train vit`)")
+    groups = readout[0] if cfg.readout != "off" else ()
     acfg = AgentConfig(vocab_size=len(tok), img_dim=img_dim, hidden=cfg.hidden, heads=cfg.heads,
                        lang_layers=cfg.lang_layers, xmodal_layers=cfg.xmodal_layers, dropout=cfg.dropout,
                        feat_dropout=cfg.feat_dropout, env_dropout=cfg.env_dropout,
-                       visited_flag=cfg.visited_flag)
-    return NavAgent(acfg, tok)
+                       visited_flag=cfg.visited_flag, readout=cfg.readout, readout_groups=groups)
+    agent = NavAgent(acfg, tok)
+    if cfg.readout != "off":
+        with torch.no_grad():
+            agent.view_embed.readout.weight.copy_(readout[1])
+            agent.view_embed.readout.bias.copy_(readout[2])
+    return agent
 
 
 def lr_at(it: int, total: int, cfg: AgentTrainConfig) -> float:
@@ -269,13 +283,14 @@ def lr_at(it: int, total: int, cfg: AgentTrainConfig) -> float:
 
 
 def train_agent(items: Sequence, connectivity_dir: str | Path, bank: FeatureBank, cfg: AgentTrainConfig,
-                val: dict[str, Sequence] | None = None, val_features=None) -> tuple[NavAgent, dict]:
+                val: dict[str, Sequence] | None = None, val_features=None,
+                readout: Readout | None = None) -> tuple[NavAgent, dict]:
     """Teacher forcing, then teacher + student forcing. ``val``: split -> items, evaluated every
     ``eval_every`` iterations with ``val_features`` (defaults to the bank)."""
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     img_dim = int(bank.data.shape[-1])
-    agent = build_agent(items, cfg, img_dim)
+    agent = build_agent(items, cfg, img_dim, readout)
     trainer = Trainer(agent, items, connectivity_dir, bank, cfg)
     params = [p for p in agent.parameters() if p.requires_grad]
     opt = torch.optim.AdamW([{"params": [p for p in params if p.ndim >= 2], "weight_decay": cfg.weight_decay},
@@ -332,6 +347,9 @@ def _add_agent_options(parser: argparse.ArgumentParser) -> None:
                         help="one feature-dropout mask per sample, shared by all its views (EnvDrop-style)")
     parser.add_argument("--visited-flag", action="store_true",
                         help="mark candidates that lead back to a visited viewpoint (stops oscillation)")
+    parser.add_argument("--readout", choices=("off", "concat", "only"), default=d.readout,
+                        help="feed the agent the ViT's frozen label-head predictions per view, next to "
+                             "(concat) or instead of (only) the CLS feature")
     parser.add_argument("--aug-paths", type=int, default=d.aug_paths,
                         help="extra generated paths per train house (3 instructions each; 0 = R2R_train only)")
     parser.add_argument("--feature-layers", default="4,6,8,10",
@@ -364,6 +382,7 @@ def agent_config_from_args(args: argparse.Namespace) -> AgentTrainConfig:
                             xmodal_layers=args.xmodal_layers, eval_every=args.eval_every, seed=args.seed,
                             aug_paths=args.aug_paths, feat_dropout=args.feat_dropout,
                             env_dropout=args.env_dropout, visited_flag=args.visited_flag,
+                            readout=getattr(args, "readout", "off"),
                             threads=args.threads)
 
 
@@ -425,6 +444,14 @@ def _load_run_vit(out: Path):
     return round_to_fp16_(vit).eval(), state.get("summary", {})
 
 
+def _load_run_readout(out: Path) -> Readout:
+    """The label heads saved next to the run's ViT, as the agent's frozen readout."""
+    state = torch.load(out / "vit.pt", map_location="cpu", weights_only=False)
+    if "heads" not in state or "targets" not in state.get("summary", {}):
+        raise ValueError(f"{out / 'vit.pt'} has no label heads: --readout needs a ViT from `avln train vit`")
+    return LabelReadout.groups_and_weights(state["heads"], state["summary"]["targets"])
+
+
 def run(args: argparse.Namespace, vit_summary: dict | None = None) -> int:
     from .data import load_items
 
@@ -439,7 +466,8 @@ def run(args: argparse.Namespace, vit_summary: dict | None = None) -> int:
     train_items, n_r2r = training_items(args.world, cfg)
     val = {s: load_items(args.world, s) for s in ("val_seen", "val_unseen")}
     conn = Path(args.world) / "connectivity"
-    agent, summary = train_agent(train_items, conn, bank, cfg, val)
+    readout = _load_run_readout(out) if cfg.readout != "off" else None
+    agent, summary = train_agent(train_items, conn, bank, cfg, val, readout=readout)
     final = {s: evaluate(agent, v, conn, bank, desc=f"eval {s}") for s, v in val.items()}
     print(json.dumps({s: {k: round(x, 4) for k, x in r.items()} for s, r in final.items()}, indent=1))
     import hashlib
