@@ -544,3 +544,19 @@ def test_rebuild_with_keep_is_identical_and_reuses_stores(world, tmp_path):
     assert {p.name: p.read_bytes() for p in (copy / "r2r").glob("*.json")} == before  # deterministic tasks
     assert (copy / "connectivity" / "house00_connectivity.json").read_bytes() == conn
     assert "house99" not in PanoramaStore(copy).scans
+
+
+def test_vit_world_for_pretraining_must_not_hold_held_out_houses(world, tmp_path):
+    """`avln train vit --vit-world`: every house of another world, refused if it repeats a val_unseen house."""
+    from avln.agent.pretrain_vit import house_seeds, pretraining_scans, train_scans
+
+    assert pretraining_scans(world, None) == (world, train_scans(world))
+    with pytest.raises(ValueError, match="held-out houses"):
+        pretraining_scans(world, world)  # same seed: the same houses, val_unseen included
+    other = tmp_path / "other"
+    assert cli_main(["world", "build", "--preset", "tiny", "--seed", "6", "--houses", "2", "--out", str(other),
+                     "--workers", "1", "--quiet"]) == 0
+    source, scans = pretraining_scans(world, other)
+    assert source == other and scans == sorted(house_seeds(other)) and len(scans) == 2  # train and unseen alike
+    with pytest.raises(FileNotFoundError, match="embedded world"):
+        pretraining_scans(world, tmp_path)

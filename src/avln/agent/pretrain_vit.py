@@ -349,6 +349,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--finetune-lr", type=float, default=d.finetune_lr)
     parser.add_argument("--dense", action="store_true",
                         help="also supervise patch tokens with the store's dense label maps (world store format 2)")
+    parser.add_argument("--vit-world", default=None,
+                        help="pretrain the ViT on every house of this other embedded world (built with another "
+                             "--seed, so none of its houses is one of WORLD's), as a stand-in for ImageNet-scale "
+                             "data; default: WORLD's train houses")
     parser.add_argument("--resume-stage1", action="store_true",
                         help="reuse OUT/vit_stage1.pt if its stage-1 config matches, and run stage 2 only")
     parser.add_argument("--seed", type=int, default=d.seed)
@@ -367,14 +371,38 @@ def train_scans(world_dir: str | Path) -> list[str]:
     return sorted({it.scan for it in load_items(world_dir, "train")})
 
 
+def house_seeds(world_dir: str | Path) -> dict[str, int]:
+    """scan -> generator seed of every house of an embedded world (from its world.json)."""
+    path = Path(world_dir) / "world.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: --vit-world must be an embedded world (`avln world build`)")
+    return {scan: int(h["seed"]) for scan, h in json.loads(path.read_text())["houses"].items()}
+
+
+def pretraining_scans(world_dir: str | Path, vit_world: str | Path | None) -> tuple[str | Path, list[str]]:
+    """(world to read views from, its scans): WORLD's train houses, or all houses of ``vit_world``, which
+    must share no house with WORLD's held-out houses (else val_unseen would not be unseen)."""
+    if not vit_world:
+        return world_dir, train_scans(world_dir)
+    extra = house_seeds(vit_world)
+    unseen = {it.scan for it in load_items(world_dir, "val_unseen")}
+    held_out = {seed for scan, seed in house_seeds(world_dir).items() if scan in unseen}
+    leaked = sorted(scan for scan, seed in extra.items() if seed in held_out)
+    if leaked:
+        raise ValueError(f"--vit-world {vit_world} contains held-out houses of {world_dir} ({', '.join(leaked[:5])}): "
+                         "build it with another --seed")
+    return vit_world, sorted(extra)
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     torch.set_num_threads(cfg.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    store = open_store(args.world)
-    vps = scan_viewpoints(args.world, train_scans(args.world))
-    print(f"pretraining on {len(vps)} train-house viewpoints ({len(vps) * 36} views)")
+    source, scans = pretraining_scans(args.world, getattr(args, "vit_world", None))
+    store = open_store(source)
+    vps = scan_viewpoints(source, scans)
+    print(f"pretraining on {len(vps)} viewpoints ({len(vps) * 36} views) of {len(scans)} houses of {source}")
     stage1 = out / "vit_stage1.pt"
     stage1_cfg = {k: v for k, v in asdict(cfg).items() if k not in ("finetune_steps", "finetune_lr")}
     resumed = False
@@ -400,6 +428,7 @@ def run(args: argparse.Namespace) -> int:
         if stage2_steps:
             finetune(vit, heads, store, vps, cfg, summary)
     summary["config"] = asdict(cfg)
+    summary["data"] = {"world": str(source), "houses": len(scans), "viewpoints": len(vps)}
     torch.save({"vit": vit.state_dict(), "heads": heads.state_dict(), "summary": summary}, out / "vit.pt")
     (out / "vit_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {out / 'vit.pt'} ({summary['wall_s']:.0f} s, final loss {summary['final_loss']:.3f})")
