@@ -560,3 +560,15 @@ def test_vit_world_for_pretraining_must_not_hold_held_out_houses(world, tmp_path
     assert source == other and scans == sorted(house_seeds(other)) and len(scans) == 2  # train and unseen alike
     with pytest.raises(FileNotFoundError, match="embedded world"):
         pretraining_scans(world, tmp_path)
+
+
+def test_pretrain_preset_shares_no_house_with_the_agent_worlds():
+    from avln.world import WorldConfig
+
+    pre = WorldConfig.from_preset("pretrain")
+    seeds = {pre.house_seed(i) for i in range(pre.train_houses + pre.val_unseen_houses)}
+    assert pre.seed != 0 and len(seeds) == 160
+    for name in ("default", "large"):
+        cfg = WorldConfig.from_preset(name)
+        assert not seeds & {cfg.house_seed(i) for i in range(cfg.train_houses + cfg.val_unseen_houses)}
+    assert WorldConfig.from_preset("pretrain", seed=None).seed == 1 and WorldConfig.from_preset("default", seed=None).seed == 0

@@ -26,6 +26,10 @@ PRESETS: dict[str, dict] = {
     # help (benchmarks/README.md, "Reference agent"), so the shipped agent stays on "default".
     "large": dict(train_houses=48, val_unseen_houses=8, image_size=112, label_size=32, house_size=(10.0, 8.5),
                   rooms=(5, 7), train_paths=22, val_seen_paths=2, val_unseen_paths=11),
+    # ViT pretraining only (`avln train vit --vit-world`): 160 houses of their own seed, none of them a
+    # house of "default" or "large" (seed 0); the reference ViT's stand-in for ImageNet-scale data
+    "pretrain": dict(seed=1, train_houses=120, val_unseen_houses=40, image_size=112, label_size=32,
+                     house_size=(10.0, 8.5), rooms=(5, 7), train_paths=22, val_seen_paths=2, val_unseen_paths=11),
     "tiny": dict(train_houses=2, val_unseen_houses=1, image_size=32, label_size=16, house_size=(7.0, 6.0),
                  rooms=(3, 4), train_paths=6, val_seen_paths=2, val_unseen_paths=6),
 }
