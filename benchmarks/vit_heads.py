@@ -3,7 +3,7 @@
     python benchmarks/vit_heads.py --run runs/ref3 --world worlds/large [--panoramas 40]
 
 Reads RUN/vit.pt (written by `avln train vit`), draws ``--panoramas`` val_unseen viewpoints (seeded) and
-prints the per-view accuracy of the class heads (``avln.agent.pretrain_vit.evaluate_heads``).
+prints the per-view accuracy of the class heads and the objects head's mean average precision (``avln.agent.pretrain_vit.evaluate_heads``).
 """
 
 from __future__ import annotations

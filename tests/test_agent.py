@@ -439,3 +439,16 @@ def test_readout_only_agent_sees_features_through_the_heads_and_round_trips(worl
     a = agent.logits(agent.start(items[0].instruction), obs.features, obs.candidates, 0.0)
     b = ref.agent.logits(ref.agent.start(items[0].instruction), obs.features, obs.candidates, 0.0)
     torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_average_precision_matches_its_definition():
+    from avln.agent.pretrain_vit import average_precision
+
+    assert average_precision(np.array([0.9, 0.8, 0.1, 0.0]), np.array([1, 1, 0, 0], bool)) == 1.0
+    # ranked: neg, pos, neg, pos -> precisions at the positives 1/2 and 2/4
+    assert average_precision(np.array([0.9, 0.8, 0.7, 0.6]), np.array([0, 1, 0, 1], bool)) == pytest.approx(0.5)
+    rng = np.random.default_rng(0)
+    s, y = rng.random(50), rng.random(50) < 0.3
+    order = np.argsort(-s)
+    slow = np.mean([y[order][: i + 1].mean() for i in range(50) if y[order][i]])
+    assert average_precision(s, y) == pytest.approx(slow)

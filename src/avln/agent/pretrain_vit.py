@@ -321,17 +321,38 @@ def finetune(vit: VisionTransformer, heads: LabelHeads, store: PanoramaSource, v
 @torch.no_grad()
 def evaluate_heads(vit: VisionTransformer, heads: LabelHeads, store: PanoramaSource,
                    vps: Sequence[tuple[str, str]]) -> dict[str, float]:
-    """Held-out accuracy of the class heads (diagnostic only)."""
-    correct: dict[str, list[float]] = {s.name: [] for s in heads.specs if s.kind == "class"}
+    """Held-out quality of the heads (diagnostic only): accuracy of each class head, mean average
+    precision over categories of each multi-label head (``NAME_map``, with ``NAME_prior`` = the
+    positive rate, which is what a head that knows nothing scores)."""
+    classes = [s for s in heads.specs if s.kind == "class"]
+    multis = [s for s in heads.specs if s.kind == "multi"]
+    correct: dict[str, list[float]] = {s.name: [] for s in classes}
+    scores: dict[str, list[np.ndarray]] = {s.name: [] for s in multis}
+    truth: dict[str, list[np.ndarray]] = {s.name: [] for s in multis}
     for scan, vp in vps:
         x = normalise(torch.from_numpy(np.asarray(store.panorama(scan, vp))).permute(0, 3, 1, 2).float() / 255)
         f = vit.forward_features(x)
-        t = label_targets(store.labels(scan, vp), [s for s in heads.specs if s.name in correct])
-        for name in correct:
-            ok = t[name] != IGNORE
+        t = label_targets(store.labels(scan, vp), classes + multis)
+        for s in classes:
+            ok = t[s.name] != IGNORE
             if ok.any():
-                correct[name].append(float((heads.heads[name](f).argmax(-1).numpy()[ok] == t[name][ok]).mean()))
-    return {k: float(np.mean(v)) for k, v in correct.items()}
+                correct[s.name].append(float((heads.heads[s.name](f).argmax(-1).numpy()[ok] == t[s.name][ok]).mean()))
+        for s in multis:
+            scores[s.name].append(torch.sigmoid(heads.heads[s.name](f)).numpy())
+            truth[s.name].append(t[s.name] > 0.5)
+    out = {k: float(np.mean(v)) for k, v in correct.items()}
+    for name in scores:
+        p, y = np.concatenate(scores[name]), np.concatenate(truth[name])
+        aps = [average_precision(p[:, c], y[:, c]) for c in range(y.shape[1]) if y[:, c].any()]
+        out[f"{name}_map"], out[f"{name}_prior"] = float(np.mean(aps)), float(y.mean())
+    return out
+
+
+def average_precision(score: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the precision-recall curve, as the mean precision at each positive (ties by order)."""
+    hit = positive[np.argsort(-score, kind="stable")].astype(np.float64)
+    precision = np.cumsum(hit) / np.arange(1, len(hit) + 1)
+    return float((precision * hit).sum() / max(1.0, hit.sum()))
 
 
 # ------------------------------------------------------------------ CLI
