@@ -50,8 +50,8 @@ class AgentConfig:
     visited_flag: bool = False
     #: the ViT's frozen pretraining label heads (room type, objects, depth, colour layout) read out of
     #: every view feature: "concat" appends their predictions to the feature, "only" replaces the
-    #: feature by them, so words ground to named labels the heads learned from ~100k labelled views
-    #: instead of to CLS directions the agent would have to learn from ~1k instructions
+    #: feature by them, so words could ground to named labels the heads learned from ~100k labelled
+    #: views. Measured: it lowered unseen SR with both reference ViTs (benchmarks/README.md, session 4)
     readout: str = "off"
     readout_groups: tuple[tuple[str, int], ...] = ()  # (label kind, size) of each head, in output order
     max_instr_len: int = 80
