@@ -1,6 +1,6 @@
 """The markdown tables of README.md / benchmarks/README.md, printed from the saved `avln eval` results.
 
-    python benchmarks/tables.py benchmarks/results/eval_k_sweep.json [--style sweep|main|lsh|tasks|mue]
+    python benchmarks/tables.py benchmarks/results/eval_k_sweep.json [--style sweep|main|lsh|mue]
 
 Tables in the READMEs are pasted from this output, so they always match the JSON next to them.
 """

@@ -32,7 +32,8 @@ from ..graph import NavGraph, load_graph
 from ..mechanisms.kext import kext_keep, view_rank
 from .env import MAX_STEPS, STOP, NavEnv, Observation, R2RTask, summarise
 from .features import FeatureBank
-from .model import ANGLE_DIM, AgentConfig, LabelReadout, NavAgent, StepInput, collate_steps, make_step_input
+from .model import (ANGLE_DIM, READOUT_MODES, AgentConfig, LabelReadout, NavAgent, StepInput, collate_steps,
+                    make_step_input)
 from .tokenizer import Tokenizer
 
 #: (groups, weight, bias) of the ViT's label heads, see :meth:`LabelReadout.groups_and_weights`
@@ -347,7 +348,7 @@ def _add_agent_options(parser: argparse.ArgumentParser) -> None:
                         help="one feature-dropout mask per sample, shared by all its views (EnvDrop-style)")
     parser.add_argument("--visited-flag", action="store_true",
                         help="mark candidates that lead back to a visited viewpoint (stops oscillation)")
-    parser.add_argument("--readout", choices=("off", "concat", "only"), default=d.readout,
+    parser.add_argument("--readout", choices=READOUT_MODES, default=d.readout,
                         help="feed the agent the ViT's frozen label-head predictions per view, next to "
                              "(concat) or instead of (only) the CLS feature")
     parser.add_argument("--aug-paths", type=int, default=d.aug_paths,
@@ -432,6 +433,7 @@ def ensure_features(vit, world: str | Path, out: Path, layers: Sequence[int]) ->
 
 
 def _load_run_vit(out: Path):
+    """The run's ViT (fp16-rounded, eval) and the rest of ``vit.pt`` (its label heads and summary)."""
     from ..models.vit import vit_tiny
     from .checkpoint import round_to_fp16_
 
@@ -441,18 +443,17 @@ def _load_run_vit(out: Path):
     state = torch.load(path, map_location="cpu", weights_only=False)
     vit = vit_tiny(img_size=112)
     vit.load_state_dict(state["vit"])
-    return round_to_fp16_(vit).eval(), state.get("summary", {})
+    return round_to_fp16_(vit).eval(), state
 
 
-def _load_run_readout(out: Path) -> Readout:
-    """The label heads saved next to the run's ViT, as the agent's frozen readout."""
-    state = torch.load(out / "vit.pt", map_location="cpu", weights_only=False)
-    if "heads" not in state or "targets" not in state.get("summary", {}):
-        raise ValueError(f"{out / 'vit.pt'} has no label heads: --readout needs a ViT from `avln train vit`")
-    return LabelReadout.groups_and_weights(state["heads"], state["summary"]["targets"])
+def _readout_of(vit_state: dict, path: Path) -> Readout:
+    """The label heads saved with the run's ViT, as the agent's frozen readout."""
+    if "heads" not in vit_state or "targets" not in vit_state.get("summary", {}):
+        raise ValueError(f"{path} has no label heads: --readout needs a ViT from `avln train vit`")
+    return LabelReadout.groups_and_weights(vit_state["heads"], vit_state["summary"]["targets"])
 
 
-def run(args: argparse.Namespace, vit_summary: dict | None = None) -> int:
+def run(args: argparse.Namespace, trained_with: str = "avln train agent") -> int:
     from .data import load_items
 
     cfg = agent_config_from_args(args)
@@ -460,13 +461,13 @@ def run(args: argparse.Namespace, vit_summary: dict | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    vit, vsum = _load_run_vit(out)
+    vit, vit_state = _load_run_vit(out)
     bank = ensure_features(vit, args.world, out, _feature_layers(args))
     t_feat = time.time() - t0
     train_items, n_r2r = training_items(args.world, cfg)
     val = {s: load_items(args.world, s) for s in ("val_seen", "val_unseen")}
     conn = Path(args.world) / "connectivity"
-    readout = _load_run_readout(out) if cfg.readout != "off" else None
+    readout = _readout_of(vit_state, out / "vit.pt") if cfg.readout != "off" else None
     agent, summary = train_agent(train_items, conn, bank, cfg, val, readout=readout)
     final = {s: evaluate(agent, v, conn, bank, desc=f"eval {s}") for s, v in val.items()}
     print(json.dumps({s: {k: round(x, 4) for k, x in r.items()} for s, r in final.items()}, indent=1))
@@ -475,7 +476,7 @@ def run(args: argparse.Namespace, vit_summary: dict | None = None) -> int:
 
     world_json = Path(args.world) / "world.json"
     meta = {
-        "trained_with": "avln train all" if vit_summary is not None else "avln train agent",
+        "trained_with": trained_with,
         "command": "avln " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("avln") else None,
         "world": str(args.world),
         "world_json_sha256": hashlib.sha256(world_json.read_bytes()).hexdigest() if world_json.is_file() else None,
@@ -483,7 +484,7 @@ def run(args: argparse.Namespace, vit_summary: dict | None = None) -> int:
         "threads": cfg.threads,
         "fp16_weights": True,
         "seed": cfg.seed,
-        "vit_pretraining": {k: v for k, v in (vit_summary or vsum).items() if k != "history"},
+        "vit_pretraining": {k: v for k, v in vit_state.get("summary", {}).items() if k != "history"},
         "features": {"layers": list(bank.layers), "viewpoints": len(bank), "wall_s": round(t_feat, 1)},
         "agent_training": {**summary, "instructions": len(train_items), "r2r_train_instructions": n_r2r},
         "eval_full_features": final,
@@ -513,7 +514,6 @@ def run_all(args: argparse.Namespace) -> int:
 
     t0 = time.time()
     pretrain_vit.run(args)
-    vit_state = torch.load(Path(args.out) / "vit.pt", map_location="cpu", weights_only=False)
-    rc = run(args, vit_summary=vit_state.get("summary", {}))
+    rc = run(args, trained_with="avln train all")
     print(f"avln train all: {time.time() - t0:.0f} s")
     return rc
