@@ -452,3 +452,19 @@ def test_average_precision_matches_its_definition():
     order = np.argsort(-s)
     slow = np.mean([y[order][: i + 1].mean() for i in range(50) if y[order][i]])
     assert average_precision(s, y) == pytest.approx(slow)
+
+
+def test_merged_bank_renames_scans_and_keeps_every_row(world):
+    """Extra training worlds: one bank from several, the extra world's scans renamed, rows unchanged."""
+    conn, bank, _ = world
+    other = grid_bank(conn, seed=1)
+    merged = FeatureBank.merged([(bank, str), (other, lambda s: f"{s}@b")])
+    assert len(merged) == len(bank) + len(other) and merged.layers == bank.layers
+    for (scan, vp) in bank.index:
+        np.testing.assert_array_equal(merged.all_layers(scan, vp), bank.all_layers(scan, vp))
+        np.testing.assert_array_equal(merged.all_layers(f"{scan}@b", vp), other.all_layers(scan, vp))
+    assert not np.array_equal(merged("grid", "v00"), merged("grid@b", "v00"))
+    with pytest.raises(ValueError, match="two banks"):
+        FeatureBank.merged([(bank, str), (other, str)])
+    with pytest.raises(ValueError, match="different stored layers"):
+        FeatureBank.merged([(bank, str), (replace(other, layers=(12,), data=other.data[:, 1:]), lambda s: s + "@b")])

@@ -546,20 +546,64 @@ def test_rebuild_with_keep_is_identical_and_reuses_stores(world, tmp_path):
     assert "house99" not in PanoramaStore(copy).scans
 
 
-def test_vit_world_for_pretraining_must_not_hold_held_out_houses(world, tmp_path):
+@pytest.fixture(scope="module")
+def other_world(tmp_path_factory) -> Path:
+    """A second tiny world (another seed, 2 houses): extra training data for `world`."""
+    other = tmp_path_factory.mktemp("other") / "other"
+    assert cli_main(["world", "build", "--preset", "tiny", "--seed", "6", "--houses", "2", "--out", str(other),
+                     "--workers", "1", "--quiet"]) == 0
+    return other
+
+
+def test_vit_world_for_pretraining_must_not_hold_held_out_houses(world, other_world, tmp_path):
     """`avln train vit --vit-world`: every house of another world, refused if it repeats a val_unseen house."""
     from avln.agent.pretrain_vit import house_seeds, pretraining_scans, train_scans
 
     assert pretraining_scans(world, None) == (world, train_scans(world))
     with pytest.raises(ValueError, match="held-out houses"):
         pretraining_scans(world, world)  # same seed: the same houses, val_unseen included
-    other = tmp_path / "other"
-    assert cli_main(["world", "build", "--preset", "tiny", "--seed", "6", "--houses", "2", "--out", str(other),
-                     "--workers", "1", "--quiet"]) == 0
+    other = other_world
     source, scans = pretraining_scans(world, other)
     assert source == other and scans == sorted(house_seeds(other)) and len(scans) == 2  # train and unseen alike
     with pytest.raises(FileNotFoundError, match="embedded world"):
         pretraining_scans(world, tmp_path)
+
+
+def test_agent_world_items_graphs_and_training_steps(world, other_world, tmp_path):
+    """`avln train agent --agent-world`: another world's houses join the training set under renamed scans,
+    with their graphs merged next to WORLD's; a world repeating a val_unseen house is refused."""
+
+    from avln.agent.augment import extra_world_items, merged_connectivity
+    from avln.agent.data import load_items
+    from avln.agent.features import FeatureBank
+    from avln.agent.train import AgentTrainConfig, Trainer, build_agent, evaluate
+    from avln.graph import load_graph
+
+    with pytest.raises(ValueError, match="held-out houses"):
+        extra_world_items(world, world, 1)
+    items = extra_world_items(world, other_world, paths_per_house=2)
+    own = [it for s in ("train", "val_seen", "val_unseen") for it in load_items(other_world, s)]
+    n_train_houses = len(json.loads((other_world / "world.json").read_text())["splits"]["train"])
+    assert len(items) == len(own) + 3 * 2 * n_train_houses
+    assert {it.scan for it in items} == {f"{it.scan}@other" for it in own}
+    assert len({it.instr_id for it in items}) == len(items)
+    conn = merged_connectivity(world, [other_world], tmp_path / "conn")
+    for it in items[:3] + own[:1]:
+        scan = it.scan.split("@")[0]
+        assert load_graph(conn, f"{scan}@other").viewpoints.keys() == \
+            load_graph(other_world / "connectivity", scan).viewpoints.keys()
+    assert load_graph(conn, "house00").viewpoints.keys() == load_graph(world / "connectivity", "house00").viewpoints.keys()
+    # a training step and a rollout over both worlds' items (random features: only the plumbing is tested)
+    mine = load_items(world, "train")[:4]
+    rng = np.random.default_rng(0)
+    keys = [(s, v) for s in {it.scan for it in mine + items} for v in load_graph(conn, s).viewpoints]
+    bank = FeatureBank((12,), {k: i for i, k in enumerate(keys)},
+                       rng.normal(size=(len(keys), 1, 36, 8)).astype(np.float16))
+    cfg = AgentTrainConfig(hidden=16, heads=2, xmodal_layers=1, lang_layers=1, min_word_count=1)
+    agent = build_agent(mine + items, cfg, img_dim=8)
+    loss = Trainer(agent, mine + items, conn, bank, cfg).teacher_loss(mine[:2] + items[:2])
+    assert bool(loss.isfinite())
+    assert evaluate(agent, items[:3], conn, bank)["n"] == 3
 
 
 def test_pretrain_preset_shares_no_house_with_the_agent_worlds():

@@ -44,3 +44,57 @@ def augmented_items(world_dir: str | Path, paths_per_house: int, seed: int = 0) 
                                      distance=float(t["distance"]), instr_index=k, dataset="r2r_aug",
                                      split="train_aug", goal=path[-1]))
     return items
+
+
+# ------------------------------------------------------------------ extra training worlds
+#: scans of an extra training world are renamed "<scan>@<world tag>" so they never collide with WORLD's
+WORLD_TAG_SEP = "@"
+
+
+def world_tag(world_dir: str | Path) -> str:
+    """Short name of an extra training world (its directory name), used to rename its scans."""
+    tag = Path(world_dir).resolve().name
+    if not tag or WORLD_TAG_SEP in tag or "/" in tag:
+        raise ValueError(f"cannot derive a tag from {world_dir!r}")
+    return tag
+
+
+def tagged_scan(scan: str, tag: str) -> str:
+    return f"{scan}{WORLD_TAG_SEP}{tag}"
+
+
+def extra_world_items(world_dir: str | Path, extra_dir: str | Path, paths_per_house: int, seed: int = 0) -> list:
+    """Every instruction of another embedded world as agent training data: all its splits (none of its
+    houses is one of ``world_dir``'s, which is checked) plus ``paths_per_house`` generated paths per train
+    house, scans renamed ``<scan>@<tag>``.
+
+    More houses is what VLN agents need most to generalise to unseen ones (the embedded default world
+    trains on 18); the instructions come from the same generator, so the language is the same.
+    """
+    from dataclasses import replace
+
+    from .data import check_no_held_out_houses, load_items
+
+    check_no_held_out_houses(world_dir, extra_dir, "--agent-world")
+    tag = world_tag(extra_dir)
+    items = [it for split in ("train", "val_seen", "val_unseen") for it in load_items(extra_dir, split)]
+    if paths_per_house > 0:
+        items += augmented_items(extra_dir, paths_per_house, seed)
+    return [replace(it, scan=tagged_scan(it.scan, tag), instr_id=f"{tag}_{it.instr_id}") for it in items]
+
+
+def merged_connectivity(world_dir: str | Path, extra_dirs: list, out_dir: str | Path) -> Path:
+    """One connectivity directory holding ``world_dir``'s graphs and every extra world's, renamed
+    ``<scan>@<tag>`` (copies, a few kB each), so environments and graphs need no notion of worlds."""
+    import shutil
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    suffix = "_connectivity.json"
+    for src in sorted((Path(world_dir) / "connectivity").glob(f"*{suffix}")):
+        shutil.copyfile(src, out / src.name)
+    for extra in extra_dirs:
+        tag = world_tag(extra)
+        for src in sorted((Path(extra) / "connectivity").glob(f"*{suffix}")):
+            shutil.copyfile(src, out / (tagged_scan(src.name[: -len(suffix)], tag) + suffix))
+    return out

@@ -51,6 +51,25 @@ def scan_viewpoints(world_dir: str | Path, scans: Iterable[str]) -> list[tuple[s
     return out
 
 
+def house_seeds(world_dir: str | Path) -> dict[str, int]:
+    """scan -> generator seed of every house of an embedded world (from its world.json)."""
+    path = Path(world_dir) / "world.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: not an embedded world (`avln world build`)")
+    return {scan: int(h["seed"]) for scan, h in json.loads(path.read_text())["houses"].items()}
+
+
+def check_no_held_out_houses(world_dir: str | Path, other_world: str | Path, option: str) -> None:
+    """Refuse ``other_world`` (extra training data) if it holds a house of ``world_dir``'s val_unseen split
+    (same generator seed = same house), else val_unseen would not be unseen."""
+    unseen = {it.scan for it in load_items(world_dir, "val_unseen")}
+    held_out = {seed for scan, seed in house_seeds(world_dir).items() if scan in unseen}
+    leaked = sorted(scan for scan, seed in house_seeds(other_world).items() if seed in held_out)
+    if leaked:
+        raise ValueError(f"{option} {other_world} contains held-out houses of {world_dir} ({', '.join(leaked[:5])}): "
+                         "build it with another --seed")
+
+
 # ------------------------------------------------------------------ labels
 @dataclass(frozen=True)
 class LabelSpec:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import h5py
 import numpy as np
@@ -48,6 +48,24 @@ class FeatureBank:
             f.create_dataset("keys", data=np.array([f"{s}/{v}" for s, v in self.index], dtype="S"))
             f.attrs["layers"] = np.array(self.layers, dtype=np.int64)
             f.attrs["source"] = self.source
+
+    @classmethod
+    def merged(cls, parts: Sequence[tuple["FeatureBank", Callable[[str], str]]]) -> "FeatureBank":
+        """One bank from several (bank, rename scan) pairs: how agent training reads extra worlds."""
+        layers = {b.layers for b, _ in parts}
+        if len(layers) != 1:
+            raise ValueError(f"cannot merge feature banks with different stored layers {sorted(layers)}")
+        index: dict[tuple[str, str], int] = {}
+        chunks = []
+        for bank, rename in parts:
+            keys = sorted(bank.index, key=bank.index.__getitem__)
+            for s, v in keys:
+                if (rename(s), v) in index:
+                    raise ValueError(f"two banks hold viewpoint {(rename(s), v)}")
+                index[(rename(s), v)] = len(index)
+            chunks.append(bank.data[[bank.index[k] for k in keys]])
+        sources = {b.source for b, _ in parts}
+        return cls(layers.pop(), index, np.concatenate(chunks), sources.pop() if len(sources) == 1 else "")
 
     @classmethod
     def load(cls, path: str | Path) -> "FeatureBank":

@@ -27,7 +27,8 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from ..models.vit import IMAGENET_MEAN, IMAGENET_STD, VisionTransformer, vit_tiny
-from .data import IGNORE, LabelSpec, PanoramaSource, infer_label_specs, label_targets, load_items, open_store, scan_viewpoints
+from .data import (IGNORE, LabelSpec, PanoramaSource, check_no_held_out_houses, house_seeds, infer_label_specs,
+                   label_targets, load_items, open_store, scan_viewpoints)
 
 
 @dataclass
@@ -392,26 +393,13 @@ def train_scans(world_dir: str | Path) -> list[str]:
     return sorted({it.scan for it in load_items(world_dir, "train")})
 
 
-def house_seeds(world_dir: str | Path) -> dict[str, int]:
-    """scan -> generator seed of every house of an embedded world (from its world.json)."""
-    path = Path(world_dir) / "world.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: --vit-world must be an embedded world (`avln world build`)")
-    return {scan: int(h["seed"]) for scan, h in json.loads(path.read_text())["houses"].items()}
-
-
 def pretraining_scans(world_dir: str | Path, vit_world: str | Path | None) -> tuple[str | Path, list[str]]:
     """(world to read views from, its scans): WORLD's train houses, or all houses of ``vit_world``, which
     must share no house with WORLD's held-out houses (else val_unseen would not be unseen)."""
     if not vit_world:
         return world_dir, train_scans(world_dir)
+    check_no_held_out_houses(world_dir, vit_world, "--vit-world")
     extra = house_seeds(vit_world)
-    unseen = {it.scan for it in load_items(world_dir, "val_unseen")}
-    held_out = {seed for scan, seed in house_seeds(world_dir).items() if scan in unseen}
-    leaked = sorted(scan for scan, seed in extra.items() if seed in held_out)
-    if leaked:
-        raise ValueError(f"--vit-world {vit_world} contains held-out houses of {world_dir} ({', '.join(leaked[:5])}): "
-                         "build it with another --seed")
     return vit_world, sorted(extra)
 
 

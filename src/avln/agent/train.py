@@ -65,6 +65,8 @@ class AgentTrainConfig:
     p_random_drop: float = 0.15  # sample zeroes a random fraction (<= 60%) of non-navigable views
     p_exit: float = 0.3  # sample replaces non-navigable views by intermediate-block features
     aug_paths: int = 150  # generated paths per train house on top of R2R_train (see augment.py)
+    agent_worlds: tuple[str, ...] = ()  # extra embedded worlds whose houses join the training set
+    agent_world_aug_paths: int = 30  # generated paths per train house of each extra world
     eval_every: int = 500
     eval_items: int = 400  # per split during training (0 = all)
     seed: int = 0
@@ -353,6 +355,11 @@ def _add_agent_options(parser: argparse.ArgumentParser) -> None:
                              "(concat) or instead of (only) the CLS feature")
     parser.add_argument("--aug-paths", type=int, default=d.aug_paths,
                         help="extra generated paths per train house (3 instructions each; 0 = R2R_train only)")
+    parser.add_argument("--agent-world", action="append", default=[], metavar="DIR",
+                        help="another embedded world whose houses (all splits) also train the agent; refused if "
+                             "it holds a val_unseen house of --world (repeatable)")
+    parser.add_argument("--agent-world-aug-paths", type=int, default=d.agent_world_aug_paths,
+                        help="generated paths per train house of each --agent-world")
     parser.add_argument("--feature-layers", default="4,6,8,10",
                         help="intermediate ViT blocks cached for early-exit augmentation ('' = none)")
 
@@ -384,6 +391,8 @@ def agent_config_from_args(args: argparse.Namespace) -> AgentTrainConfig:
                             aug_paths=args.aug_paths, feat_dropout=args.feat_dropout,
                             env_dropout=args.env_dropout, visited_flag=args.visited_flag,
                             readout=getattr(args, "readout", "off"),
+                            agent_worlds=tuple(str(w) for w in getattr(args, "agent_world", None) or ()),
+                            agent_world_aug_paths=getattr(args, "agent_world_aug_paths", 30),
                             threads=args.threads)
 
 
@@ -414,12 +423,13 @@ def training_items(world: str | Path, cfg: AgentTrainConfig) -> tuple[list, int]
     return items, n_r2r
 
 
-def ensure_features(vit, world: str | Path, out: Path, layers: Sequence[int]) -> FeatureBank:
-    """Feature bank of every train / val house viewpoint, cached as ``out/features.h5``."""
+def ensure_features(vit, world: str | Path, out: Path, layers: Sequence[int],
+                    name: str = "features.h5") -> FeatureBank:
+    """Feature bank of every train / val house viewpoint, cached as ``out/<name>``."""
     from .data import open_store
     from .features import extract_features, vit_fingerprint
 
-    path = out / "features.h5"
+    path = out / name
     vps = world_viewpoints(world)
     if path.is_file():
         bank = FeatureBank.load(path)
@@ -430,6 +440,24 @@ def ensure_features(vit, world: str | Path, out: Path, layers: Sequence[int]) ->
     bank = extract_features(vit, open_store(world), vps, layers)
     bank.save(path)
     return bank
+
+
+def with_agent_worlds(vit, world: str | Path, out: Path, cfg: AgentTrainConfig, bank: FeatureBank,
+                      layers: Sequence[int]) -> tuple[FeatureBank, Path, list]:
+    """The training set grown by ``cfg.agent_worlds``: (merged feature bank, merged connectivity directory,
+    the extra worlds' instructions). Each extra world's features are cached as ``out/features-<tag>.h5``."""
+    from .augment import extra_world_items, merged_connectivity, tagged_scan, world_tag
+
+    parts, extra = [(bank, str)], []
+    for w in cfg.agent_worlds:
+        tag = world_tag(w)
+        items = extra_world_items(world, w, cfg.agent_world_aug_paths, cfg.seed)  # refuses a leaking world first
+        parts.append((ensure_features(vit, w, out, layers, name=f"features-{tag}.h5"),
+                      lambda s, tag=tag: tagged_scan(s, tag)))
+        print(f"  + {len(items)} instructions of {w} ({len({it.scan for it in items})} houses)")
+        extra += items
+    conn = merged_connectivity(world, list(cfg.agent_worlds), out / "connectivity")
+    return FeatureBank.merged(parts), conn, extra
 
 
 def _load_run_vit(out: Path):
@@ -463,10 +491,13 @@ def run(args: argparse.Namespace, trained_with: str = "avln train agent") -> int
     t0 = time.time()
     vit, vit_state = _load_run_vit(out)
     bank = ensure_features(vit, args.world, out, _feature_layers(args))
-    t_feat = time.time() - t0
     train_items, n_r2r = training_items(args.world, cfg)
-    val = {s: load_items(args.world, s) for s in ("val_seen", "val_unseen")}
     conn = Path(args.world) / "connectivity"
+    if cfg.agent_worlds:
+        bank, conn, extra = with_agent_worlds(vit, args.world, out, cfg, bank, _feature_layers(args))
+        train_items += extra
+    t_feat = time.time() - t0
+    val = {s: load_items(args.world, s) for s in ("val_seen", "val_unseen")}
     readout = _readout_of(vit_state, out / "vit.pt") if cfg.readout != "off" else None
     agent, summary = train_agent(train_items, conn, bank, cfg, val, readout=readout)
     final = {s: evaluate(agent, v, conn, bank, desc=f"eval {s}") for s, v in val.items()}
