@@ -379,6 +379,9 @@ def add_all_arguments(parser: argparse.ArgumentParser) -> None:
     from . import pretrain_vit
 
     pretrain_vit.add_arguments(parser)  # --world --out --steps --batch-size --lr --seed --threads
+    parser.add_argument("--vit-threads", type=int, default=None,
+                        help="torch threads for the ViT pretraining only (default: --threads); results are "
+                             "seeded per thread count, so the shipped recipe names both")
     parser.add_argument("--install", action="store_true",
                         help="also copy the checkpoint + card into avln/checkpoints (the shipped one)")
     _add_agent_options(parser)
@@ -544,7 +547,8 @@ def run_all(args: argparse.Namespace) -> int:
     from . import pretrain_vit
 
     t0 = time.time()
-    pretrain_vit.run(args)
+    vit_threads = getattr(args, "vit_threads", None)
+    pretrain_vit.run(argparse.Namespace(**{**vars(args), "threads": vit_threads or args.threads}))
     rc = run(args, trained_with="avln train all")
     print(f"avln train all: {time.time() - t0:.0f} s")
     return rc
