@@ -514,6 +514,8 @@ def run(args: argparse.Namespace, trained_with: str = "avln train agent") -> int
         "command": "avln " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("avln") else None,
         "world": str(args.world),
         "world_json_sha256": hashlib.sha256(world_json.read_bytes()).hexdigest() if world_json.is_file() else None,
+        "agent_worlds_json_sha256": {w: hashlib.sha256((Path(w) / "world.json").read_bytes()).hexdigest()
+                                     for w in cfg.agent_worlds},
         "torch": str(torch.__version__),
         "threads": cfg.threads,
         "fp16_weights": True,
