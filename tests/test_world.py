@@ -581,6 +581,10 @@ def test_agent_world_items_graphs_and_training_steps(world, other_world, tmp_pat
 
     with pytest.raises(ValueError, match="held-out houses"):
         extra_world_items(world, world, 1)
+    from avln.agent.train import with_agent_worlds
+
+    with pytest.raises(ValueError, match="distinct names"):  # would share scan names and a feature cache
+        with_agent_worlds(None, world, tmp_path, AgentTrainConfig(agent_worlds=(str(other_world),) * 2), None, ())
     items = extra_world_items(world, other_world, paths_per_house=2)
     own = [it for s in ("train", "val_seen", "val_unseen") for it in load_items(other_world, s)]
     n_train_houses = len(json.loads((other_world / "world.json").read_text())["splits"]["train"])

@@ -448,14 +448,20 @@ def ensure_features(vit, world: str | Path, out: Path, layers: Sequence[int],
 def with_agent_worlds(vit, world: str | Path, out: Path, cfg: AgentTrainConfig, bank: FeatureBank,
                       layers: Sequence[int]) -> tuple[FeatureBank, Path, list]:
     """The training set grown by ``cfg.agent_worlds``: (merged feature bank, merged connectivity directory,
-    the extra worlds' instructions). Each extra world's features are cached as ``out/features-<tag>.h5``."""
+    the extra worlds' instructions). Each extra world's features are cached as
+    ``out/features-<tag>-<world.json hash>.h5`` (scan and viewpoint names repeat across worlds)."""
+    import hashlib
+
     from .augment import extra_world_items, merged_connectivity, tagged_scan, world_tag
 
+    tags = [world_tag(w) for w in cfg.agent_worlds]
+    if len(set(tags)) != len(tags):
+        raise ValueError(f"--agent-world directories need distinct names (their scans are renamed <scan>@<name>): {tags}")
     parts, extra = [(bank, str)], []
-    for w in cfg.agent_worlds:
-        tag = world_tag(w)
+    for w, tag in zip(cfg.agent_worlds, tags):
         items = extra_world_items(world, w, cfg.agent_world_aug_paths, cfg.seed)  # refuses a leaking world first
-        parts.append((ensure_features(vit, w, out, layers, name=f"features-{tag}.h5"),
+        world_hash = hashlib.sha256((Path(w) / "world.json").read_bytes()).hexdigest()[:10]
+        parts.append((ensure_features(vit, w, out, layers, name=f"features-{tag}-{world_hash}.h5"),
                       lambda s, tag=tag: tagged_scan(s, tag)))
         print(f"  + {len(items)} instructions of {w} ({len({it.scan for it in items})} houses)")
         extra += items
