@@ -59,6 +59,14 @@ def house_seeds(world_dir: str | Path) -> dict[str, int]:
     return {scan: int(h["seed"]) for scan, h in json.loads(path.read_text())["houses"].items()}
 
 
+def world_json_sha256(world_dir: str | Path) -> str | None:
+    """SHA-256 of an embedded world's world.json (None if it has none): what names a world's version."""
+    import hashlib
+
+    path = Path(world_dir) / "world.json"
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+
+
 def check_no_held_out_houses(world_dir: str | Path, other_world: str | Path, option: str) -> None:
     """Refuse ``other_world`` (extra training data) if it holds a house of ``world_dir``'s val_unseen split
     (same generator seed = same house), else val_unseen would not be unseen."""
