@@ -610,6 +610,22 @@ def test_agent_world_items_graphs_and_training_steps(world, other_world, tmp_pat
     assert evaluate(agent, items[:3], conn, bank)["n"] == 3
 
 
+def test_world_sha256_ignores_build_timings_only(world, tmp_path):
+    """A world's name (card, feature-cache file) survives a rebuild, which only changes the timings in
+    world.json, and changes with anything else in it."""
+    from avln.agent.data import world_sha256
+
+    meta = json.loads((world / "world.json").read_text())
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    (copy / "world.json").write_text(json.dumps({**meta, "build_seconds": meta["build_seconds"] + 9.0,
+                                                 "render_seconds_per_panorama": 1.5}, indent=3))
+    assert world_sha256(copy) == world_sha256(world)
+    (copy / "world.json").write_text(json.dumps({**meta, "seed": meta["seed"] + 1}))
+    assert world_sha256(copy) != world_sha256(world)
+    assert world_sha256(tmp_path / "nothing") is None
+
+
 def test_pretrain_preset_shares_no_house_with_the_agent_worlds():
     from avln.world import WorldConfig
 

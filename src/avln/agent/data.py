@@ -59,12 +59,20 @@ def house_seeds(world_dir: str | Path) -> dict[str, int]:
     return {scan: int(h["seed"]) for scan, h in json.loads(path.read_text())["houses"].items()}
 
 
-def world_json_sha256(world_dir: str | Path) -> str | None:
-    """SHA-256 of an embedded world's world.json (None if it has none): what names a world's version."""
+BUILD_TIMING_KEYS = ("build_seconds", "render_seconds_per_panorama")
+
+
+def world_sha256(world_dir: str | Path) -> str | None:
+    """SHA-256 naming an embedded world's content (None if it has no world.json): its world.json minus the
+    build timings, so two builds of one preset and seed get one name while any change of houses, splits or
+    rendering settings gets another."""
     import hashlib
 
     path = Path(world_dir) / "world.json"
-    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+    if not path.is_file():
+        return None
+    meta = {k: v for k, v in json.loads(path.read_text()).items() if k not in BUILD_TIMING_KEYS}
+    return hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()
 
 
 def check_no_held_out_houses(world_dir: str | Path, other_world: str | Path, option: str) -> None:

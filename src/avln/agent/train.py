@@ -449,9 +449,9 @@ def with_agent_worlds(vit, world: str | Path, out: Path, cfg: AgentTrainConfig, 
                       layers: Sequence[int]) -> tuple[FeatureBank, Path, list]:
     """The training set grown by ``cfg.agent_worlds``: (merged feature bank, merged connectivity directory,
     the extra worlds' instructions). Each extra world's features are cached as
-    ``out/features-<tag>-<world.json hash>.h5`` (scan and viewpoint names repeat across worlds)."""
+    ``out/features-<tag>-<world content hash>.h5`` (scan and viewpoint names repeat across worlds)."""
     from .augment import extra_world_items, merged_connectivity, tagged_scan, world_tag
-    from .data import world_json_sha256
+    from .data import world_sha256
 
     tags = [world_tag(w) for w in cfg.agent_worlds]
     if len(set(tags)) != len(tags):
@@ -459,7 +459,7 @@ def with_agent_worlds(vit, world: str | Path, out: Path, cfg: AgentTrainConfig, 
     parts, extra = [(bank, str)], []
     for w, tag in zip(cfg.agent_worlds, tags):
         items = extra_world_items(world, w, cfg.agent_world_aug_paths, cfg.seed)  # refuses a leaking world first
-        parts.append((ensure_features(vit, w, out, layers, name=f"features-{tag}-{world_json_sha256(w)[:10]}.h5"),
+        parts.append((ensure_features(vit, w, out, layers, name=f"features-{tag}-{world_sha256(w)[:10]}.h5"),
                       lambda s, tag=tag: tagged_scan(s, tag)))
         print(f"  + {len(items)} instructions of {w} ({len({it.scan for it in items})} houses)")
         extra += items
@@ -489,7 +489,7 @@ def _readout_of(vit_state: dict, path: Path) -> Readout:
 
 
 def run(args: argparse.Namespace, trained_with: str = "avln train agent") -> int:
-    from .data import load_items, world_json_sha256
+    from .data import load_items, world_sha256
 
     cfg = agent_config_from_args(args)
     torch.set_num_threads(cfg.threads)
@@ -515,8 +515,8 @@ def run(args: argparse.Namespace, trained_with: str = "avln train agent") -> int
         "trained_with": trained_with,
         "command": "avln " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("avln") else None,
         "world": str(args.world),
-        "world_json_sha256": world_json_sha256(args.world),
-        "agent_worlds_json_sha256": {w: world_json_sha256(w) for w in cfg.agent_worlds},
+        "world_sha256": world_sha256(args.world),
+        "agent_worlds_sha256": {w: world_sha256(w) for w in cfg.agent_worlds},
         "torch": str(torch.__version__),
         "threads": cfg.threads,
         "fp16_weights": True,
