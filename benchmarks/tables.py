@@ -1,6 +1,6 @@
 """The markdown tables of README.md / benchmarks/README.md, printed from the saved `avln eval` results.
 
-    python benchmarks/tables.py benchmarks/results/eval_k_sweep.json [--style sweep|main|lsh|mue]
+    python benchmarks/tables.py benchmarks/results/eval_k_sweep.json [--style sweep|main|lsh|mue|timed|tasks]
 
 Tables in the READMEs are pasted from this output, so they always match the JSON next to them.
 """
@@ -66,7 +66,27 @@ def mue(rows: list[dict], base: dict | None) -> list[str]:
     return out
 
 
-STYLES = {"sweep": sweep, "main": main_table, "lsh": lsh, "mue": mue}
+def timed(rows: list[dict], base: dict | None) -> list[str]:
+    """Online runs (`--online`): wall time per step next to the MACs reduction it should follow."""
+    ref = base or rows[0]
+    out = ["| method | SR | GMACs/traj. | MACs reduction | encoder+agent ms/step | wall speedup | wall speedup / MACs reduction |",
+           "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        red, speed = ref["GMACs"] / r["GMACs"], ref["wall_ms_per_step"] / r["wall_ms_per_step"]
+        out.append(f"| {r['label']} | {r['SR']:.1f} | {r['GMACs']:.1f} | {red:.2f}x | {r['wall_ms_per_step']:.0f} | "
+                   f"{speed:.2f}x | {speed / red:.2f} |")
+    return out
+
+
+def tasks(rows: list[dict], base: dict | None, task: str = "") -> list[str]:
+    """One results file per task (R2R-Back, R2R-Last): rows are appended under a shared header by main()."""
+    ref = base or rows[0]
+    return [f"| {task} | {r['label']} | {r['SR']:.1f} | {r['GMACs']:.1f} | {ref['GMACs'] / r['GMACs']:.2f}x | {_hit(r)} |"
+            for r in rows]
+
+
+STYLES = {"sweep": sweep, "main": main_table, "lsh": lsh, "mue": mue, "timed": timed, "tasks": tasks}
+TASK_HEADER = ["| task | method | SR | GMACs/traj. | MACs reduction | cache hit |", "|---|---|---|---|---|---|"]
 
 
 def main() -> None:
@@ -77,9 +97,21 @@ def main() -> None:
                    "for MACs reduction / SR drop (default: the first row)")
     args = p.parse_args()
     base = json.loads(args.base.read_text())["results"][0] if args.base else None
+    if args.style == "tasks":
+        print("\n".join(TASK_HEADER))
     for path in args.results:
-        rows = json.loads(path.read_text())["results"]
-        print("\n".join(STYLES[args.style](rows, base)))
+        data = json.loads(path.read_text())
+        if args.style == "tasks":
+            lines = tasks(data["results"], base, task=_task_name(data))
+        else:
+            lines = STYLES[args.style](data["results"], base)
+        print("\n".join(lines))
+
+
+def _task_name(data: dict) -> str:
+    names = {"r2r": "R2R", "r2r_back": "R2R-Back", "r2r_last": "R2R-Last"}
+    ds = data.get("config", {}).get("dataset", "r2r")
+    return names.get(ds, ds)
 
 
 if __name__ == "__main__":
