@@ -470,18 +470,20 @@ def test_merged_bank_renames_scans_and_keeps_every_row(world):
         FeatureBank.merged([(bank, str), (replace(other, layers=(12,), data=other.data[:, 1:]), lambda s: s + "@b")])
 
 
-def test_train_all_gives_the_vit_its_own_thread_count(monkeypatch):
-    """`avln train all --vit-threads 2 --threads 1` is the shipped recipe in one command: the ViT
-    pretraining runs with 2 threads, the agent with 1 (results are seeded per thread count)."""
+def test_train_all_gives_the_vit_its_own_thread_count_and_seed(monkeypatch):
+    """`avln train all --vit-threads 2 --threads 1 --vit-seed 0 --seed 1` is the shipped recipe in one
+    command: the ViT pretraining runs with 2 threads and seed 0, the agent with 1 thread and seed 1
+    (results are seeded per thread count)."""
     from avln.agent import pretrain_vit, train
     from avln.cli import build_parser
 
     seen = {}
-    monkeypatch.setattr(pretrain_vit, "run", lambda a: seen.setdefault("vit", a.threads) and 0)
-    monkeypatch.setattr(train, "run", lambda a, trained_with: seen.setdefault("agent", a.threads) and 0)
-    args = build_parser().parse_args(["train", "all", "--vit-threads", "2", "--threads", "1"])
+    monkeypatch.setattr(pretrain_vit, "run", lambda a: seen.setdefault("vit", (a.threads, a.seed)) and 0)
+    monkeypatch.setattr(train, "run", lambda a, trained_with: seen.setdefault("agent", (a.threads, a.seed)) and 0)
+    args = build_parser().parse_args(["train", "all", "--vit-threads", "2", "--threads", "1", "--vit-seed", "0",
+                                      "--seed", "1"])
     train.run_all(args)
-    assert seen == {"vit": 2, "agent": 1}
+    assert seen == {"vit": (2, 0), "agent": (1, 1)}
     seen.clear()
-    train.run_all(build_parser().parse_args(["train", "all", "--threads", "2"]))
-    assert seen == {"vit": 2, "agent": 2}
+    train.run_all(build_parser().parse_args(["train", "all", "--threads", "2", "--seed", "3"]))
+    assert seen == {"vit": (2, 3), "agent": (2, 3)}

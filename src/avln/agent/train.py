@@ -382,6 +382,9 @@ def add_all_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vit-threads", type=int, default=None,
                         help="torch threads for the ViT pretraining only (default: --threads); results are "
                              "seeded per thread count, so the shipped recipe names both")
+    parser.add_argument("--vit-seed", type=int, default=None,
+                        help="seed of the ViT pretraining only (default: --seed); the shipped agent is seed 1 "
+                             "on the seed-0 ViT")
     parser.add_argument("--install", action="store_true",
                         help="also copy the checkpoint + card into avln/checkpoints (the shipped one)")
     _add_agent_options(parser)
@@ -550,8 +553,9 @@ def run_all(args: argparse.Namespace) -> int:
     from . import pretrain_vit
 
     t0 = time.time()
-    vit_threads = getattr(args, "vit_threads", None)
-    pretrain_vit.run(argparse.Namespace(**{**vars(args), "threads": vit_threads or args.threads}))
+    vit_threads, vit_seed = getattr(args, "vit_threads", None), getattr(args, "vit_seed", None)
+    pretrain_vit.run(argparse.Namespace(**{**vars(args), "threads": vit_threads or args.threads,
+                                           "seed": args.seed if vit_seed is None else vit_seed}))
     rc = run(args, trained_with="avln train all")
     print(f"avln train all: {time.time() - t0:.0f} s")
     return rc
