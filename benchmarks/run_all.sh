@@ -17,6 +17,7 @@ avln bench encoder --model vit-tiny --k 4 --panoramas 12 --repeats 2 --threads 1
 [ -f worlds/default/world.json ] || avln world build --preset default --out worlds/default
 avln eval --world worlds/default --threads 1 --json "$OUT/eval_paper_methods.json"
 avln eval --world worlds/default --threads 1 --online --limit 40 --json "$OUT/eval_paper_methods_timed.json"
+python benchmarks/encoder_timing_paths.py --world worlds/default --limit 40 --repeats 2 --json "$OUT/encoder_timing_paths.json"
 avln eval --world worlds/default --methods kext --k 1..6 --json "$OUT/eval_k_sweep.json"
 avln eval --world worlds/default --methods kext+thresholds --aggressiveness 0,0.007,0.009,0.015,0.022 --json "$OUT/eval_a_sweep.json"
 avln eval --world worlds/default --methods kext+lsh --lsh-threshold 0.7,0.8,0.85,0.9,0.95 --lsh-metric cosine,ssim,vit1 --json "$OUT/eval_lsh_sweep.json"
