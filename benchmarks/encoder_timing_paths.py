@@ -48,7 +48,7 @@ def main() -> None:
                     enc.reset_episode()
                 for vp in it.path:
                     images = store.panorama(it.scan, vp)
-                    nav = sorted({c.view_index for c in graph.candidates(vp)})
+                    nav = graph.navigable_views(vp)
                     for n in names if panoramas % 2 == 0 else names[::-1]:
                         t0 = time.perf_counter()
                         encoders[n].encode(images, nav)

@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from .compute import ViTCost
 from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder, PanoramaResult, ViewStatus
-from .geometry import NUM_VIEWS
+from .geometry import NUM_VIEWS, navigable_views
 from .graph import load_graph
 from .mechanisms.early_exit import ExitConfig
 from .mechanisms.kext import KExtConfig
@@ -164,7 +164,7 @@ def run_episode(item, graph, store_panorama: Callable[[str, str], np.ndarray], e
     panoramas = 0
     for step in range(max_steps):
         cands = graph.candidates(vp)
-        nav = sorted({c.view_index for c in cands})
+        nav = navigable_views(cands)
         images = store_panorama(item.scan, vp)
         if transform is not None:
             images = transform(images, (item.instr_id, step))
