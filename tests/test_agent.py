@@ -487,3 +487,22 @@ def test_train_all_gives_the_vit_its_own_thread_count_and_seed(monkeypatch):
     seen.clear()
     train.run_all(build_parser().parse_args(["train", "all", "--threads", "2", "--seed", "3"]))
     assert seen == {"vit": (2, 3), "agent": (2, 3)}
+
+
+def test_augmentation_probabilities_reach_the_config_and_zero_means_untouched(world):
+    """`--p-kext 0 --p-random-drop 0 --p-exit 0` trains on full panoramas: every perturbed panorama is the
+    stored final-block features, unchanged; the defaults stay the shipped recipe's."""
+    from avln.agent.train import agent_config_from_args
+    from avln.cli import build_parser
+
+    cfg = agent_config_from_args(build_parser().parse_args(
+        ["train", "agent", "--p-kext", "0", "--p-random-drop", "0", "--p-exit", "0"]))
+    assert (cfg.p_kext, cfg.p_random_drop, cfg.p_exit) == (0.0, 0.0, 0.0)
+    default = agent_config_from_args(build_parser().parse_args(["train", "agent"]))
+    assert (default.p_kext, default.p_random_drop, default.p_exit) == (
+        AgentTrainConfig.p_kext, AgentTrainConfig.p_random_drop, AgentTrainConfig.p_exit)
+    _, bank, _ = world
+    layers = bank.all_layers("grid", "v11")
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        np.testing.assert_array_equal(perturb_panorama(layers, bank.layers, [13, 16], cfg, rng), layers[-1])

@@ -362,6 +362,12 @@ def _add_agent_options(parser: argparse.ArgumentParser) -> None:
                         help="generated paths per train house of each --agent-world")
     parser.add_argument("--feature-layers", default="4,6,8,10",
                         help="intermediate ViT blocks cached for early-exit augmentation ('' = none)")
+    parser.add_argument("--p-kext", type=float, default=d.p_kext,
+                        help="probability a training panorama is masked to a random k-extension window")
+    parser.add_argument("--p-random-drop", type=float, default=d.p_random_drop,
+                        help="probability a training panorama loses a random share of its non-navigable views")
+    parser.add_argument("--p-exit", type=float, default=d.p_exit,
+                        help="probability a training panorama's far views take intermediate-block features")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -399,6 +405,9 @@ def agent_config_from_args(args: argparse.Namespace) -> AgentTrainConfig:
                             readout=getattr(args, "readout", "off"),
                             agent_worlds=tuple(str(w) for w in getattr(args, "agent_world", None) or ()),
                             agent_world_aug_paths=getattr(args, "agent_world_aug_paths", 30),
+                            p_kext=getattr(args, "p_kext", AgentTrainConfig.p_kext),
+                            p_random_drop=getattr(args, "p_random_drop", AgentTrainConfig.p_random_drop),
+                            p_exit=getattr(args, "p_exit", AgentTrainConfig.p_exit),
                             threads=args.threads)
 
 
