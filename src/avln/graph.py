@@ -40,6 +40,7 @@ class NavGraph:
     edges: dict[str, dict[str, float]] = field(default_factory=dict)
     _dist_cache: dict[str, dict[str, float]] = field(default_factory=dict, repr=False)
     _pred_cache: dict[str, dict[str, str]] = field(default_factory=dict, repr=False)
+    _cand_cache: dict[str, tuple[Candidate, ...]] = field(default_factory=dict, repr=False)
 
     def __contains__(self, vp: str) -> bool:
         return vp in self.viewpoints
@@ -100,9 +101,13 @@ class NavGraph:
         return float(sum(np.linalg.norm(self.position(u) - self.position(v)) for u, v in zip(path, path[1:])))
 
     def candidates(self, vp: str) -> list[Candidate]:
-        """Navigable neighbours of ``vp`` assigned to panorama views (see geometry.navigable_candidates)."""
-        pos = self.position(vp)
-        return navigable_candidates(pos, [(n, self.position(n)) for n in self.neighbours(vp)])
+        """Navigable neighbours of ``vp`` assigned to panorama views (see geometry.navigable_candidates).
+        Cached per viewpoint, like the shortest paths: the graph does not change once parsed, and training
+        asks for the same viewpoints' candidates at every step."""
+        if vp not in self._cand_cache:
+            pos = self.position(vp)
+            self._cand_cache[vp] = tuple(navigable_candidates(pos, [(n, self.position(n)) for n in self.neighbours(vp)]))
+        return list(self._cand_cache[vp])
 
     def navigable_views(self, vp: str) -> list[int]:
         return navigable_views(self.candidates(vp))

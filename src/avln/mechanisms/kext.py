@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Iterable, Literal
 
 import numpy as np
@@ -53,8 +54,16 @@ def view_rank(navigable: Iterable[int], mode: KextMode = "index", neighbour_rows
     """(36,) int array: each view's rank R, its distance to the nearest navigable view, in the same metric
     k-extension uses (so a view is kept at k iff R <= k). Navigable views have R = 0; with no navigable
     view every rank is NUM_VIEWS (nothing is near)."""
-    nav = view_mask(navigable)
+    nav = tuple(int(v) for v in np.flatnonzero(view_mask(navigable)))
+    return _view_rank(nav, mode, neighbour_rows).copy()
+
+
+@lru_cache(maxsize=4096)
+def _view_rank(navigable: tuple[int, ...], mode: KextMode, neighbour_rows: bool) -> np.ndarray:
+    """view_rank for a sorted tuple of navigable views, computed once per set: the agent asks at every
+    step, and the same few hundred sets recur."""
     rank = np.full(NUM_VIEWS, NUM_VIEWS, dtype=np.int64)
     for k in range(NUM_VIEWS, -1, -1):
-        rank[kext_keep(np.flatnonzero(nav), k, mode, neighbour_rows)] = k
+        rank[kext_keep(navigable, k, mode, neighbour_rows)] = k
+    rank.flags.writeable = False
     return rank
