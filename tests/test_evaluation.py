@@ -173,3 +173,19 @@ def test_metrics_by_hand():
     m = episode_metrics(g, list("abcba"), ref)  # overshoots back to start: oracle success only
     assert m["SR"] == 0 and m["OSR"] == 1 and m["SDTW"] == 0 and m["TL"] == 8
     assert ndtw(g, list("a"), ref) < ndtw(g, list("ab"), ref)
+
+
+def test_r2r_back_metrics_need_the_midstop():
+    """R2R-Back (goal = start, midstop = the R2R goal): staying at the start is not a success, walking
+    to the midstop and back is, and SPL's shortest length is the round trip (without the midstop the
+    shortest length would be 0 and every SPL 0)."""
+    g = _line_graph()
+    ref = list("abcdcba")
+    stay = episode_metrics(g, list("a"), ref, goal="a", midstop="d")
+    assert stay["SR"] == 0 and stay["NE"] == 0
+    there_and_back = episode_metrics(g, list("abcdcba"), ref, goal="a", midstop="d")
+    assert there_and_back["SR"] == 1 and there_and_back["SPL"] == pytest.approx(1.0)
+    near_enough = episode_metrics(g, list("abcba"), ref, goal="a", midstop="d")  # c is 2 m from d
+    assert near_enough["SR"] == 1 and near_enough["SPL"] == pytest.approx(1.0)  # 8 m walked, 12 m shortest
+    not_back = episode_metrics(g, list("abcd"), ref, goal="a", midstop="d")
+    assert not_back["SR"] == 0 and not_back["OSR"] == 1

@@ -186,7 +186,7 @@ def run_episode(item, graph, store_panorama: Callable[[str, str], np.ndarray], e
         vp, heading = cands[action].viewpoint, cands[action].heading
         trajectory.append(vp)
     goal = getattr(item, "goal", None) or item.path[-1]
-    metrics = episode_metrics(graph, trajectory, list(item.path), goal)
+    metrics = episode_metrics(graph, trajectory, list(item.path), goal, midstop=getattr(item, "midstop", None))
     return EpisodeLog(item.instr_id, trajectory, metrics, macs_p, macs_f, flops, b16_macs, panoramas, views,
                       exit_layers, enc_s, agent_s)
 

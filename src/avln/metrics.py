@@ -35,15 +35,24 @@ def ndtw(graph: NavGraph, query: Sequence[str], reference: Sequence[str], radius
 
 
 def episode_metrics(graph: NavGraph, trajectory: Sequence[str], reference: Sequence[str],
-                    goal: str | None = None, radius: float = SUCCESS_RADIUS) -> dict[str, float]:
-    """All per-episode metrics; ``goal`` defaults to the reference's last viewpoint."""
+                    goal: str | None = None, radius: float = SUCCESS_RADIUS,
+                    midstop: str | None = None) -> dict[str, float]:
+    """All per-episode metrics; ``goal`` defaults to the reference's last viewpoint.
+
+    ``midstop`` (R2R-Back): a viewpoint the agent must pass within ``radius`` of before it ends near
+    ``goal``, and the shortest route runs through it; without this, stopping at the start would succeed.
+    """
     if not trajectory:
         raise ValueError("empty trajectory")
     goal = goal or reference[-1]
     ne = graph.distance(trajectory[-1], goal)
     success = float(ne <= radius)
+    if midstop is None:
+        shortest = graph.distance(reference[0], goal)
+    else:
+        success *= float(any(graph.distance(v, midstop) <= radius for v in trajectory))
+        shortest = graph.distance(reference[0], midstop) + graph.distance(midstop, goal)
     tl = graph.path_length(trajectory)
-    shortest = graph.distance(reference[0], goal)
     n = ndtw(graph, trajectory, reference, radius)
     return {
         "TL": tl,
