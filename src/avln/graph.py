@@ -105,8 +105,8 @@ class NavGraph:
         Cached per viewpoint, like the shortest paths: the graph does not change once parsed, and training
         asks for the same viewpoints' candidates at every step."""
         if vp not in self._cand_cache:
-            pos = self.position(vp)
-            self._cand_cache[vp] = tuple(navigable_candidates(pos, [(n, self.position(n)) for n in self.neighbours(vp)]))
+            neighbours = [(n, self.position(n)) for n in self.neighbours(vp)]
+            self._cand_cache[vp] = tuple(navigable_candidates(self.position(vp), neighbours))
         return list(self._cand_cache[vp])
 
     def navigable_views(self, vp: str) -> list[int]:
