@@ -506,3 +506,83 @@ def test_augmentation_probabilities_reach_the_config_and_zero_means_untouched(wo
     rng = np.random.default_rng(0)
     for _ in range(20):
         np.testing.assert_array_equal(perturb_panorama(layers, bank.layers, [13, 16], cfg, rng), layers[-1])
+
+
+# ------------------------------------------------------------------ data-parallel training
+def _grads(agent) -> torch.Tensor:
+    return torch.cat([p.grad.reshape(-1) if p.grad is not None else torch.zeros(p.numel()) for p in agent.parameters()])
+
+
+def test_data_parallel_shares_add_up_to_the_full_batch_gradient(world):
+    """Each rank takes every world-th item of the same global batch and divides its summed loss by the
+    global step count, so the ranks' gradients add up to the single-process batch-mean gradient."""
+    conn, bank, items = world
+    cfg = AgentTrainConfig(p_kext=0.0, p_exit=0.0, p_random_drop=0.0, batch_size=8, seed=3)
+    agent = tiny_agent(items)
+    agent.eval()  # no dropout: both ways see identical activations
+    full = Trainer(agent, items, conn, bank, cfg)
+    agent.zero_grad()
+    full.teacher_loss(full.sample_items(8)).backward()
+    want = _grads(agent)
+    shares = [Trainer(agent, items, conn, bank, cfg, rank=r, world=2) for r in range(2)]
+    terms = [t.teacher_terms(t.sample_items(8)) for t in shares]
+    total = sum(n for _, n in terms)
+    assert all(n > 0 for _, n in terms)
+    got = torch.zeros_like(want)
+    for s, _ in terms:
+        agent.zero_grad()
+        (s / total).backward()
+        got += _grads(agent)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_data_parallel_ranks_split_the_global_batch():
+    items = list(range(10))
+    cfg = AgentTrainConfig(seed=5)
+    one = Trainer(None, items, ".", None, cfg)
+    two = [Trainer(None, items, ".", None, cfg, rank=r, world=2) for r in range(2)]
+    for n in (4, 6, 8):
+        batch = one.sample_items(n)
+        a, b = (t.sample_items(n) for t in two)
+        assert a == batch[0::2] and b == batch[1::2] and sorted(a + b) == sorted(batch)
+
+
+def test_data_parallel_training_is_deterministic_and_refuses_tiny_batches(world):
+    """Two spawned ranks train; the run ends with both ranks' weights compared (they must be identical)
+    and the same seed gives the same weights twice."""
+    from avln.agent.train import train_agent
+
+    conn, bank, items = world
+    cfg = AgentTrainConfig(hidden=32, heads=2, xmodal_layers=1, lang_layers=1, min_word_count=1, batch_size=8,
+                           teacher_iters=2, mixed_iters=2, warmup=1, procs=2, seed=2)
+    runs = [train_agent(items, conn, bank, cfg)[0].state_dict() for _ in range(2)]
+    assert runs[0].keys() == runs[1].keys()
+    for k in runs[0]:
+        torch.testing.assert_close(runs[0][k], runs[1][k], rtol=0, atol=0)
+    single = train_agent(items, conn, bank, replace(cfg, procs=1))[0].state_dict()
+    assert any(not torch.equal(single[k], runs[0][k]) for k in single)  # a different (seeded) run
+    with pytest.raises(ValueError, match="too small"):
+        train_agent(items, conn, bank, replace(cfg, batch_size=2))
+
+
+def test_procs_reaches_the_config_and_defaults_to_one_process():
+    from avln.agent.train import agent_config_from_args
+    from avln.cli import build_parser
+
+    assert agent_config_from_args(build_parser().parse_args(["train", "agent", "--procs", "2"])).procs == 2
+    assert agent_config_from_args(build_parser().parse_args(["train", "agent"])).procs == 1
+
+
+def test_batched_feature_extraction_matches_one_panorama_at_a_time():
+    torch.manual_seed(0)
+    vit = VisionTransformer(ViTConfig(img_size=112, patch_size=16, embed_dim=D, depth=4, num_heads=2))
+    vps = [("s", f"v{i}") for i in range(5)]
+    one = extract_features(vit, FakeStore(), vps, layers=(2,), panoramas_per_batch=1)
+    four = extract_features(vit, FakeStore(), vps, layers=(2,), panoramas_per_batch=4)
+    assert four.data.shape == (5, 2, NUM_VIEWS, D) and four.index == one.index
+    # stored as fp16: equal up to one fp16 rounding step of features that agree to fp32 precision
+    np.testing.assert_allclose(four.data.astype(np.float32), one.data.astype(np.float32), rtol=2e-3, atol=1e-6)
+    x = torch.from_numpy(np.asarray(FakeStore().panorama("s", "v3")))
+    from avln.models.vit import preprocess
+    np.testing.assert_allclose(four.data[3, 1].astype(np.float32),
+                               vit.forward_features(preprocess(x)).detach().numpy(), rtol=2e-3, atol=1e-3)

@@ -89,16 +89,24 @@ def vit_fingerprint(vit: VisionTransformer) -> str:
 
 @torch.no_grad()
 def extract_features(vit: VisionTransformer, store: PanoramaSource, vps: Sequence[tuple[str, str]],
-                     layers: Sequence[int] = (), desc: str = "features") -> FeatureBank:
-    """Run the ViT over all 36 views of every viewpoint; keeps ``layers`` plus the final block."""
+                     layers: Sequence[int] = (), desc: str = "features", panoramas_per_batch: int = 4) -> FeatureBank:
+    """Run the ViT over all 36 views of every viewpoint; keeps ``layers`` plus the final block.
+
+    ``panoramas_per_batch`` panoramas go through the ViT together: with 2 threads, 144 views per call run
+    1.34x faster than 36 (measured: 0.117 vs 0.157 s per panorama, ViT-Tiny at 112 px), and every view's
+    feature does not depend on its batch (tests check it)."""
     vit.eval()
     keep = tuple(sorted({int(l) for l in layers if 1 <= l < vit.depth})) + (vit.depth,)
     data = np.zeros((len(vps), len(keep), 36, vit.embed_dim), np.float16)
-    for i, (scan, vp) in enumerate(tqdm(vps, desc=desc, unit="pano", dynamic_ncols=True)):
-        x = preprocess(np.asarray(store.panorama(scan, vp)))
-        if len(keep) == 1:
-            data[i, 0] = vit.forward_features(x).numpy()
-        else:
-            per_layer, _ = vit.forward_layers(x)  # (36, depth, D)
-            data[i] = per_layer[:, [l - 1 for l in keep]].permute(1, 0, 2).numpy()
+    step = max(1, int(panoramas_per_batch))
+    with tqdm(total=len(vps), desc=desc, unit="pano", dynamic_ncols=True) as bar:
+        for start in range(0, len(vps), step):
+            chunk = vps[start: start + step]
+            x = preprocess(np.concatenate([np.asarray(store.panorama(scan, vp)) for scan, vp in chunk]))
+            if len(keep) == 1:
+                out = vit.forward_features(x)[:, None]  # (n * 36, 1, D)
+            else:
+                out = vit.forward_layers(x)[0][:, [l - 1 for l in keep]]  # (n * 36, layers, D)
+            data[start: start + len(chunk)] = out.reshape(len(chunk), 36, len(keep), -1).permute(0, 2, 1, 3).numpy()
+            bar.update(len(chunk))
     return FeatureBank(keep, {key: i for i, key in enumerate(vps)}, data, vit_fingerprint(vit))

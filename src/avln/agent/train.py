@@ -70,7 +70,11 @@ class AgentTrainConfig:
     eval_every: int = 500
     eval_items: int = 400  # per split during training (0 = all)
     seed: int = 0
-    threads: int = 1
+    threads: int = 1  # torch threads per process
+    #: data-parallel processes: each takes 1/procs of every batch and the gradients are summed, so
+    #: ``procs`` single-threaded processes use the cores better than one process with ``procs`` threads
+    #: on this small model. 1 keeps the single-process code path (and its seeded results) unchanged
+    procs: int = 1
 
 
 # ------------------------------------------------------------------ feature augmentation
@@ -125,20 +129,26 @@ class Trainer:
     """Owns the data (items, graphs, feature bank) and runs teacher / student forcing iterations."""
 
     def __init__(self, agent: NavAgent, items: Sequence, connectivity_dir: str | Path, bank: FeatureBank,
-                 cfg: AgentTrainConfig):
+                 cfg: AgentTrainConfig, rank: int = 0, world: int = 1):
+        """``rank`` / ``world``: this process's share of every batch under data-parallel training. All
+        ranks draw the same global batches (one shared order generator) and take every ``world``-th
+        item; augmentation and student actions use a per-rank generator."""
         self.agent, self.items, self.bank, self.cfg = agent, list(items), bank, cfg
         self.connectivity_dir = Path(connectivity_dir)
-        self.rng = np.random.default_rng(cfg.seed)
+        self.rank, self.world = rank, world
+        self.rng = np.random.default_rng(cfg.seed if world == 1 else [cfg.seed, rank])
+        self.order_rng = self.rng if world == 1 else np.random.default_rng(cfg.seed)
         self.order: list[int] = []
 
     def graph(self, scan: str) -> NavGraph:
         return load_graph(self.connectivity_dir, scan)
 
     def sample_items(self, n: int) -> list:
+        """The next ``n`` items of the global order; under data-parallel training, this rank's share."""
         if len(self.order) < n:
-            self.order += list(self.rng.permutation(len(self.items)))
+            self.order += list(self.order_rng.permutation(len(self.items)))
         picked, self.order = self.order[:n], self.order[n:]
-        return [self.items[i] for i in picked]
+        return [self.items[i] for i in picked[self.rank::self.world]]
 
     def observe(self, ep: Episode, augment: bool) -> StepInput:
         key = (ep.obs.scan, ep.obs.viewpoint)
@@ -163,7 +173,14 @@ class Trainer:
         return self.agent.encode_language(tok, pad), pad
 
     def teacher_loss(self, items: Sequence) -> torch.Tensor:
-        """Teacher forcing: every step of the shortest-path walks, as one batch."""
+        """Teacher forcing: every step of the shortest-path walks, as one batch (mean over steps)."""
+        return self._teacher(items, reduce="mean")[0]
+
+    def teacher_terms(self, items: Sequence) -> tuple[torch.Tensor, int]:
+        """Teacher forcing's summed loss and its number of steps (data-parallel ranks add both up)."""
+        return self._teacher(items, reduce="sum")
+
+    def _teacher(self, items: Sequence, reduce: str) -> tuple[torch.Tensor, int]:
         steps, targets, owner = [], [], []
         for i, ep in enumerate(self.new_episodes(items)):
             while not ep.env.done:
@@ -177,10 +194,15 @@ class Trainer:
                 ep.move(a, step)
         lang, pad = self.encode_language(items)
         logits = self.agent(lang, pad, collate_steps(steps, owner))
-        return self._loss(logits, targets, [len(s.cand) for s in steps])
+        return self._loss(logits, targets, [len(s.cand) for s in steps], reduce=reduce), len(steps)
 
     def student_loss(self, items: Sequence) -> torch.Tensor:
         """Student forcing: follow sampled actions, supervise with the shortest-path next hop."""
+        total, count = self.student_terms(items)
+        return total / max(count, 1)
+
+    def student_terms(self, items: Sequence) -> tuple[torch.Tensor, int]:
+        """Student forcing's summed loss over all decisions and their number."""
         eps = self.new_episodes(items)
         lang, pad = self.encode_language(items)
         losses, count = [], 0
@@ -203,7 +225,7 @@ class Trainer:
                 choice = int(self.rng.choice(len(p), p=p / p.sum()))
                 n_c = len(eps[i].obs.candidates)
                 eps[i].move(STOP if choice >= n_c else choice, steps[row])
-        return torch.stack(losses).sum() / max(count, 1)
+        return torch.stack(losses).sum(), count
 
     def _loss(self, logits: torch.Tensor, targets: Sequence[int], n_cands: Sequence[int],
               reduce: str = "mean") -> torch.Tensor:
@@ -289,12 +311,24 @@ def train_agent(items: Sequence, connectivity_dir: str | Path, bank: FeatureBank
                 val: dict[str, Sequence] | None = None, val_features=None,
                 readout: Readout | None = None) -> tuple[NavAgent, dict]:
     """Teacher forcing, then teacher + student forcing. ``val``: split -> items, evaluated every
-    ``eval_every`` iterations with ``val_features`` (defaults to the bank)."""
+    ``eval_every`` iterations with ``val_features`` (defaults to the bank). With ``cfg.procs > 1`` this
+    process is rank 0 of a data-parallel group and spawns the other ranks."""
+    if cfg.procs > 1:
+        return _train_data_parallel(items, connectivity_dir, bank, cfg, val, val_features, readout)
+    return _train(items, connectivity_dir, bank, cfg, val, val_features, readout)
+
+
+def _train(items: Sequence, connectivity_dir: str | Path, bank: FeatureBank, cfg: AgentTrainConfig,
+           val: dict[str, Sequence] | None, val_features, readout: Readout | None,
+           group: "GradientSum | None" = None) -> tuple[NavAgent, dict]:
+    rank = group.rank if group else 0
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     img_dim = int(bank.data.shape[-1])
-    agent = build_agent(items, cfg, img_dim, readout)
-    trainer = Trainer(agent, items, connectivity_dir, bank, cfg)
+    agent = build_agent(items, cfg, img_dim, readout)  # the same initial weights on every rank
+    if group:
+        torch.manual_seed(cfg.seed + 7919 * (rank + 1))  # ranks drop different units
+    trainer = Trainer(agent, items, connectivity_dir, bank, cfg, rank, group.world if group else 1)
     params = [p for p in agent.parameters() if p.requires_grad]
     opt = torch.optim.AdamW([{"params": [p for p in params if p.ndim >= 2], "weight_decay": cfg.weight_decay},
                              {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}], lr=cfg.lr)
@@ -303,32 +337,133 @@ def train_agent(items: Sequence, connectivity_dir: str | Path, bank: FeatureBank
     eval_rng = random.Random(cfg.seed)
     val_sets = {k: (eval_rng.sample(list(v), cfg.eval_items) if cfg.eval_items and len(v) > cfg.eval_items else list(v))
                 for k, v in (val or {}).items()}
-    bar = tqdm(range(total), desc="train agent", unit="it", dynamic_ncols=True)
+    bar = tqdm(range(total), desc="train agent", unit="it", dynamic_ncols=True, disable=rank != 0)
     for it in bar:
         agent.train()
         for g in opt.param_groups:
             g["lr"] = lr_at(it, total, cfg)
-        if it < cfg.teacher_iters:
-            loss = trainer.teacher_loss(trainer.sample_items(cfg.batch_size))
-        else:
-            half = cfg.batch_size // 2
-            loss = 0.5 * trainer.teacher_loss(trainer.sample_items(half)) + \
-                0.5 * trainer.student_loss(trainer.sample_items(cfg.batch_size - half))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
+        half = cfg.batch_size // 2
+        if group is None:
+            if it < cfg.teacher_iters:
+                loss = trainer.teacher_loss(trainer.sample_items(cfg.batch_size))
+            else:
+                loss = 0.5 * trainer.teacher_loss(trainer.sample_items(half)) + \
+                    0.5 * trainer.student_loss(trainer.sample_items(cfg.batch_size - half))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            lv = float(loss.detach())
+        else:  # every rank's summed loss over the global step counts: the summed gradients are the global mean's
+            if it < cfg.teacher_iters:
+                terms = [trainer.teacher_terms(trainer.sample_items(cfg.batch_size))]
+            else:
+                terms = [trainer.teacher_terms(trainer.sample_items(half)),
+                         trainer.student_terms(trainer.sample_items(cfg.batch_size - half))]
+            counts = group.sum_counts([n for _, n in terms])
+            loss = sum(s / max(n, 1) for (s, _), n in zip(terms, counts)) / len(terms)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            lv = group.sum_gradients(params, loss.detach())
         torch.nn.utils.clip_grad_norm_(params, 2.0)
         opt.step()
-        lv = float(loss.detach())
         smooth = lv if smooth is None else 0.98 * smooth + 0.02 * lv
         bar.set_postfix(loss=f"{smooth:.3f}", phase="tf" if it < cfg.teacher_iters else "tf+sf")
-        if val_sets and ((it + 1) % cfg.eval_every == 0 or it + 1 == total):
+        if rank == 0 and val_sets and ((it + 1) % cfg.eval_every == 0 or it + 1 == total):
             res = {k: evaluate(agent, v, connectivity_dir, val_features or bank) for k, v in val_sets.items()}
             log.append({"iter": it + 1, "loss": smooth, "wall_s": time.time() - t0,
                         **{f"{k}_sr": r["success"] for k, r in res.items()}})
             tqdm.write(json.dumps(log[-1]))
+    if group:
+        group.check_in_sync(params)
     agent.eval()
     return agent, {"config": asdict(cfg), "log": log, "final_loss": smooth, "wall_s": time.time() - t0,
                    "vocab_size": len(agent.tokenizer), "params": sum(p.numel() for p in agent.parameters())}
+
+
+# ------------------------------------------------------------------ data-parallel training
+class GradientSum:
+    """A gloo process group of CPU processes that add up their step counts and gradients.
+
+    Gradients travel as one flat buffer per iteration (the agent has ~1M parameters: a few MB), summed in
+    a fixed order, so every rank applies the same update and the weights stay identical on all ranks."""
+
+    def __init__(self, rank: int, world: int, init_file: str, timeout_s: float = 1800.0):
+        import datetime
+
+        import torch.distributed as dist
+
+        self.dist, self.rank, self.world = dist, rank, world
+        dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world,
+                                timeout=datetime.timedelta(seconds=timeout_s))
+
+    def sum_counts(self, counts: Sequence[int]) -> list[int]:
+        t = torch.tensor(list(counts), dtype=torch.int64)
+        self.dist.all_reduce(t)
+        return [int(x) for x in t]
+
+    def sum_gradients(self, params: Sequence[torch.Tensor], loss: torch.Tensor) -> float:
+        """Replace each gradient by the sum over ranks (a missing gradient counts as zeros); returns the
+        summed loss."""
+        for p in params:
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+        flat = torch.cat([p.grad.reshape(-1) for p in params] + [loss.reshape(1).to(params[0].grad.dtype)])
+        self.dist.all_reduce(flat)
+        i = 0
+        for p in params:
+            p.grad.copy_(flat[i: i + p.numel()].view_as(p.grad))
+            i += p.numel()
+        return float(flat[-1])
+
+    def check_in_sync(self, params: Sequence[torch.Tensor]) -> None:
+        """Fail loudly if the ranks' weights drifted apart (they must be bit-identical)."""
+        mine = torch.stack([p.detach().double().sum() for p in params])
+        seen = [torch.zeros_like(mine) for _ in range(self.world)]
+        self.dist.all_gather(seen, mine)
+        if not all(torch.equal(seen[0], s) for s in seen[1:]):
+            raise RuntimeError("data-parallel ranks ended with different weights")
+
+    def close(self) -> None:
+        self.dist.destroy_process_group()
+
+
+def _data_parallel_rank(rank: int, init_file: str, items: Sequence, connectivity_dir: str, bank: FeatureBank,
+                        cfg: AgentTrainConfig, readout: Readout | None) -> None:
+    torch.set_num_threads(cfg.threads)
+    group = GradientSum(rank, cfg.procs, init_file)
+    try:
+        _train(items, connectivity_dir, bank, cfg, None, None, readout, group)
+    finally:
+        group.close()
+
+
+def _train_data_parallel(items: Sequence, connectivity_dir: str | Path, bank: FeatureBank, cfg: AgentTrainConfig,
+                         val, val_features, readout: Readout | None) -> tuple[NavAgent, dict]:
+    """Rank 0 here (it evaluates and returns the agent), ranks 1.. in spawned processes."""
+    import tempfile
+
+    import torch.multiprocessing as mp
+
+    if cfg.batch_size // 2 < cfg.procs:
+        raise ValueError(f"batch size {cfg.batch_size} is too small for {cfg.procs} processes: every rank needs "
+                         "an episode of each half-batch (batch size >= 2 x procs)")
+    init_file = tempfile.mktemp(prefix="avln-dp-")
+    ctx = mp.get_context("spawn")  # fork is unsafe once torch's thread pools exist
+    workers = [ctx.Process(target=_data_parallel_rank, daemon=True,
+                           args=(r, init_file, list(items), str(connectivity_dir), bank, cfg, readout))
+               for r in range(1, cfg.procs)]
+    for w in workers:
+        w.start()
+    group = GradientSum(0, cfg.procs, init_file)
+    try:
+        result = _train(items, connectivity_dir, bank, cfg, val, val_features, readout, group)
+    finally:
+        group.close()
+        for w in workers:
+            w.join(timeout=60)
+    bad = [w.exitcode for w in workers if w.exitcode != 0]
+    if bad:
+        raise RuntimeError(f"a data-parallel training process failed (exit codes {bad})")
+    return result
 
 
 # ------------------------------------------------------------------ CLI
@@ -344,6 +479,10 @@ def _add_agent_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hidden", type=int, default=d.hidden)
     parser.add_argument("--xmodal-layers", type=int, default=d.xmodal_layers)
     parser.add_argument("--eval-every", type=int, default=d.eval_every)
+    parser.add_argument("--procs", type=int, default=d.procs,
+                        help="data-parallel agent training processes, each with --threads torch threads (2 "
+                             "single-threaded processes beat 1 process with 2 threads on this small model; "
+                             "results are seeded per procs and threads)")
     parser.add_argument("--feat-dropout", type=float, default=d.feat_dropout,
                         help="dropout on view features before the agent projects them")
     parser.add_argument("--env-dropout", action="store_true",
@@ -408,7 +547,7 @@ def agent_config_from_args(args: argparse.Namespace) -> AgentTrainConfig:
                             p_kext=getattr(args, "p_kext", AgentTrainConfig.p_kext),
                             p_random_drop=getattr(args, "p_random_drop", AgentTrainConfig.p_random_drop),
                             p_exit=getattr(args, "p_exit", AgentTrainConfig.p_exit),
-                            threads=args.threads)
+                            threads=args.threads, procs=getattr(args, "procs", 1))
 
 
 def _feature_layers(args: argparse.Namespace) -> tuple[int, ...]:
@@ -504,7 +643,7 @@ def run(args: argparse.Namespace, trained_with: str = "avln train agent") -> int
     from .data import load_items, world_sha256
 
     cfg = agent_config_from_args(args)
-    torch.set_num_threads(cfg.threads)
+    torch.set_num_threads(cfg.threads * cfg.procs)  # feature extraction uses every core the agent stage has
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
@@ -516,6 +655,7 @@ def run(args: argparse.Namespace, trained_with: str = "avln train agent") -> int
         bank, conn, extra = with_agent_worlds(vit, args.world, out, cfg, bank, _feature_layers(args))
         train_items += extra
     t_feat = time.time() - t0
+    torch.set_num_threads(cfg.threads)
     val = {s: load_items(args.world, s) for s in ("val_seen", "val_unseen")}
     readout = _readout_of(vit_state, out / "vit.pt") if cfg.readout != "off" else None
     agent, summary = train_agent(train_items, conn, bank, cfg, val, readout=readout)
@@ -531,6 +671,7 @@ def run(args: argparse.Namespace, trained_with: str = "avln train agent") -> int
         "agent_worlds_sha256": {w: world_sha256(w) for w in cfg.agent_worlds},
         "torch": str(torch.__version__),
         "threads": cfg.threads,
+        "procs": cfg.procs,
         "fp16_weights": True,
         "seed": cfg.seed,
         "vit_pretraining": {k: v for k, v in vit_state.get("summary", {}).items() if k != "history"},
