@@ -188,4 +188,7 @@ def test_r2r_back_metrics_need_the_midstop():
     near_enough = episode_metrics(g, list("abcba"), ref, goal="a", midstop="d")  # c is 2 m from d
     assert near_enough["SR"] == 1 and near_enough["SPL"] == pytest.approx(1.0)  # 8 m walked, 12 m shortest
     not_back = episode_metrics(g, list("abcd"), ref, goal="a", midstop="d")
-    assert not_back["SR"] == 0 and not_back["OSR"] == 1
+    assert not_back["SR"] == 0 and not_back["OSR"] == 0  # it began at the goal, but before the midstop
+    assert stay["OSR"] == 0 and there_and_back["OSR"] == 1
+    passed_back = episode_metrics(g, list("abcdcbab"), ref, goal="a", midstop="d")  # ends 2 m past a: c-b-a-b
+    assert passed_back["OSR"] == 1 and passed_back["SR"] == 1  # b is within 3 m of a

@@ -41,23 +41,28 @@ def episode_metrics(graph: NavGraph, trajectory: Sequence[str], reference: Seque
 
     ``midstop`` (R2R-Back): a viewpoint the agent must pass within ``radius`` of before it ends near
     ``goal``, and the shortest route runs through it; without this, stopping at the start would succeed.
+    Oracle success then counts only the part of the trajectory after the midstop was first reached
+    (otherwise every R2R-Back trajectory, which begins at its goal, would be an oracle success).
     """
     if not trajectory:
         raise ValueError("empty trajectory")
     goal = goal or reference[-1]
     ne = graph.distance(trajectory[-1], goal)
     success = float(ne <= radius)
+    oracle_part = list(trajectory)
     if midstop is None:
         shortest = graph.distance(reference[0], goal)
     else:
-        success *= float(any(graph.distance(v, midstop) <= radius for v in trajectory))
+        reached = [i for i, v in enumerate(trajectory) if graph.distance(v, midstop) <= radius]
+        success *= float(bool(reached))
+        oracle_part = oracle_part[reached[0]:] if reached else []
         shortest = graph.distance(reference[0], midstop) + graph.distance(midstop, goal)
     tl = graph.path_length(trajectory)
     n = ndtw(graph, trajectory, reference, radius)
     return {
         "TL": tl,
         "NE": ne,
-        "OSR": float(min(graph.distance(v, goal) for v in trajectory) <= radius),
+        "OSR": float(any(graph.distance(v, goal) <= radius for v in oracle_part)),
         "SR": success,
         "SPL": success * shortest / max(tl, shortest, 1e-9),
         "nDTW": n,
