@@ -27,6 +27,9 @@ avln eval --world worlds/default --methods base,combinations --json "$OUT/eval_c
 avln eval --world worlds/default --dataset r2r_back --methods base,kext,all --json "$OUT/eval_r2r_back.json"
 avln eval --world worlds/default --dataset r2r_last --methods base,kext,all --json "$OUT/eval_r2r_last.json"
 avln calibrate --world worlds/default --max-sr-drop 0.05 --json "$OUT/calibrate.json"
-avln eval --world worlds/default --threads 1 --methods base,kext+thresholds+lsh --k 1 --aggressiveness 0.022 --lsh-threshold 0.9 --json "$OUT/eval_calibrated_val_unseen.json"
+[ -f worlds/calib/world.json ] || avln world build --preset default --seed 2 --houses 16 --out worlds/calib
+avln calibrate --world worlds/calib --split val_unseen --max-sr-drop 0.05 --json "$OUT/calibrate_heldout.json"
+avln eval --world worlds/default --threads 1 --methods base,kext+thresholds+lsh --k 1 --aggressiveness 0.022 --lsh-threshold 0.8 --json "$OUT/eval_calibrated_val_unseen.json"
+avln eval --world worlds/default --threads 1 --methods base,kext+thresholds+lsh --k 2 --aggressiveness 0.022 --lsh-threshold 0.8 --json "$OUT/eval_calibrated_heldout_val_unseen.json"
 avln robustness --world worlds/default --out "$OUT/robustness" --limit 20
 avln eval --continuous --world worlds/default --methods base,sgm,sgm+lsh --json "$OUT/eval_continuous.json"
