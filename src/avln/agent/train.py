@@ -9,6 +9,11 @@ to recover from its own mistakes.
 Panorama features are augmented the way avln will perturb them at test time: views outside a random
 k-extension window are zeroed, and with some probability views take intermediate-block features (what
 early exit produces). Navigable views are never perturbed, as in avln itself.
+
+``--procs N`` trains data-parallel: N processes (rank 0 is the caller) each take every N-th episode of the
+same global batch, and their gradients add up to the one-process gradient of the whole batch (for the
+same dropout and augmentation draws; each rank draws its own), so two single-thread processes use 2
+cores better than one process with two threads on this small model.
 """
 
 from __future__ import annotations
