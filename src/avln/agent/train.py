@@ -451,20 +451,21 @@ def _train_data_parallel(items: Sequence, connectivity_dir: str | Path, bank: Fe
     if cfg.batch_size // 2 < cfg.procs:
         raise ValueError(f"batch size {cfg.batch_size} is too small for {cfg.procs} processes: every rank needs "
                          "an episode of each half-batch (batch size >= 2 x procs)")
-    init_file = tempfile.mktemp(prefix="avln-dp-")
     ctx = mp.get_context("spawn")  # fork is unsafe once torch's thread pools exist
-    workers = [ctx.Process(target=_data_parallel_rank, daemon=True,
-                           args=(r, init_file, list(items), str(connectivity_dir), bank, cfg, readout))
-               for r in range(1, cfg.procs)]
-    for w in workers:
-        w.start()
-    group = GradientSum(0, cfg.procs, init_file)
-    try:
-        result = _train(items, connectivity_dir, bank, cfg, val, val_features, readout, group)
-    finally:
-        group.close()
+    with tempfile.TemporaryDirectory(prefix="avln-dp-") as rendezvous:
+        init_file = str(Path(rendezvous) / "init")
+        workers = [ctx.Process(target=_data_parallel_rank, daemon=True,
+                               args=(r, init_file, list(items), str(connectivity_dir), bank, cfg, readout))
+                   for r in range(1, cfg.procs)]
         for w in workers:
-            w.join(timeout=60)
+            w.start()
+        group = GradientSum(0, cfg.procs, init_file)
+        try:
+            result = _train(items, connectivity_dir, bank, cfg, val, val_features, readout, group)
+        finally:
+            group.close()
+            for w in workers:
+                w.join(timeout=60)
     bad = [w.exitcode for w in workers if w.exitcode != 0]
     if bad:
         raise RuntimeError(f"a data-parallel training process failed (exit codes {bad})")
