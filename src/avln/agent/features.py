@@ -93,8 +93,9 @@ def extract_features(vit: VisionTransformer, store: PanoramaSource, vps: Sequenc
     """Run the ViT over all 36 views of every viewpoint; keeps ``layers`` plus the final block.
 
     ``panoramas_per_batch`` panoramas go through the ViT together: with 2 threads, 144 views per call run
-    1.34x faster than 36 (measured: 0.117 vs 0.157 s per panorama, ViT-Tiny at 112 px), and every view's
-    feature does not depend on its batch (tests check it)."""
+    1.34x faster than 36 (0.117 vs 0.157 s per panorama, ViT-Tiny at 112 px: benchmarks/feature_batching.py),
+    and a view's feature does not depend on its batch (a test checks it to fp16 precision; the shipped
+    recipe's banks came out bit-identical to one-panorama extraction)."""
     vit.eval()
     keep = tuple(sorted({int(l) for l in layers if 1 <= l < vit.depth})) + (vit.depth,)
     data = np.zeros((len(vps), len(keep), 36, vit.embed_dim), np.float16)
