@@ -12,7 +12,9 @@ import torch
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from avln.encoder import AdaptiveConfig, AdaptivePanoramaEncoder
-from avln.evaluation import COMBINATIONS, EvalConfig, Evaluator, MethodParams, method_config, run_episode, summarise
+from avln.episodes import EncoderObserver, run_episodes
+from avln.evaluation import COMBINATIONS, EvalConfig, Evaluator, MethodParams, method_config, summarise
+from avln.tasks import task_for
 from avln.robustness import CORRUPTIONS, CorruptionConfig
 from tiny_setup import build_tiny_world, untrained_checkpoint
 from avln.robustness_study import (
@@ -146,8 +148,8 @@ def test_study_numbers_are_the_harness_numbers_for_those_images(study, proto):
     cc = CorruptionConfig("low_lighting", 3, cfg.seed)
     encoder = AdaptivePanoramaEncoder(proto.vit, method_config("all", PARAMS))
     torch.manual_seed(cfg.seed)
-    logs = [run_episode(it, proto.graph(it.scan), proto.panorama, encoder, proto.agent, STEPS,
-                        transform=lambda im, key: cc.apply(im, *key)) for it in proto.items]
+    observer = EncoderObserver(encoder, proto.panorama, None, lambda im, key: cc.apply(im, *key))
+    logs = run_episodes(proto.items, task_for("r2r", STEPS), proto.env, proto.agent, observer, seed=cfg.seed)
     expect = summarise(logs, encoder, timed=True)
     got = by[("low_lighting-s3", "all")]
     assert got["SR"] == expect["SR"] and got["GMACs"] == pytest.approx(expect["GMACs"])

@@ -21,6 +21,7 @@ def untrained_checkpoint(world: Path, path: Path, accept: Callable[[dict], bool]
     """Save an untrained agent (seed 0); with ``accept``, the first agent init seed whose clean base run
     on val_seen (first ``limit`` instructions) ``accept``s its summary, else seed 0. Seeds are probed by
     swapping the agent of one Evaluator (the feature bank depends on the ViT only)."""
+    from avln.agent.adapter import ReferenceAgent
     from avln.agent.checkpoint import save_reference
     from avln.agent.model import AgentConfig, NavAgent
     from avln.agent.tokenizer import Tokenizer
@@ -42,9 +43,9 @@ def untrained_checkpoint(world: Path, path: Path, accept: Callable[[dict], bool]
         return path
     probe = Evaluator(EvalConfig(str(world), split="val_seen", limit=limit, checkpoint=str(path)), progress=False)
     for seed in seeds:
-        probe.agent = agent(seed)
+        probe.agent = ReferenceAgent(agent(seed))
         summary, _ = probe.evaluate("base", MethodParams(), online=False)
         if accept(summary):
-            save_reference(path, vit, probe.agent, {"note": "untrained, for tests", "seed": seed}, fp16=False)
+            save_reference(path, vit, probe.agent.model, {"note": "untrained, for tests", "seed": seed}, fp16=False)
             break
     return path

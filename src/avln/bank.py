@@ -16,25 +16,29 @@ import torch
 from tqdm import tqdm
 
 from .encoder import BankEntry
-from .models.vit import VisionTransformer, preprocess
+from .interfaces import EarlyExitBackbone, ProbingBackbone
+from .models.vit import preprocess as default_preprocess
 
 
 @torch.inference_mode()
-def encode_layers(model: VisionTransformer, images: np.ndarray) -> BankEntry:
+def encode_layers(model: EarlyExitBackbone, images: np.ndarray, preprocess: Callable | None = None) -> BankEntry:
     """Bank entry of one panorama (36, H, W, 3) uint8."""
-    if hasattr(model, "first_layer_probe"):
-        feats, sims, probes = model.forward_layers(preprocess(images), with_probe=True)
+    x = (preprocess or default_preprocess)(images)
+    if isinstance(model, ProbingBackbone):
+        feats, sims, probes = model.forward_layers(x, with_probe=True)
         return BankEntry(feats.float().clone(), sims.float().clone(), probes.float().clone())
-    feats, sims = model.forward_layers(preprocess(images))
+    feats, sims = model.forward_layers(x)
     return BankEntry(feats.float().clone(), sims.float().clone())
 
 
 class FeatureBank:
     """``(scan, viewpoint) -> BankEntry``, built lazily or in bulk, saved as one torch file."""
 
-    def __init__(self, model: VisionTransformer, panorama: Callable[[str, str], np.ndarray]):
+    def __init__(self, model: EarlyExitBackbone, panorama: Callable[[str, str], np.ndarray],
+                 preprocess: Callable | None = None):
         self.model = model.eval()
         self.panorama = panorama
+        self.preprocess = preprocess
         self.entries: dict[tuple[str, str], BankEntry] = {}
 
     def __len__(self) -> int:
@@ -43,7 +47,7 @@ class FeatureBank:
     def get(self, scan: str, viewpoint: str) -> BankEntry:
         key = (scan, viewpoint)
         if key not in self.entries:
-            self.entries[key] = encode_layers(self.model, self.panorama(scan, viewpoint))
+            self.entries[key] = encode_layers(self.model, self.panorama(scan, viewpoint), self.preprocess)
         return self.entries[key]
 
     def build(self, keys: Iterable[tuple[str, str]], progress: bool = True) -> "FeatureBank":

@@ -17,7 +17,7 @@ import time
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Iterable, Protocol
+from typing import Callable, Iterable
 
 import numpy as np
 import torch
@@ -25,10 +25,11 @@ from torch import Tensor
 
 from .compute import Convention, ViTCost, cost_model
 from .geometry import NUM_VIEWS, view_mask
-from .mechanisms.early_exit import ExitConfig, view_thresholds
+from .mechanisms.early_exit import ExitConfig, exit_mask, view_thresholds
 from .mechanisms.kext import KExtConfig, kext_keep, view_rank
 from .mechanisms.lsh import MODEL_METRICS, LSHCache, LSHConfig
-from .models.vit import preprocess
+from .interfaces import Backbone, EarlyExitBackbone, ProbingBackbone
+from .models.vit import preprocess as default_preprocess
 
 
 class ViewStatus(IntEnum):
@@ -82,29 +83,49 @@ class PanoramaResult:
         return {s.name.lower(): int((self.status == s).sum()) for s in ViewStatus}
 
 
-class Backbone(Protocol):
-    depth: int
-    embed_dim: int
-
-    def forward_features(self, x: Tensor) -> Tensor: ...
-
-
 class AdaptivePanoramaEncoder:
-    """Encode 36-view panoramas with the mechanisms in ``config``; keeps the episode's LSH cache."""
+    """Encode 36-view panoramas with the mechanisms in ``config``; keeps the episode's LSH cache.
 
-    def __init__(self, backbone: Backbone, config: AdaptiveConfig = AdaptiveConfig()):
+    ``preprocess`` turns uint8 (N, H, W, 3) views into the backbone's input (default: ImageNet
+    normalisation, :func:`avln.models.vit.preprocess`); a user's backbone may bring its own.
+    """
+
+    def __init__(self, backbone: Backbone, config: AdaptiveConfig = AdaptiveConfig(),
+                 preprocess: Callable[[np.ndarray], Tensor] | None = None):
+        if not isinstance(backbone, Backbone):
+            raise TypeError(f"{type(backbone).__name__} is not a backbone: it needs depth, embed_dim and "
+                            "forward_features(x) -> (N, D)")
         self.backbone = backbone.eval()
         self.config = config
+        self.preprocess = preprocess or default_preprocess
         self.cost = cost_model(backbone)
         self.cache = LSHCache(config.lsh) if config.lsh is not None else None
-        self.can_exit = hasattr(backbone, "forward_early_exit")
+        self.can_exit = isinstance(backbone, EarlyExitBackbone)
         if config.exit is not None and not self.can_exit:
-            raise ValueError(f"{type(backbone).__name__} has no early exit; set exit=None")
+            raise ValueError(f"{type(backbone).__name__} has no early exit (forward_early_exit); set exit=None")
 
     def reset_episode(self) -> None:
         """Call at the start of every episode: the LSH cache is scoped to one episode."""
         if self.cache is not None:
             self.cache.reset()
+
+    def new_cache(self) -> LSHCache | None:
+        """An empty cache for one episode (sharing this encoder's hyperplanes), for callers that run
+        several episodes at once; pass it to :meth:`encode` and hand it back to :meth:`absorb_stats`."""
+        if self.cache is None:
+            return None
+        cache = LSHCache(self.config.lsh)
+        cache.hasher = self.cache.hasher
+        return cache
+
+    def absorb_stats(self, cache: LSHCache | None) -> None:
+        """Add an episode cache's statistics to this encoder's (``self.cache.stats``: the run's totals)."""
+        if cache is None or self.cache is None or cache is self.cache:
+            return
+        total, part = self.cache.stats, cache.stats
+        for name in ("lookups", "hits", "inserts", "evictions", "hash_macs", "compare_macs"):
+            setattr(total, name, getattr(total, name) + getattr(part, name))
+        total.peak_bytes = max(total.peak_bytes, part.peak_bytes)
 
     def macs(self, result: PanoramaResult, convention: Convention = "paper") -> int:
         return result.macs(self.cost, convention)
@@ -124,8 +145,10 @@ class AdaptivePanoramaEncoder:
         return keep, nav, thresholds
 
     @torch.inference_mode()
-    def encode(self, images: np.ndarray, navigable: Iterable[int], bank: "BankEntry | None" = None) -> PanoramaResult:
-        """Encode one panorama: ``images`` uint8 (36, H, W, 3), ``navigable`` view indices.
+    def encode(self, images: np.ndarray, navigable: Iterable[int], bank: "BankEntry | None" = None,
+               cache: LSHCache | None = None) -> PanoramaResult:
+        """Encode one panorama: ``images`` uint8 (36, H, W, 3), ``navigable`` view indices; ``cache``: the
+        episode's LSH cache when the caller keeps one per episode (default: this encoder's own).
 
         With ``bank`` (this panorama's precomputed per-layer features and exit similarities) the backbone
         is not run: exits are decided from the stored similarities, which gives the same result as online
@@ -134,8 +157,11 @@ class AdaptivePanoramaEncoder:
         t0 = time.perf_counter()
         if not isinstance(images, np.ndarray) or images.dtype != np.uint8 or images.ndim != 4 or images.shape[0] != NUM_VIEWS or images.shape[-1] != 3:
             got = f"{images.shape} {images.dtype}" if isinstance(images, np.ndarray) else type(images).__name__
-            raise ValueError(f"expected a panorama of uint8 images (36, H, W, 3), got {got}")
+            from .graph import DataError  # what a panorama source delivered
+
+            raise DataError(f"expected a panorama of uint8 images (36, H, W, 3), got {got}")
         keep, nav, thresholds = self.plan(navigable)
+        cache = cache if cache is not None else self.cache
         dim = self.backbone.embed_dim
         features = torch.zeros(NUM_VIEWS, dim)
         status = np.full(NUM_VIEWS, ViewStatus.MASKED, dtype=np.int64)
@@ -143,28 +169,28 @@ class AdaptivePanoramaEncoder:
         overhead = 0
         probe_views = 0
         kept = np.flatnonzero(keep)
-        model_metric = self.cache is not None and self.config.lsh.metric in MODEL_METRICS  # vit1
+        model_metric = cache is not None and self.config.lsh.metric in MODEL_METRICS  # vit1
         probe_states: tuple[Tensor, Tensor] | None = None  # vit1 online: (tokens, block-1 output) of ``kept``
 
         # 1. cache lookups for kept, non-navigable views
         keys: dict[int, int] = {}
         probes: dict[int, Tensor] = {}
-        if self.cache is not None:
-            before = self.cache.stats.hash_macs + self.cache.stats.compare_macs
-            key_list, flat = self.cache.keys_for(images[kept])
+        if cache is not None:
+            before = cache.stats.hash_macs + cache.stats.compare_macs
+            key_list, flat = cache.keys_for(images[kept])
             model_probes = None
             if model_metric:
                 model_probes, probe_states = self._model_probes(images, kept, bank)
             for j, v in enumerate(kept):
                 keys[v] = key_list[j]
-                probes[v] = model_probes[j] if model_probes is not None else self.cache.probe_for(flat[j], images.shape[1:])
+                probes[v] = model_probes[j] if model_probes is not None else cache.probe_for(flat[j], images.shape[1:])
                 if nav[v] and not self.config.cache_navigable:
                     continue
-                hit = self.cache.lookup(keys[v], probes[v])
+                hit = cache.lookup(keys[v], probes[v])
                 if hit is not None:
                     features[v] = hit.to(features.dtype)
                     status[v] = ViewStatus.CACHED
-            overhead += self.cache.stats.hash_macs + self.cache.stats.compare_macs - before
+            overhead += cache.stats.hash_macs + cache.stats.compare_macs - before
 
         # 2. one budgeted batch for everything still to encode
         todo = np.flatnonzero(keep & (status != ViewStatus.CACHED))
@@ -187,9 +213,9 @@ class AdaptivePanoramaEncoder:
                 # when no view may exit)
                 checks = sum(block_rows[self.config.exit.min_layers - 1 : self.backbone.depth - 1])
                 overhead += checks * self.cost.exit_check_macs()
-            if self.cache is not None:
+            if cache is not None:
                 for j, v in enumerate(todo):
-                    self.cache.insert(keys[v], probes[v], features[v])
+                    cache.insert(keys[v], probes[v], features[v])
         if model_metric:
             # a probed view that was then encoded reused its block 1; the probes of cache hits were extra work
             probe_views = int(len(kept) - len(todo))
@@ -206,9 +232,9 @@ class AdaptivePanoramaEncoder:
             if bank.probes is None:
                 raise ValueError("this feature bank has no first-layer probes; rebuild it for lsh metric 'vit1'")
             return bank.probes[torch.from_numpy(np.asarray(views, dtype=np.int64))], None
-        if not hasattr(self.backbone, "first_layer_states"):
+        if not isinstance(self.backbone, ProbingBackbone):
             raise ValueError(f"{type(self.backbone).__name__} has no first_layer_states; use lsh metric 'cosine'")
-        h0, h1 = self.backbone.first_layer_states(preprocess(images[views]))
+        h0, h1 = self.backbone.first_layer_states(self.preprocess(images[views]))
         return h1.mean(1).float(), (h0, h1)
 
     def _exit_min_layers(self) -> int | None:
@@ -218,7 +244,7 @@ class AdaptivePanoramaEncoder:
              ) -> tuple[Tensor, np.ndarray, list[int]]:
         """Backbone over the views to encode; batched, or one by one as the reference. ``start``: their
         (tokens, block-1 output) when a ``vit1`` probe computed them already."""
-        x = preprocess(images)
+        x = self.preprocess(images)
         ctx = torch.autocast("cpu", dtype=self.config.autocast) if self.config.autocast is not None else nullcontext()
         thr = torch.from_numpy(thresholds)
         with ctx:
@@ -264,9 +290,7 @@ class BankEntry:
         if min_layers is not None:
             sims = self.similarities[idx].numpy()
             thr = np.asarray(thresholds, dtype=np.float32)[:, None]
-            ok = (sims > thr) & (thr < 1.0)
-            ok[:, : max(0, min_layers - 1)] = False
-            ok[:, depth - 1] = False
+            ok = exit_mask(sims, thr, np.arange(1, depth + 1), min_layers, depth)
             first = np.where(ok.any(1), ok.argmax(1) + 1, depth)
             layers = first.astype(np.int64)
         feats = self.features[idx, torch.from_numpy(layers - 1)]

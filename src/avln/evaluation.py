@@ -4,7 +4,8 @@ in navigation quality and saves in compute.
 Data flows one way: dataset item -> environment (graph) -> panorama images (store, optionally corrupted)
 -> adaptive encoder -> agent -> metrics. Methods are named by the mechanisms they switch on:
 ``base``, ``mue`` (plain MuE, one threshold), ``kext``, ``thresholds`` (rank-dependent exit), ``lsh``, any
-``+``-combination of them, and ``all`` (= kext+thresholds+lsh). Batch size 1 and HAMT's step limit of 15.
+``+``-combination of them, and ``all`` (= kext+thresholds+lsh). Batch size 1; step limits come from the
+task (15 for R2R, as HAMT).
 """
 
 from __future__ import annotations
@@ -25,19 +26,19 @@ from tqdm import tqdm
 from .compute import ViTCost
 from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder, PanoramaResult, ViewStatus
 from .geometry import NUM_VIEWS, navigable_views
-from .graph import load_graph
+from .episodes import EncoderObserver, EpisodeRecord, GraphEnv, ImageTransform, run_episodes
+from .graph import DataError
 from .mechanisms.early_exit import ExitConfig
 from .mechanisms.kext import KExtConfig
 from .mechanisms.lsh import LSHConfig
 from .metrics import PERCENT_METRICS, aggregate, episode_metrics
 from .models.vit import VIT_B16_CONFIG
+from .tasks import task_for
 
 MECHANISMS = ("kext", "thresholds", "lsh", "mue")
 PAPER_METHODS = ("base", "mue", "kext", "kext+lsh", "kext+thresholds", "all")
 #: every non-empty combination of the three mechanisms, for the ablation table
 COMBINATIONS = ("kext", "thresholds", "lsh", "kext+thresholds", "kext+lsh", "thresholds+lsh", "all")
-
-ImageTransform = Callable[[np.ndarray, tuple], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -60,10 +61,12 @@ def method_mechanisms(name: str) -> set[str]:
     if "all" in parts:
         parts = (parts - {"all"}) | {"kext", "thresholds", "lsh"}
     bad = parts - set(MECHANISMS)
+    from .graph import DataError  # a method name is user input (``avln eval --methods``)
+
     if bad or not parts:
-        raise ValueError(f"unknown method {name!r}: use base, all or '+'-joined {MECHANISMS}")
+        raise DataError(f"unknown method {name!r}: use base, all or '+'-joined {MECHANISMS}")
     if {"mue", "thresholds"} <= parts:
-        raise ValueError(f"method {name!r}: 'mue' and 'thresholds' are two exit rules; pick one")
+        raise DataError(f"method {name!r}: 'mue' and 'thresholds' are two exit rules; pick one")
     return parts
 
 
@@ -120,82 +123,32 @@ class EvalConfig:
     methods: tuple[str, ...] = PAPER_METHODS
     params: MethodParams = field(default_factory=MethodParams)
     sweeps: dict[str, tuple] = field(default_factory=dict)
-    max_steps: int = 15
+    max_steps: int | None = None  # None: the task's own limit (15 for R2R, 30 for R2R-Back)
     limit: int | None = None  # first N instructions (None: all)
     use_bank: bool = True  # replay exits from a feature bank (exact; no wall time) where possible
     timing: bool = False  # also run online (real encoder) to measure wall time
     checkpoint: str | None = None
     seed: int = 0
+    agent: str = "reference"  # registry name or package.module:factory (see avln.agents)
+    source: str = "world"  # panorama source (see avln.sources.open_source)
+    agent_options: dict[str, str] = field(default_factory=dict)
+    source_options: dict[str, str] = field(default_factory=dict)
 
 
-@dataclass
-class EpisodeLog:
-    instr_id: str
-    trajectory: list[str]
-    metrics: dict[str, float]
-    macs_paper: int
-    macs_full: int
-    flops: int
-    vitb16_macs_paper: int
-    panoramas: int  # panoramas encoded (= decisions taken)
-    views: dict[str, int]
-    exit_layers: list[int]
-    encoder_seconds: float
-    agent_seconds: float
+#: one episode's record (``avln.episodes.EpisodeRecord``); the name the harness used before
+EpisodeLog = EpisodeRecord
 
 
 def _vitb16_cost() -> ViTCost:
     return ViTCost.from_config(VIT_B16_CONFIG)
 
 
-def run_episode(item, graph, store_panorama: Callable[[str, str], np.ndarray], encoder: AdaptivePanoramaEncoder,
-                agent, max_steps: int, bank=None, transform: ImageTransform | None = None,
-                b16: ViTCost | None = None) -> EpisodeLog:
-    """One instruction, batch size 1: encode each panorama adaptively, let the agent act, score the path."""
-    b16 = b16 or _vitb16_cost()
-    encoder.reset_episode()
-    state = agent.start(item.instruction, item.path[0])
-    vp, heading = item.path[0], float(item.heading)
-    trajectory = [vp]
-    macs_p = macs_f = flops = b16_macs = 0
-    views = {s.name.lower(): 0 for s in ViewStatus}
-    exit_layers: list[int] = []
-    enc_s = agent_s = 0.0
-    panoramas = 0
-    for step in range(max_steps):
-        cands = graph.candidates(vp)
-        nav = navigable_views(cands)
-        images = store_panorama(item.scan, vp)
-        if transform is not None:
-            images = transform(images, (item.instr_id, step))
-        res: PanoramaResult = encoder.encode(images, nav, bank=None if bank is None else bank.get(item.scan, vp))
-        enc_s += res.seconds
-        macs_p += res.macs(encoder.cost, "paper")
-        macs_f += res.macs(encoder.cost, "full")
-        flops += sum(encoder.cost.flop_counter_flops(int(l)) for l in res.layers) + 2 * res.overhead_macs
-        b16_macs += sum(b16.view_macs(int(l), "paper") for l in res.layers) + res.probe_macs(b16)
-        for k, v in res.counts().items():
-            views[k] += v
-        exit_layers += [int(l) for l, s in zip(res.layers, res.status) if s == ViewStatus.EXITED]
-        panoramas += 1
-        t0 = time.perf_counter()
-        action = agent.act(state, res.features, cands, heading, 0.0)
-        agent_s += time.perf_counter() - t0
-        if action < 0:
-            break
-        vp, heading = cands[action].viewpoint, cands[action].heading
-        trajectory.append(vp)
-    goal = getattr(item, "goal", None) or item.path[-1]
-    metrics = episode_metrics(graph, trajectory, list(item.path), goal, midstop=getattr(item, "midstop", None))
-    return EpisodeLog(item.instr_id, trajectory, metrics, macs_p, macs_f, flops, b16_macs, panoramas, views,
-                      exit_layers, enc_s, agent_s)
-
-
-def summarise(logs: Sequence[EpisodeLog], encoder: AdaptivePanoramaEncoder, timed: bool) -> dict:
+def summarise(logs: Sequence[EpisodeRecord], encoder: AdaptivePanoramaEncoder | None, timed: bool) -> dict:
     """Per-method aggregate: navigation metrics, compute per trajectory, view accounting, cache stats."""
     out = aggregate([l.metrics for l in logs])
     for k in PERCENT_METRICS:
-        out[k] *= 100.0
+        if k in out:
+            out[k] *= 100.0
     panos = sum(l.panoramas for l in logs)
     out.update(
         episodes=len(logs),
@@ -207,7 +160,7 @@ def summarise(logs: Sequence[EpisodeLog], encoder: AdaptivePanoramaEncoder, time
         views_per_step={k: sum(l.views[k] for l in logs) / panos for k in logs[0].views},
         mean_exit_layer=float(np.mean(sum((l.exit_layers for l in logs), []))) if any(l.exit_layers for l in logs) else None,
     )
-    cache = encoder.cache
+    cache = None if encoder is None else encoder.cache
     out["cache"] = None if cache is None else {
         "hit_rate": cache.stats.hit_rate, "lookups": cache.stats.lookups, "hits": cache.stats.hits,
         "evictions": cache.stats.evictions, "peak_bytes": cache.stats.peak_bytes,
@@ -221,31 +174,37 @@ def summarise(logs: Sequence[EpisodeLog], encoder: AdaptivePanoramaEncoder, time
 
 
 class Evaluator:
-    """Loads the world, dataset, agent and (optionally) a feature bank once; evaluates many methods."""
+    """Loads the dataset, the agent (and what feeds it), the panorama source and (optionally) a feature bank
+    once; evaluates many methods through the one episode loop (:func:`avln.episodes.run_episodes`)."""
 
     def __init__(self, cfg: EvalConfig, transform: ImageTransform | None = None, progress: bool = True):
-        from .agent.checkpoint import load_reference
+        from .agents import load_agent
         from .datasets import load_dataset
-        from .world.store import PanoramaStore
+        from .interfaces import AgentContext, EarlyExitBackbone
+        from .sources import open_source
 
         self.cfg, self.transform, self.progress = cfg, transform, progress
         world = Path(cfg.world_dir)
         self.connectivity = world / "connectivity"
+        self.task = task_for(cfg.dataset, cfg.max_steps)
         self.items = load_dataset(cfg.dataset, cfg.split, world)
         if cfg.limit:
             self.items = self.items[: cfg.limit]
         if not self.items:
-            raise ValueError(f"no instructions in {cfg.dataset}/{cfg.split} of {world}")
-        self.store = PanoramaStore(world)
-        models = load_reference(cfg.checkpoint)
-        self.vit, self.agent, self.meta = models.vit.eval(), models.agent.eval(), models.meta
+            raise DataError(f"no instructions in {cfg.dataset}/{cfg.split} of {world}")
+        self.store = open_source(cfg.source, world, cfg.source_options)
+        first = self.store.panorama(self.items[0].scan, self.items[0].path[0])
+        ctx = AgentContext(str(world), cfg.checkpoint, tuple(first.shape[1:3]), dict(cfg.agent_options))
+        self.bundle = load_agent(cfg.agent, ctx)
+        self.agent, self.meta = self.bundle.agent, self.bundle.meta
+        self.vit = self.bundle.backbone  # the backbone the adaptive encoder runs (None: precomputed features)
         self.bank = None
-        if cfg.use_bank and transform is None:
+        if cfg.use_bank and transform is None and isinstance(self.vit, EarlyExitBackbone):
             from .bank import FeatureBank
 
-            self.bank = FeatureBank(self.vit, self.store.panorama)
+            self.bank = FeatureBank(self.vit, self.store.panorama, self.bundle.preprocess)
         self.b16 = _vitb16_cost()
-        self._graphs: dict[str, object] = {}
+        self.env = GraphEnv(self.connectivity)
         self._panos: dict[tuple[str, str], np.ndarray] = {}
 
     def with_transform(self, transform: ImageTransform | None) -> "Evaluator":
@@ -258,9 +217,7 @@ class Evaluator:
         return ev
 
     def graph(self, scan: str):
-        if scan not in self._graphs:
-            self._graphs[scan] = load_graph(self.connectivity, scan)
-        return self._graphs[scan]
+        return self.env.graph(scan)
 
     def panorama(self, scan: str, vp: str) -> np.ndarray:
         key = (scan, vp)
@@ -268,14 +225,24 @@ class Evaluator:
             self._panos[key] = self.store.panorama(scan, vp)
         return self._panos[key]
 
-    def evaluate(self, name: str, params: MethodParams, online: bool) -> tuple[dict, list[EpisodeLog]]:
-        torch.manual_seed(self.cfg.seed)
-        encoder = AdaptivePanoramaEncoder(self.vit, method_config(name, params))
+    def encoder(self, name: str, params: MethodParams) -> AdaptivePanoramaEncoder | None:
+        """The adaptive encoder of a method (None when the agent reads precomputed features)."""
+        if self.vit is None:
+            return None
+        return AdaptivePanoramaEncoder(self.vit, method_config(name, params), self.bundle.preprocess)
+
+    def observer(self, name: str, params: MethodParams, online: bool):
+        encoder = self.encoder(name, params)
+        if encoder is None:
+            return None, precomputed_observer(self.bundle.features, method_config(name, params))
         bank = None if online else self.bank
-        logs = []
-        for item in tqdm(self.items, desc=name, disable=not self.progress, leave=False):
-            logs.append(run_episode(item, self.graph(item.scan), self.panorama, encoder, self.agent,
-                                    self.cfg.max_steps, bank, self.transform, self.b16))
+        return encoder, EncoderObserver(encoder, self.panorama, bank, self.transform, self.b16)
+
+    def evaluate(self, name: str, params: MethodParams, online: bool) -> tuple[dict, list[EpisodeRecord]]:
+        torch.manual_seed(self.cfg.seed)
+        encoder, observer = self.observer(name, params, online)
+        logs = run_episodes(self.items, self.task, self.env, self.agent, observer, batch_size=1, seed=self.cfg.seed,
+                            progress=name if self.progress else None, leave=False)
         return summarise(logs, encoder, timed=online), logs
 
     def run(self) -> dict:
@@ -308,6 +275,42 @@ class Evaluator:
             "bank": None if self.bank is None else {"entries": len(self.bank)},
             "results": results,
         }
+
+
+def precomputed_observer(features, config: AdaptiveConfig):
+    """Observer for an agent fed by precomputed features: only k-extension applies (masked views are
+    zero rows); exits and the cache need a backbone to run."""
+    from .episodes import FeatureObserver
+
+    if config.exit is not None or config.lsh is not None:
+        raise DataError(f"method {config.name!r} needs a backbone to run (early exit / LSH); this agent reads "
+                         "precomputed features, so only base and kext apply")
+    if config.kext is None:
+        return FeatureObserver(features)
+    return MaskedFeatureObserver(features, config.kext)
+
+
+class MaskedFeatureObserver:
+    """Precomputed features with k-extension: views outside the window are zeroed and cost nothing."""
+
+    def __init__(self, features, kext: KExtConfig):
+        self.features, self.kext = features, kext
+
+    def begin(self, ep) -> None:
+        pass
+
+    def end(self, ep) -> None:
+        pass
+
+    def observe(self, ep):
+        from .episodes import StepCost
+        from .mechanisms.kext import kext_keep
+
+        feats = np.array(self.features(ep.start.scan, ep.viewpoint), dtype=np.float32)
+        keep = kext_keep(np.asarray(navigable_views(ep.candidates)), self.kext.k, self.kext.mode, self.kext.neighbour_rows)
+        feats[~keep] = 0.0
+        status = np.where(keep, int(ViewStatus.FULL), int(ViewStatus.MASKED))
+        return feats, StepCost(status=status)
 
 
 def markdown_table(report: dict) -> str:

@@ -9,6 +9,8 @@ Neither simulator is a dependency: the adapters take an already-built simulator 
 
 from __future__ import annotations
 
+import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,6 +29,7 @@ class MatterSimPanoramas:
     def __init__(self, sim: Any, rgb_order: str = "bgr"):
         self.sim = sim
         self.rgb_order = rgb_order
+        self.batched: bool | None = None  # which MatterSim API ``sim`` has; found on the first newEpisode
 
     def panorama(self, scan: str, viewpoint: str) -> np.ndarray:
         views = []
@@ -44,22 +47,40 @@ class MatterSimPanoramas:
             views.append(img[..., ::-1] if self.rgb_order == "bgr" else img)
         return np.ascontiguousarray(np.stack(views)).astype(np.uint8, copy=False)
 
-    # MatterSim >= 0.2 takes and returns lists (batched API); older versions take scalars.
+    # MatterSim >= 0.2 takes and returns lists (batched API); older versions take scalars. The first
+    # newEpisode finds out which: MatterSim is a pybind11 module, which refuses arguments of the other
+    # API's types with a TypeError saying "incompatible function arguments" before running any code. Any
+    # other TypeError, and any error once the API is known, is the simulator's own and propagates.
     def _new_episode(self, scan: str, vp: str, heading: float, elevation: float) -> None:
-        try:
+        if self.batched is None:
+            try:
+                self.sim.newEpisode([scan], [vp], [heading], [elevation])
+            except TypeError as exc:
+                if not _wrong_signature(exc):
+                    raise
+                self.sim.newEpisode(scan, vp, heading, elevation)
+                self.batched = False
+            else:
+                self.batched = True
+        elif self.batched:
             self.sim.newEpisode([scan], [vp], [heading], [elevation])
-        except TypeError:
+        else:
             self.sim.newEpisode(scan, vp, heading, elevation)
 
     def _act(self, heading: float, elevation: float) -> None:
-        try:
+        if self.batched:
             self.sim.makeAction([0], [heading], [elevation])
-        except TypeError:
+        else:
             self.sim.makeAction(0, heading, elevation)
 
     def _state(self):
         state = self.sim.getState()
         return state[0] if isinstance(state, (list, tuple)) else state
+
+
+def _wrong_signature(exc: TypeError) -> bool:
+    """Is ``exc`` pybind11 refusing the argument types (the other MatterSim API), not an error inside a call?"""
+    return "incompatible function arguments" in str(exc)
 
 
 class HabitatPanoramas:
@@ -92,3 +113,119 @@ class HabitatPanoramas:
             views.append(np.asarray(obs[self.sensor])[..., :3])
         return np.stack(views).astype(np.uint8, copy=False)
 
+
+
+# ------------------------------------------------------------------ choosing a source by name
+
+#: ``avln eval --source NAME``: where panoramas come from
+SOURCES = ("world", "mattersim", "habitat")
+
+
+def open_source(name: str, world_dir, options: dict | None = None):
+    """The panorama source ``name`` for a world or data directory (``connectivity/`` + annotations).
+
+    * ``world``: the embedded world's HDF5 panorama stores (``avln world build``).
+    * ``mattersim``: a MatterSim simulator over Matterport3D skyboxes; options ``mp3d_dir`` (the
+      ``v1/scans`` folder, default ``$MATTERPORT_DATA_DIR``), ``width`` / ``height`` (640 x 480), ``size``
+      (square side the views are resized to, default 224).
+    * ``habitat``: habitat-sim over MP3D ``.glb`` scenes; options ``scenes_dir`` (holding
+      ``<scan>/<scan>.glb``), ``size`` as above.
+    """
+    import os
+    from pathlib import Path
+
+    from .graph import DataError
+
+    options = dict(options or {})
+    if name == "world":
+        from .world.store import PanoramaStore
+
+        return PanoramaStore(world_dir)
+    if name not in SOURCES:
+        raise DataError(f"unknown panorama source {name!r}; choose from {SOURCES}")
+    size = int(options.get("size", 224))
+    connectivity = Path(world_dir) / "connectivity"
+    if name == "mattersim":
+        try:
+            import MatterSim  # type: ignore[import-not-found]
+        except ImportError as exc:
+            raise DataError("--source mattersim needs the MatterSim Python module (build Matterport3DSimulator "
+                             "and put its build dir on PYTHONPATH)") from exc
+        mp3d = options.get("mp3d_dir") or os.environ.get("MATTERPORT_DATA_DIR")
+        if not mp3d:
+            raise DataError("--source mattersim needs --source-option mp3d_dir=DIR (or $MATTERPORT_DATA_DIR)")
+        sim = MatterSim.Simulator()
+        sim.setNavGraphPath(str(connectivity))
+        sim.setDatasetPath(str(mp3d))
+        sim.setCameraResolution(int(options.get("width", 640)), int(options.get("height", 480)))
+        sim.setCameraVFOV(math.radians(60.0))
+        sim.setDiscretizedViewingAngles(True)
+        sim.setDepthEnabled(False)
+        sim.setRenderingEnabled(True)
+        sim.setBatchSize(1)
+        sim.initialize()
+        return ResizedPanoramas(MatterSimPanoramas(sim), size)
+    try:
+        import habitat_sim  # type: ignore[import-not-found]  # noqa: F401
+    except ImportError as exc:
+        raise DataError("--source habitat needs habitat-sim (conda install habitat-sim)") from exc
+    scenes = options.get("scenes_dir")
+    if not scenes:
+        raise DataError("--source habitat needs --source-option scenes_dir=DIR (holding <scan>/<scan>.glb)")
+    return ResizedPanoramas(HabitatGraphPanoramas(connectivity, lambda scan: _habitat_sim(scenes, scan, size)), size)
+
+
+class ResizedPanoramas:
+    """Resize a source's views to ``size`` x ``size`` (bilinear, antialiased), as HAMT's feature extraction
+    resizes the simulator's 640 x 480 views before the ViT."""
+
+    def __init__(self, source, size: int):
+        self.source, self.size = source, int(size)
+
+    def panorama(self, scan: str, viewpoint: str) -> np.ndarray:
+        import torch
+
+        views = np.asarray(self.source.panorama(scan, viewpoint))
+        if views.shape[1:3] == (self.size, self.size):
+            return views
+        x = torch.from_numpy(np.ascontiguousarray(views)).permute(0, 3, 1, 2).float()
+        y = torch.nn.functional.interpolate(x, size=(self.size, self.size), mode="bilinear", antialias=True,
+                                            align_corners=False)
+        return y.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous().numpy()
+
+
+class HabitatGraphPanoramas:
+    """``panorama(scan, viewpoint)`` over :class:`HabitatPanoramas`: places the agent on the floor below the
+    viewpoint's camera (connectivity pose minus its height), one simulator per scan (``make_sim(scan)``)."""
+
+    def __init__(self, connectivity_dir, make_sim):
+        self.connectivity_dir, self.make_sim = connectivity_dir, make_sim
+        self._scan: str | None = None
+        self._panos: HabitatPanoramas | None = None
+
+    def panorama(self, scan: str, viewpoint: str) -> np.ndarray:
+        from .graph import load_graph
+
+        if scan != self._scan:
+            if self._panos is not None and hasattr(self._panos.sim, "close"):
+                self._panos.sim.close()
+            self._panos, self._scan = HabitatPanoramas(self.make_sim(scan)), scan
+        g = load_graph(self.connectivity_dir, scan)
+        vp = g.viewpoints[viewpoint]
+        floor = np.asarray(vp.position, dtype=np.float64) - np.array([0.0, 0.0, vp.height])
+        return self._panos.panorama_at(floor)
+
+
+def _habitat_sim(scenes_dir, scan: str, size: int):  # pragma: no cover - needs habitat-sim and MP3D scenes
+    import habitat_sim  # type: ignore[import-not-found]
+
+    from .geometry import CAMERA_VFOV
+
+    backend = habitat_sim.SimulatorConfiguration()
+    backend.scene_id = str(Path(scenes_dir) / scan / f"{scan}.glb")
+    sensor = habitat_sim.CameraSensorSpec()
+    sensor.uuid, sensor.sensor_type = "rgb", habitat_sim.SensorType.COLOR
+    sensor.resolution = [size, size]
+    sensor.hfov = math.degrees(CAMERA_VFOV)  # square views: horizontal = vertical field of view
+    agent = habitat_sim.agent.AgentConfiguration(sensor_specifications=[sensor])
+    return habitat_sim.Simulator(habitat_sim.Configuration(backend, [agent]))

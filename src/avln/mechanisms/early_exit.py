@@ -42,6 +42,19 @@ def rank_threshold(rank: int, t0: float = 1.0, aggressiveness: float = 9e-4, dec
     return NEVER_EXIT if t > never_above else t
 
 
+def exit_mask(similarity, threshold, layer, min_layers: int, depth: int):
+    """The exit rule, in one place: which views leave after block ``layer`` (1-based).
+
+    A view exits once the cosine similarity of its hidden state after and before a block exceeds its own
+    threshold, at a block ``>= min_layers`` and before the last one (the last block's output is the full
+    feature anyway); a threshold of 1.0 never exits. Works on torch tensors (the online forward pass,
+    one block at a time, ``layer`` an int) and on numpy arrays (the feature-bank replay: ``similarity``
+    (N, depth), ``layer`` the (depth,) block numbers) alike, so both paths decide identically.
+    """
+    allowed = (layer >= min_layers) & (layer < depth)
+    return (similarity > threshold) & (threshold < NEVER_EXIT) & allowed
+
+
 def view_thresholds(rank: np.ndarray, config: ExitConfig) -> np.ndarray:
     """(36,) float32 thresholds for views of the given ranks."""
     rank = np.asarray(rank)

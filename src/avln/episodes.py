@@ -1,0 +1,359 @@
+"""The one episode loop: task + environment + observer + agent -> per-episode records.
+
+Every caller runs episodes through :func:`run_episodes`: ``avln eval`` (bank-replayed or online), the
+timed tables, robustness, calibration, the reference agent's validation during training and the
+benchmarks. Its pieces are separate, as habitat-lab separates them:
+
+* the :class:`~avln.tasks.Task` says what is asked (start, step limit, success rule, metrics);
+* :class:`GraphEnv` holds the navigation graphs and moves an episode along them (edges, or the shortest
+  path of a Jump); it knows no instruction and no agent;
+* an :class:`Observer` turns "this episode is at this viewpoint" into the agent's (36, D) features:
+  :class:`EncoderObserver` runs the adaptive encoder on a panorama source (and accounts its compute),
+  :class:`FeatureObserver` reads precomputed features;
+* the agent (``avln.interfaces.Agent``) maps observations to typed actions.
+
+Episodes run in batches (``batch_size``; evaluation uses 1, training validates 64 at a time). Each
+episode has a seed derived from (run seed, episode id), and the adaptive encoder keeps one LSH cache per
+episode, so an episode's result does not depend on which episodes ran before it or beside it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Protocol, Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .compute import ViTCost
+from .geometry import NUM_VIEWS, Candidate, heading_elevation, navigable_views
+from .graph import NavGraph, load_graph
+from .interfaces import Action, Agent, EpisodeStart, Jump, Move, ObjectCandidate, Stop, StepObservation, as_action
+from .tasks import Task
+
+ImageTransform = Callable[[np.ndarray, tuple], np.ndarray]
+#: ``objects(scan, viewpoint) -> objects visible there`` for grounding tasks
+ObjectSource = Callable[[str, str], Sequence[ObjectCandidate]]
+
+
+def episode_seed(run_seed: int, episode_id: str) -> int:
+    """A 63-bit seed from (run seed, episode id): stable across runs, orders and shards."""
+    digest = hashlib.sha256(f"{int(run_seed)}:{episode_id}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
+# ------------------------------------------------------------------ environment
+
+
+@dataclass
+class EpisodeState:
+    """Where one running episode is: the environment's side of it (the agent keeps its own state)."""
+
+    item: Any
+    start: EpisodeStart
+    graph: NavGraph
+    viewpoint: str
+    heading: float
+    elevation: float = 0.0
+    decisions: int = 0
+    trajectory: list[str] = field(default_factory=list)
+    actions: list[Action] = field(default_factory=list)
+    stop: Stop | None = None
+    known: dict[str, None] = field(default_factory=dict)  # ordered set of nodes a Jump may target
+    candidates: list[Candidate] = field(default_factory=list)
+
+    @property
+    def done(self) -> bool:
+        return self.stop is not None or self.decisions >= self.start.max_steps
+
+
+class GraphEnv:
+    """Discrete navigation on MP3D-format graphs (``<scan>_connectivity.json`` under ``connectivity_dir``).
+
+    ``graphs`` may pass already-loaded graphs by scan (tests, hand-made graphs)."""
+
+    def __init__(self, connectivity_dir: str | Path | None = None, graphs: dict[str, NavGraph] | None = None,
+                 objects: ObjectSource | None = None):
+        if connectivity_dir is None and not graphs:
+            raise ValueError("GraphEnv needs a connectivity directory or graphs")
+        self.connectivity_dir = connectivity_dir
+        self._graphs = dict(graphs or {})
+        self.objects = objects
+
+    def graph(self, scan: str) -> NavGraph:
+        if scan not in self._graphs:
+            if self.connectivity_dir is None:
+                raise KeyError(f"no graph for scan {scan!r}")
+            self._graphs[scan] = load_graph(self.connectivity_dir, scan)
+        return self._graphs[scan]
+
+    def reset(self, item, start: EpisodeStart) -> EpisodeState:
+        graph = self.graph(start.scan)
+        graph._check(start.viewpoint)
+        ep = EpisodeState(item, start, graph, start.viewpoint, float(start.heading), trajectory=[start.viewpoint])
+        self._arrive(ep)
+        return ep
+
+    def _arrive(self, ep: EpisodeState) -> None:
+        ep.candidates = ep.graph.candidates(ep.viewpoint)
+        ep.known[ep.viewpoint] = None
+        for c in ep.candidates:
+            ep.known.setdefault(c.viewpoint, None)
+
+    def step(self, ep: EpisodeState, action: Action) -> None:
+        """Apply one decision. Moving (or jumping) sets the heading to the last hop's, and the camera
+        levels (elevation 0), as HAMT's R2R environment does."""
+        if ep.done:
+            raise RuntimeError(f"episode {ep.start.episode_id} is over")
+        ep.actions.append(action)
+        ep.decisions += 1
+        if isinstance(action, Stop):
+            ep.stop = action
+            return
+        if isinstance(action, Move):
+            if not 0 <= action.candidate < len(ep.candidates):
+                raise IndexError(f"episode {ep.start.episode_id}: Move({action.candidate}) outside "
+                                 f"0..{len(ep.candidates) - 1}")
+            cand = ep.candidates[action.candidate]
+            ep.viewpoint, ep.heading = cand.viewpoint, float(cand.heading)
+            ep.trajectory.append(cand.viewpoint)
+        elif isinstance(action, Jump):
+            if action.viewpoint not in ep.known:
+                raise ValueError(f"episode {ep.start.episode_id}: Jump to {action.viewpoint!r}, which the agent "
+                                 "has neither visited nor seen as a candidate")
+            path = ep.graph.shortest_path(ep.viewpoint, action.viewpoint)
+            if len(path) > 1:
+                h, _ = heading_elevation(ep.graph.position(path[-2]), ep.graph.position(path[-1]))
+                ep.viewpoint, ep.heading = path[-1], float(h)
+                ep.trajectory.extend(path[1:])
+        else:
+            raise TypeError(f"unknown action {action!r}")
+        ep.elevation = 0.0
+        self._arrive(ep)
+
+    def visible_objects(self, ep: EpisodeState) -> tuple[ObjectCandidate, ...]:
+        return tuple(self.objects(ep.start.scan, ep.viewpoint)) if self.objects is not None else ()
+
+
+# ------------------------------------------------------------------ observers
+
+
+@dataclass
+class StepCost:
+    """Compute and view accounting of one encoded panorama (empty when features were precomputed)."""
+
+    macs_paper: int = 0
+    macs_full: int = 0
+    flops: int = 0
+    vitb16_macs_paper: int = 0
+    seconds: float = 0.0
+    status: np.ndarray | None = None  # (36,) ViewStatus
+    exit_layers: tuple[int, ...] = ()  # blocks run by the views that exited early
+
+
+class Observer(Protocol):
+    """Makes an episode's (36, D) features at its current viewpoint."""
+
+    def begin(self, ep: EpisodeState) -> None: ...
+
+    def observe(self, ep: EpisodeState) -> tuple[np.ndarray, StepCost]: ...
+
+    def end(self, ep: EpisodeState) -> None: ...
+
+
+class FeatureObserver:
+    """Precomputed features ``features(scan, viewpoint) -> (36, D)`` (a feature bank or file)."""
+
+    def __init__(self, features: Callable[[str, str], np.ndarray]):
+        self.features = features
+
+    def begin(self, ep: EpisodeState) -> None:
+        pass
+
+    def observe(self, ep: EpisodeState) -> tuple[np.ndarray, StepCost]:
+        return np.asarray(self.features(ep.start.scan, ep.viewpoint)), StepCost()
+
+    def end(self, ep: EpisodeState) -> None:
+        pass
+
+
+class EncoderObserver:
+    """The adaptive encoder on a panorama source; one LSH cache per episode.
+
+    ``bank`` (``bank.get(scan, vp) -> BankEntry``) replays exits instead of running the backbone (same
+    result, tested); ``transform(images, (episode_id, step))`` corrupts views before the encoder and the
+    cache see them; ``b16`` prices the same block counts as ViT-B/16 for the paper-comparable column."""
+
+    def __init__(self, encoder, panorama: Callable[[str, str], np.ndarray], bank=None,
+                 transform: ImageTransform | None = None, b16: ViTCost | None = None):
+        from .models.vit import VIT_B16_CONFIG
+
+        self.encoder, self.panorama, self.bank, self.transform = encoder, panorama, bank, transform
+        self.b16 = b16 or ViTCost.from_config(VIT_B16_CONFIG)
+        self._caches: dict[str, Any] = {}
+
+    def begin(self, ep: EpisodeState) -> None:
+        self._caches[ep.start.episode_id] = self.encoder.new_cache()
+
+    def end(self, ep: EpisodeState) -> None:
+        cache = self._caches.pop(ep.start.episode_id, None)
+        self.encoder.absorb_stats(cache)
+
+    def observe(self, ep: EpisodeState) -> tuple[np.ndarray, StepCost]:
+        from .encoder import ViewStatus
+
+        scan, vp = ep.start.scan, ep.viewpoint
+        images = self.panorama(scan, vp)
+        if self.transform is not None:
+            images = self.transform(images, (ep.start.episode_id, ep.decisions))
+        enc, cost = self.encoder, self.encoder.cost
+        res = enc.encode(images, navigable_views(ep.candidates), bank=None if self.bank is None else self.bank.get(scan, vp),
+                         cache=self._caches.get(ep.start.episode_id))
+        step = StepCost(
+            macs_paper=res.macs(cost, "paper"), macs_full=res.macs(cost, "full"),
+            flops=sum(cost.flop_counter_flops(int(l)) for l in res.layers) + 2 * res.overhead_macs,
+            vitb16_macs_paper=sum(self.b16.view_macs(int(l), "paper") for l in res.layers) + res.probe_macs(self.b16),
+            seconds=res.seconds, status=res.status,
+            exit_layers=tuple(int(l) for l, s in zip(res.layers, res.status) if s == ViewStatus.EXITED))
+        return res.features.numpy(), step
+
+
+# ------------------------------------------------------------------ records and the loop
+
+
+VIEW_STATUS_NAMES = ("full", "exited", "cached", "masked")
+
+
+@dataclass
+class EpisodeRecord:
+    """Everything one episode produced: enough to re-score it, pair it with another method's run of the
+    same episode, or resume a run without it."""
+
+    episode_id: str
+    scan: str
+    seed: int
+    trajectory: list[str]
+    actions: list[str]
+    stop_object: str | None
+    metrics: dict[str, float]
+    macs_paper: int
+    macs_full: int
+    flops: int
+    vitb16_macs_paper: int
+    panoramas: int  # panoramas observed (= decisions taken)
+    views: dict[str, int]  # view statuses summed over the episode
+    view_status: list[list[int]]  # per step, per view
+    exit_layers: list[int]
+    encoder_seconds: float
+    agent_seconds: float
+
+    @property
+    def instr_id(self) -> str:  # the R2R name of an episode id
+        return self.episode_id
+
+
+def _action_str(a: Action) -> str:
+    if isinstance(a, Move):
+        return f"move:{a.candidate}"
+    if isinstance(a, Jump):
+        return f"jump:{a.viewpoint}"
+    return "stop" if a.object_id is None else f"stop:{a.object_id}"
+
+
+def run_episodes(items: Sequence, task: Task, env: GraphEnv, agent: Agent, observer: Observer,
+                 batch_size: int = 1, seed: int = 0, progress: str | None = None,
+                 leave: bool = True) -> list[EpisodeRecord]:
+    """Run every item's episode; records come back in the order of ``items``.
+
+    Per batch, ``torch`` is seeded from the first episode's seed (with batch size 1: every episode from
+    its own), and each :class:`EpisodeStart` carries its own seed for agents that sample."""
+    records: list[EpisodeRecord] = []
+    bar = tqdm(total=len(items), desc=progress, disable=progress is None, unit="ep", leave=leave, dynamic_ncols=True)
+    for lo in range(0, len(items), max(1, int(batch_size))):
+        chunk = items[lo: lo + max(1, int(batch_size))]
+        starts = []
+        for it in chunk:
+            s = task.start(it)
+            starts.append(EpisodeStart(**{**s.__dict__, "seed": episode_seed(seed, s.episode_id)}))
+        torch.manual_seed(starts[0].seed)
+        eps = [env.reset(it, s) for it, s in zip(chunk, starts)]
+        for ep in eps:
+            observer.begin(ep)
+        acc = [_Accumulator() for _ in eps]
+        states = agent.start(starts)
+        if len(states) != len(eps):
+            raise ValueError(f"agent.start returned {len(states)} states for {len(eps)} episodes")
+        while True:
+            active = [i for i, ep in enumerate(eps) if not ep.done]
+            if not active:
+                break
+            observations = []
+            for i in active:
+                ep = eps[i]
+                feats, cost = observer.observe(ep)
+                acc[i].add(cost)
+                observations.append(StepObservation(
+                    ep.start.episode_id, ep.start.scan, ep.viewpoint, ep.heading, ep.elevation, ep.decisions,
+                    list(ep.candidates), feats, cost.status, tuple(ep.known), env.visible_objects(ep)))
+            t0 = time.perf_counter()
+            actions = agent.act([states[i] for i in active], observations)
+            dt = (time.perf_counter() - t0) / len(active)
+            if len(actions) != len(active):
+                raise ValueError(f"agent.act returned {len(actions)} actions for {len(active)} observations")
+            for i, a in zip(active, actions):
+                acc[i].agent_seconds += dt
+                env.step(eps[i], as_action(a))
+        for ep, a in zip(eps, acc):
+            observer.end(ep)
+            records.append(a.record(ep, task))
+        bar.update(len(chunk))
+    bar.close()
+    return records
+
+
+@dataclass
+class _Accumulator:
+    macs_paper: int = 0
+    macs_full: int = 0
+    flops: int = 0
+    vitb16: int = 0
+    encoder_seconds: float = 0.0
+    agent_seconds: float = 0.0
+    panoramas: int = 0
+    status: list[list[int]] = field(default_factory=list)
+    exit_layers: list[int] = field(default_factory=list)
+
+    def add(self, c: StepCost) -> None:
+        self.macs_paper += c.macs_paper
+        self.macs_full += c.macs_full
+        self.flops += c.flops
+        self.vitb16 += c.vitb16_macs_paper
+        self.encoder_seconds += c.seconds
+        self.panoramas += 1
+        if c.status is not None:
+            self.status.append([int(s) for s in c.status])
+        self.exit_layers += list(c.exit_layers)
+
+    def record(self, ep: EpisodeState, task: Task) -> EpisodeRecord:
+        counts = {n: 0 for n in VIEW_STATUS_NAMES}
+        for row in self.status:
+            for s in row:
+                counts[VIEW_STATUS_NAMES[s]] += 1
+        if not self.status:  # precomputed features: every view counts as computed in full
+            counts["full"] = NUM_VIEWS * self.panoramas
+        return EpisodeRecord(
+            ep.start.episode_id, ep.start.scan, ep.start.seed, list(ep.trajectory), [_action_str(a) for a in ep.actions],
+            None if ep.stop is None else ep.stop.object_id, task.metrics(ep.graph, ep.trajectory, ep.item, ep.stop),
+            self.macs_paper, self.macs_full, self.flops, self.vitb16, self.panoramas, counts, self.status,
+            self.exit_layers, self.encoder_seconds, self.agent_seconds)
+
+
+def mean_metrics(records: Iterable[EpisodeRecord]) -> dict[str, float]:
+    """Mean of each metric over records (fractions, not percentages); see :func:`avln.metrics.aggregate`."""
+    from .metrics import aggregate
+
+    return aggregate([r.metrics for r in records])

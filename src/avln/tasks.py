@@ -1,0 +1,81 @@
+"""Navigation tasks: what an episode asks for, when it ends and how it is scored.
+
+A task knows the dataset item (instruction, goal, mid-stop, target object), the step limit and the
+success rule; it knows neither the agent nor where panoramas come from (habitat-lab's task / environment
+split). Metrics are computed once, by :func:`avln.metrics.episode_metrics`, with one set of key names.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+from .graph import DataError, NavGraph
+from .interfaces import EpisodeStart, Stop
+from .metrics import SUCCESS_RADIUS, episode_metrics
+
+STOP_ACTION = -1
+
+
+@dataclass(frozen=True)
+class Task:
+    """One task family. ``max_steps``: decisions before the episode is cut (a Jump is one decision)."""
+
+    name: str
+    max_steps: int = 15
+    success_radius: float = SUCCESS_RADIUS
+    #: the agent must name the target object when it stops (REVERIE / SOON remote grounding)
+    grounding: bool = False
+
+    def start(self, item, seed: int = 0) -> EpisodeStart:
+        """What the agent is told: the instruction, dialog or target description of ``item``."""
+        extra = getattr(item, "extra", None) or {}
+        dialog = extra.get("dialog")
+        return EpisodeStart(
+            episode_id=str(item.instr_id), scan=item.scan, viewpoint=item.path[0], heading=float(item.heading),
+            instruction=None if dialog is not None and not item.instruction else item.instruction,
+            dialog=None if dialog is None else tuple((str(s), str(u)) for s, u in dialog),
+            target=extra.get("target"), max_steps=self.max_steps, seed=seed)
+
+    def goal(self, item) -> str:
+        goal = getattr(item, "goal", None)
+        return goal if goal is not None else item.path[-1]
+
+    def metrics(self, graph: NavGraph, trajectory: Sequence[str], item, stop: Stop | None = None) -> dict[str, float]:
+        """The episode's metrics. Grounding tasks add RGS (stopped at the goal and named the target object)."""
+        out = episode_metrics(graph, trajectory, list(item.path), self.goal(item), self.success_radius,
+                              midstop=getattr(item, "midstop", None))
+        if self.grounding:
+            target = getattr(item, "obj_id", None)
+            chose = None if stop is None else stop.object_id
+            out["RGS"] = float(out["SR"] > 0 and target is not None and chose is not None and str(chose) == str(target))
+        return out
+
+    def teacher_action(self, graph: NavGraph, viewpoint: str, candidates, item) -> int:
+        """Candidate index of the next hop of the shortest path to the goal, or STOP_ACTION at the goal."""
+        goal = self.goal(item)
+        if viewpoint == goal:
+            return STOP_ACTION
+        nxt = graph.shortest_path(viewpoint, goal)[1]
+        for i, c in enumerate(candidates):
+            if c.viewpoint == nxt:
+                return i
+        # the next hop is a neighbour no view covers (cannot happen with full-circle views): go closest
+        return min(range(len(candidates)), key=lambda i: graph.distance(candidates[i].viewpoint, goal))
+
+
+#: the task families avln evaluates; step limits as HAMT / the R2R-Back and CVDN set-ups use them
+TASKS: dict[str, Task] = {
+    "r2r": Task("r2r", 15),
+    "r2r_last": Task("r2r_last", 15),
+    "r2r_back": Task("r2r_back", 30),
+    "reverie": Task("reverie", 15, grounding=True),
+}
+
+
+def task_for(dataset: str, max_steps: int | None = None) -> Task:
+    """The task of a dataset name; ``max_steps`` overrides its step limit."""
+    if dataset not in TASKS:
+        raise DataError(f"unknown task {dataset!r}; choose from {sorted(TASKS)}")
+    task = TASKS[dataset]
+    return task if max_steps is None else Task(task.name, int(max_steps), task.success_radius, task.grounding)
