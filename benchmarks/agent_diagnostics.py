@@ -19,6 +19,7 @@ import random
 
 import torch
 
+from avln.cli_common import DEFAULT_WORLD
 from avln.agent import train as agent_train
 from avln.agent.checkpoint import load_reference
 from avln.agent.data import load_items
@@ -44,7 +45,7 @@ def summary(runs: list[dict]) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--world", default="worlds/default")
+    p.add_argument("--world", default=DEFAULT_WORLD)
     p.add_argument("--features", required=True, help="feature bank (features.h5 of the agent's run)")
     p.add_argument("--checkpoint", default=None, help="reference.pt (default: the shipped one)")
     p.add_argument("--seed", type=int, default=0)

@@ -15,6 +15,7 @@ import time
 
 import torch
 
+from avln.cli_common import DEFAULT_WORLD
 from avln.agent import load_reference
 from avln.agent.data import load_items, open_store
 from avln.encoder import AdaptivePanoramaEncoder
@@ -24,7 +25,7 @@ from avln.graph import load_graph
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--world", default="worlds/default")
+    p.add_argument("--world", default=DEFAULT_WORLD)
     p.add_argument("--split", default="val_unseen")
     p.add_argument("--methods", default="base,kext,kext+thresholds,kext+lsh,all")
     p.add_argument("--limit", type=int, default=40, help="first N instructions")

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-DEFAULT_WORLD = "worlds/default"
+from ..cli_common import DEFAULT_WORLD
 #: the search space of :mod:`avln.calibrate` as argparse defaults (parsed by the types below; kept here so
 #: registering the command imports nothing heavy; tests check they match the module's constants)
 DEFAULT_K = "1..6"

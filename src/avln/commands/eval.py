@@ -7,41 +7,32 @@ import json
 import sys
 from pathlib import Path
 
-DEFAULT_WORLD = "worlds/default"
-
-
-def _floats(text: str) -> tuple[float, ...]:
-    return tuple(float(v) for v in text.split(",") if v.strip())
-
-
-def _ints(text: str) -> tuple[int, ...]:
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if ".." in part:
-            lo, hi = part.split("..")
-            out += list(range(int(lo), int(hi) + 1))
-        elif part:
-            out.append(int(part))
-    return tuple(out)
-
-
-def _strs(text: str) -> tuple[str, ...]:
-    return tuple(v.strip() for v in text.split(",") if v.strip())
+from ..cli_common import DEFAULT_WORLD, add_world_argument, floats, ints, key_value, strs
 
 
 def add_eval_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--world", default=DEFAULT_WORLD, help="embedded world directory (avln world build)")
+    add_world_argument(p, "world or data directory: connectivity/ and r2r/ annotations (avln world build; or "
+                          "../shared/data with --source mattersim)")
     p.add_argument("--split", default="val_unseen")
     p.add_argument("--dataset", default="r2r", choices=["r2r", "r2r_back", "r2r_last"])
+    p.add_argument("--agent", default="reference",
+                   help="agent: 'reference' (the shipped one) or package.module:factory, a callable taking an "
+                        "avln.interfaces.AgentContext and returning an AgentBundle (agent + backbone or features)")
+    p.add_argument("--agent-option", action="append", type=key_value, default=[], metavar="KEY=VALUE",
+                   help="passed to the agent factory as ctx.options (repeatable)")
+    p.add_argument("--source", default="world", choices=["world", "mattersim", "habitat"],
+                   help="where panoramas come from (see avln.sources.open_source)")
+    p.add_argument("--source-option", action="append", type=key_value, default=[], metavar="KEY=VALUE",
+                   help="e.g. mp3d_dir=DIR for mattersim, scenes_dir=DIR for habitat, size=224 (repeatable)")
+    p.add_argument("--max-steps", type=int, default=None, help="step limit (default: the task's, 15 for R2R)")
     p.add_argument("--methods", default="base,mue,kext,kext+lsh,kext+thresholds,all",
                    help="comma list: base, all, or '+'-joined kext/thresholds/lsh/mue; 'combinations' = all 7")
-    p.add_argument("--k", type=_ints, default=(4,), help="k-extension k (list or range '1..6' sweeps)")
+    p.add_argument("--k", type=ints, default=(4,), help="k-extension k (list or range '1..6' sweeps)")
     p.add_argument("--kext-mode", choices=["index", "angular"], default="index")
-    p.add_argument("--aggressiveness", type=_floats, default=(9e-4,), help="A in T = exp(-A R) (list sweeps)")
-    p.add_argument("--lsh-threshold", type=_floats, default=(0.85,), help="cache similarity threshold (list sweeps)")
-    p.add_argument("--lsh-metric", type=_strs, default=("cosine",), help="cosine (raw RGB), ssim or vit1 (first-layer ViT activations) (list sweeps)")
-    p.add_argument("--mue-threshold", type=_floats, default=(0.99,), help="plain MuE threshold (list sweeps)")
+    p.add_argument("--aggressiveness", type=floats, default=(9e-4,), help="A in T = exp(-A R) (list sweeps)")
+    p.add_argument("--lsh-threshold", type=floats, default=(0.85,), help="cache similarity threshold (list sweeps)")
+    p.add_argument("--lsh-metric", type=strs, default=("cosine",), help="cosine (raw RGB), ssim or vit1 (first-layer ViT activations) (list sweeps)")
+    p.add_argument("--mue-threshold", type=floats, default=(0.99,), help="plain MuE threshold (list sweeps)")
     p.add_argument("--limit", type=int, default=None, help="first N instructions only")
     p.add_argument("--online", action="store_true", help="run the real encoder for every method (no bank)")
     p.add_argument("--timing", action="store_true", help="with the bank: also time each method online")
@@ -63,7 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_eval_arguments(p)
     p.set_defaults(func=run_eval)
     d = sub.add_parser("demo", help="the main job: build the embedded world if needed, evaluate the paper's methods")
-    d.add_argument("--world", default=DEFAULT_WORLD)
+    add_world_argument(d)
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--limit", type=int, default=None)
     d.add_argument("--timing", action="store_true", help="also time every method online (slower)")
@@ -84,7 +75,7 @@ def build_config(args: argparse.Namespace):
     from ..evaluation import COMBINATIONS, EvalConfig, MethodParams
 
     methods: list[str] = []
-    for m in _strs(args.methods):
+    for m in strs(args.methods):
         methods += list(COMBINATIONS) if m == "combinations" else [m]
     sweeps = {"k": args.k, "aggressiveness": args.aggressiveness, "lsh_threshold": args.lsh_threshold,
               "lsh_metric": args.lsh_metric, "mue_threshold": args.mue_threshold}
@@ -94,7 +85,9 @@ def build_config(args: argparse.Namespace):
     sweeps = {k: v for k, v in sweeps.items() if len(v) > 1}
     return EvalConfig(world_dir=args.world, split=args.split, dataset=args.dataset, methods=tuple(methods),
                       params=params, sweeps=sweeps, limit=args.limit, use_bank=not args.online, timing=args.timing,
-                      checkpoint=args.checkpoint, seed=args.seed)
+                      checkpoint=args.checkpoint, seed=args.seed, agent=args.agent, source=args.source,
+                      agent_options=dict(args.agent_option), source_options=dict(args.source_option),
+                      max_steps=args.max_steps)
 
 
 def run_eval(args: argparse.Namespace) -> int:
@@ -109,7 +102,9 @@ def run_eval(args: argparse.Namespace) -> int:
     from ..evaluation import Evaluator, markdown_table, write_report
 
     if not Path(args.world).is_dir():
-        raise FileNotFoundError(f"world {args.world} not found: build it with `avln world build --out {args.world}`")
+        from ..graph import MissingDataError
+
+        raise MissingDataError(f"world {args.world} not found: build it with `avln world build --out {args.world}`")
     report = Evaluator(build_config(args), transform=image_transform(args)).run()
     if args.corruption or args.denoise:
         report["corruption"] = {"name": args.corruption, "severity": args.severity, "denoise": args.denoise}

@@ -42,6 +42,17 @@ class CNNCost:
     def full_view_macs(self, convention: str = "paper", with_head: bool = False) -> int:
         return self.macs_per_view
 
+    def first_layer_macs(self) -> int:
+        """A CNN has no first-block probe (the ``vit1`` cache metric is ViT-only)."""
+        raise ValueError("the vit1 LSH metric needs a ViT; use lsh metric 'cosine' with a CNN backbone")
+
+    def exit_check_macs(self) -> int:
+        return 0  # a CNN view never exits early
+
+    def flop_counter_flops(self, layers: int) -> int:
+        """2 FLOPs per multiply-accumulate of the convolutions and linear layers."""
+        return 2 * self.view_macs(layers)
+
 
 class CNNBackbone(torch.nn.Module):
     """A ResNet seen through the encoder's ``Backbone`` protocol, with MACs at the input size used."""
