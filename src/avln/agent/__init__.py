@@ -11,7 +11,7 @@ Inference API used by the evaluation harness::
 from .checkpoint import ReferenceModels, load_hamt_vit, load_reference, save_reference, strip_hamt_prefixes
 from .env import MAX_STEPS, STOP, SUCCESS_RADIUS, NavEnv, Observation, R2RTask
 from .model import AgentConfig, EpisodeState, NavAgent, StepBatch, collate_steps, make_step_input
-from .tokenizer import Tokenizer
+from ..text import Tokenizer
 
 __all__ = [
     "AgentConfig", "EpisodeState", "MAX_STEPS", "NavAgent", "NavEnv", "Observation", "R2RTask",

@@ -19,7 +19,7 @@ from torch import Tensor
 
 from ..models.vit import VisionTransformer, ViTConfig, load_timm_state_dict
 from .model import AgentConfig, NavAgent
-from .tokenizer import Tokenizer
+from ..text import Tokenizer
 
 CHECKPOINT_NAME = "reference.pt"
 CARD_NAME = "reference.json"

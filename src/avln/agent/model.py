@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..geometry import NUM_VIEWS, Candidate, angle_feature, view_angles
-from .tokenizer import PAD_ID, Tokenizer
+from ..text import PAD_ID, Tokenizer
 
 ANGLE_DIM = 4  # HAMT's (sin h, cos h, sin e, cos e)
 TYPE_HISTORY_CLS, TYPE_HISTORY, TYPE_VIEW, TYPE_CANDIDATE, TYPE_STOP = range(5)

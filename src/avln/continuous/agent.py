@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..agent.tokenizer import Tokenizer
+from ..text import Tokenizer
 from ..geometry import view_index_for_heading
 from ..models.resnet import ResNet, ResNetConfig
 from .controller import go_to

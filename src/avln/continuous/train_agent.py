@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from ..agent.tokenizer import Tokenizer
+from ..text import Tokenizer
 from ..models.resnet import ResNet
 from .cnn_pretrain import CNNPretrainConfig, pretrain_cnn
 from .agent import DEFAULT_AGENT_CHECKPOINT, AgentConfig, ContinuousAgent
