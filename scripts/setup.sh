@@ -19,5 +19,9 @@ fi
 PY=${PYTHON:-python3}
 # torch first and pinned: a plain `torch` requirement would pull a multi-GB CUDA build.
 $PY -m pip install -q torch==2.13.0
+# No timm here (tests that need real timm skip without it): timm needs torchvision, and PyPI's
+# torchvision==0.28.0 (the one matching torch 2.13.0) is a CUDA build that installs beside the CPU torch but
+# cannot be imported (its _C.so needs libtorch_cuda.so); an unpinned `pip install timm` would even replace
+# torch with a CUDA build.
 $PY -m pip install -q -e ".[test,robust,sgm]"
 echo "avln set up: $($PY -c 'import avln, torch; print("avln", avln.__version__, "torch", torch.__version__)')"

@@ -8,6 +8,10 @@ Features are the CLS token after the final norm, as HAMT uses. ``forward_early_e
 exit criterion with budgeted batching: after each block, every still-active view compares its hidden state
 (all tokens, flattened) with the state before the block; views whose cosine similarity exceeds their own
 threshold leave the batch, so later blocks run on fewer rows.
+
+That API lives in :class:`EarlyExitMixin`, written against four primitives (``embed``, ``blocks``,
+``cls_feature``, ``depth``/``embed_dim``), so that a stock timm ViT patched by
+:func:`avln.models.timm_patch.apply_early_exit` runs the very same exit loop as ours.
 """
 
 from __future__ import annotations
@@ -111,39 +115,22 @@ class ExitResult:
     block_rows: list[int]  # rows processed by each block (budgeted batch sizes)
 
 
-class VisionTransformer(nn.Module):
-    def __init__(self, cfg: ViTConfig = ViTConfig()):
-        super().__init__()
-        self.cfg = cfg
-        self.patch_embed = PatchEmbed(cfg)
-        self.cls_token = nn.Parameter(torch.zeros(1, 1, cfg.embed_dim))
-        self.pos_embed = nn.Parameter(torch.zeros(1, cfg.num_tokens, cfg.embed_dim))
-        self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.depth)])
-        self.norm = nn.LayerNorm(cfg.embed_dim, eps=cfg.eps)
-        self.head = nn.Linear(cfg.embed_dim, cfg.num_classes) if cfg.num_classes > 0 else nn.Identity()
-        self._init_weights()
+class EarlyExitMixin:
+    """Full-depth features, per-layer features, first-layer probes and MuE early exit, written once.
 
-    @property
-    def embed_dim(self) -> int:
-        return self.cfg.embed_dim
+    A host class provides ``embed`` (the state before block 1), ``blocks`` (iterable of blocks),
+    ``norm`` (the final norm; or override :meth:`cls_feature`) and the ``depth`` / ``embed_dim``
+    properties. Both our :class:`VisionTransformer` and timm ViTs patched by
+    :func:`avln.models.timm_patch.apply_early_exit` inherit it, so they cannot drift apart.
+    """
 
-    @property
-    def depth(self) -> int:
-        return self.cfg.depth
+    blocks: nn.Module
+    norm: nn.Module
+    depth: int
+    embed_dim: int
 
-    def _init_weights(self) -> None:
-        nn.init.trunc_normal_(self.pos_embed, std=0.02)
-        nn.init.normal_(self.cls_token, std=1e-6)
-        for m in self.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.trunc_normal_(m.weight, std=0.02)
-                nn.init.zeros_(m.bias)
-
-    def embed(self, x: Tensor) -> Tensor:
-        """Patch tokens + CLS + position embedding: the state before block 1."""
-        x = self.patch_embed(x)
-        x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], dim=1)
-        return x + self.pos_embed
+    def embed(self, x: Tensor) -> Tensor:  # pragma: no cover - provided by the host class
+        raise NotImplementedError
 
     def cls_feature(self, hidden: Tensor) -> Tensor:
         """Final norm applied to the CLS token of a hidden state (N, T, D) -> (N, D)."""
@@ -155,9 +142,6 @@ class VisionTransformer(nn.Module):
         for blk in self.blocks:
             h = blk(h)
         return self.cls_feature(h)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.head(self.forward_features(x))
 
     def forward_layers(self, x: Tensor, with_probe: bool = False) -> tuple[Tensor, ...]:
         """Every exit candidate at once: per-layer CLS features (N, depth, D) and the MuE similarity of
@@ -227,6 +211,44 @@ class VisionTransformer(nn.Module):
         if active.numel():
             features[active] = self.cls_feature(h)
         return ExitResult(features, exit_layer, block_rows)
+
+
+class VisionTransformer(EarlyExitMixin, nn.Module):
+    def __init__(self, cfg: ViTConfig = ViTConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.patch_embed = PatchEmbed(cfg)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, cfg.embed_dim))
+        self.pos_embed = nn.Parameter(torch.zeros(1, cfg.num_tokens, cfg.embed_dim))
+        self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.depth)])
+        self.norm = nn.LayerNorm(cfg.embed_dim, eps=cfg.eps)
+        self.head = nn.Linear(cfg.embed_dim, cfg.num_classes) if cfg.num_classes > 0 else nn.Identity()
+        self._init_weights()
+
+    @property
+    def embed_dim(self) -> int:
+        return self.cfg.embed_dim
+
+    @property
+    def depth(self) -> int:
+        return self.cfg.depth
+
+    def _init_weights(self) -> None:
+        nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        nn.init.normal_(self.cls_token, std=1e-6)
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.trunc_normal_(m.weight, std=0.02)
+                nn.init.zeros_(m.bias)
+
+    def embed(self, x: Tensor) -> Tensor:
+        """Patch tokens + CLS + position embedding: the state before block 1."""
+        x = self.patch_embed(x)
+        x = torch.cat([self.cls_token.expand(x.shape[0], -1, -1), x], dim=1)
+        return x + self.pos_embed
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.head(self.forward_features(x))
 
 
 def vit_tiny(img_size: int = 112, **kw) -> VisionTransformer:
