@@ -474,7 +474,7 @@ def test_train_all_gives_the_vit_its_own_thread_count_and_seed(monkeypatch):
     """`avln train all --vit-threads 2 --threads 1 --vit-seed 0 --seed 1` is the shipped recipe in one
     command: the ViT pretraining runs with 2 threads and seed 0, the agent with 1 thread and seed 1
     (results are seeded per thread count)."""
-    from avln.agent import pretrain_vit, train
+    from avln.agent import pipeline as train, pretrain_vit  # run_all calls the pipeline module's run
     from avln.cli import build_parser
 
     seen = {}

@@ -6,33 +6,42 @@ import argparse
 import importlib
 
 
-def _delegate(module: str, adder: str, runner: str):
-    """Sub-command whose arguments and work live in ``module`` (imported only when needed)."""
+def _delegate(adder: str, runner: str):
+    """Sub-command whose arguments come from ``adder`` and whose work is ``runner`` (each "module:function");
+    the runner's module is imported only when the command runs, so building the parser stays light."""
+    add_module, add_name = adder.split(":")
+    run_module, run_name = runner.split(":")
 
     def add(parser: argparse.ArgumentParser) -> None:
         try:
-            getattr(importlib.import_module(module), adder)(parser)
+            getattr(importlib.import_module(add_module), add_name)(parser)
         except ModuleNotFoundError as exc:  # part not built yet
-            if exc.name is None or not (module == exc.name or module.startswith(exc.name + ".")):
+            if exc.name is None or not (add_module == exc.name or add_module.startswith(exc.name + ".")):
                 raise
-            parser.set_defaults(func=lambda a: print(f"{module} is not available in this build") or 2)
+            parser.set_defaults(func=lambda a: print(f"{add_module} is not available in this build") or 2)
             return
-        parser.set_defaults(func=lambda a: getattr(importlib.import_module(module), runner)(a))
+        parser.set_defaults(func=lambda a: getattr(importlib.import_module(run_module), run_name)(a))
 
     return add
 
 
+#: name -> (help, "module:adder", "module:runner")
 SUBCOMMANDS = {
-    "vit": ("pretrain the reference ViT on rendered views", "avln.agent.pretrain_vit", "add_arguments", "run"),
-    "agent": ("train the reference agent by imitation", "avln.agent.train", "add_arguments", "run"),
-    "all": ("vit, then features, then agent: the shipped checkpoint", "avln.agent.train", "add_all_arguments", "run_all"),
-    "sgm": ("train the scan-only subgoal module", "avln.continuous.train_sgm", "add_arguments", "run"),
-    "ce": ("train the continuous (VLN-CE-style) agent", "avln.continuous.train_agent", "add_arguments", "run"),
+    "vit": ("pretrain the reference ViT on rendered views", "avln.agent.pretrain_vit:add_arguments",
+            "avln.agent.pretrain_vit:run"),
+    "agent": ("train the reference agent by imitation", "avln.agent.cli_args:add_arguments",
+              "avln.agent.pipeline:run"),
+    "all": ("vit, then features, then agent: the shipped checkpoint", "avln.agent.cli_args:add_all_arguments",
+            "avln.agent.pipeline:run_all"),
+    "sgm": ("train the scan-only subgoal module", "avln.continuous.train_sgm:add_arguments",
+            "avln.continuous.train_sgm:run"),
+    "ce": ("train the continuous (VLN-CE-style) agent", "avln.continuous.train_agent:add_arguments",
+           "avln.continuous.train_agent:run"),
 }
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("train", help="train the reference models")
     train_sub = parser.add_subparsers(dest="train_command", required=True)
-    for name, (helptext, module, adder, runner) in SUBCOMMANDS.items():
-        _delegate(module, adder, runner)(train_sub.add_parser(name, help=helptext))
+    for name, (helptext, adder, runner) in SUBCOMMANDS.items():
+        _delegate(adder, runner)(train_sub.add_parser(name, help=helptext))

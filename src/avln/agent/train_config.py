@@ -1,0 +1,51 @@
+"""What a reference-agent training run is configured with (``avln train agent`` options map onto it).
+
+Its own module so the trainer, the data-parallel ranks and the CLI share one definition without importing
+each other.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+#: (groups, weight, bias) of the ViT's label heads, see :meth:`LabelReadout.groups_and_weights`
+Readout = tuple[tuple[tuple[str, int], ...], torch.Tensor, torch.Tensor]
+
+
+@dataclass
+class AgentTrainConfig:
+    hidden: int = 128
+    xmodal_layers: int = 3
+    lang_layers: int = 2
+    heads: int = 4
+    dropout: float = 0.1
+    feat_dropout: float = 0.0  # see AgentConfig.feat_dropout
+    env_dropout: bool = False
+    visited_flag: bool = False  # see AgentConfig.visited_flag
+    readout: str = "off"  # see AgentConfig.readout ("off", "concat", "only")
+    min_word_count: int = 2
+    batch_size: int = 32
+    teacher_iters: int = 800
+    mixed_iters: int = 700  # teacher + student forcing
+    lr: float = 8e-4
+    weight_decay: float = 0.01
+    warmup: int = 100
+    label_smoothing: float = 0.05
+    # feature augmentation (test-time robustness)
+    p_kext: float = 0.4  # sample zeroes views outside a random k-extension window
+    kext_max: int = 8
+    p_random_drop: float = 0.15  # sample zeroes a random fraction (<= 60%) of non-navigable views
+    p_exit: float = 0.3  # sample replaces non-navigable views by intermediate-block features
+    aug_paths: int = 150  # generated paths per train house on top of R2R_train (see augment.py)
+    agent_worlds: tuple[str, ...] = ()  # extra embedded worlds whose houses join the training set
+    agent_world_aug_paths: int = 30  # generated paths per train house of each extra world
+    eval_every: int = 500
+    eval_items: int = 400  # per split during training (0 = all)
+    seed: int = 0
+    threads: int = 1  # torch threads per process
+    #: data-parallel processes: each takes 1/procs of every batch and the gradients are summed, so
+    #: ``procs`` single-threaded processes use the cores better than one process with ``procs`` threads
+    #: on this small model. 1 keeps the single-process code path (and its seeded results) unchanged
+    procs: int = 1
