@@ -1,6 +1,6 @@
 """apply_early_exit: a stock timm ViT, patched in place, behaves exactly like our ViT with its weights.
 
-Two kinds of test: against real timm (skipped where timm is absent or cannot be imported), and against a
+Two kinds of test: against real timm (skipped only where timm is not installed), and against a
 small timm-layout module built here from our own blocks, so that the patch and its refusals are tested
 even without timm.
 """
@@ -18,6 +18,7 @@ from avln.mechanisms.early_exit import ExitConfig
 from avln.mechanisms.kext import KExtConfig
 from avln.mechanisms.lsh import LSHConfig
 from avln.models import apply_early_exit
+from avln.models.timm_compat import import_timm
 from avln.models.timm_patch import TimmEarlyExit
 from avln.models.vit import Block, PatchEmbed, ViTConfig, VisionTransformer, load_timm_state_dict, preprocess
 
@@ -26,12 +27,13 @@ ATOL = 1e-6
 
 
 def _timm():
-    """timm, or skip: absent (an optional extra), or installed but not importable (PyPI's torchvision is a
-    CUDA build; beside a CPU torch its custom ops cannot load and ``import torchvision`` raises)."""
-    try:
-        return pytest.importorskip("timm")
-    except RuntimeError as exc:
-        pytest.skip(f"timm is installed but cannot be imported: {exc}")
+    """timm, or skip where it is not installed (scripts/setup.sh installs it, so CI runs these). Imported
+    through avln.models.timm_compat, which lets PyPI's CUDA torchvision import beside the CPU torch; an
+    installed timm that still cannot be imported fails the test rather than skipping it."""
+    timm = import_timm()
+    if timm is None:
+        pytest.skip("timm not installed (scripts/setup.sh installs it)")
+    return timm
 
 
 def _timm_vit(**kw) -> nn.Module:
@@ -278,3 +280,26 @@ def test_unsupported_layouts_are_refused(change, reason):
 def test_not_a_module_is_refused():
     with pytest.raises(ValueError, match="nn.Module"):
         apply_early_exit(object())
+
+
+def test_import_timm_is_none_only_where_timm_is_absent(monkeypatch):
+    import importlib.util
+    import sys
+
+    real_find_spec = importlib.util.find_spec
+    monkeypatch.delitem(sys.modules, "timm", raising=False)
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "timm" else real_find_spec(name, *a))
+    assert import_timm() is None
+
+
+def test_torchvision_stub_schemas_only_where_its_extension_cannot_load():
+    from avln.models import timm_compat
+
+    if _timm() is None:  # skips
+        return
+    import torchvision
+
+    assert not timm_compat.ensure_torchvision_importable()  # torchvision imported: never touched again
+    stubbed = timm_compat._stub_library is not None
+    assert stubbed == (not torchvision.extension._has_ops())
+    assert hasattr(torch.ops.torchvision, "nms") and hasattr(torch.ops.torchvision, "qnms")

@@ -100,10 +100,11 @@ def test_wrong_image_size_is_a_clear_error(tiny):
         tiny.forward_early_exit(torch.randn(2, 3, 32, 32), torch.ones(3))
 
 
-@pytest.mark.skipif(importlib.util.find_spec("timm") is None, reason="timm not installed (optional extra)")
+@pytest.mark.skipif(importlib.util.find_spec("timm") is None, reason="timm not installed (scripts/setup.sh installs it)")
 def test_loads_timm_vit_and_matches_its_features():
-    import timm
+    from avln.models.timm_compat import import_timm
 
+    timm = import_timm()
     ref = timm.create_model("vit_tiny_patch16_224", pretrained=False, num_classes=0).eval()
     ours = load_timm_state_dict(ref.state_dict(), num_heads=3).eval()
     x = torch.randn(2, 3, 224, 224)
