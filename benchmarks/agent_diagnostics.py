@@ -29,9 +29,9 @@ from avln.agent.features import FeatureBank
 def episode_outcomes(agent, items, conn: str, bank: FeatureBank) -> list[dict]:
     """Greedy episodes (``avln.agent.train.rollouts``); per episode: success, whether it revisited a
     viewpoint, whether it ran out of steps instead of stopping."""
-    return [{"success": ep.task.metrics(ep.env.trajectory)["success"],
-             "revisit": len(set(ep.env.trajectory)) < len(ep.env.trajectory), "step_limit": not ep.env.stopped}
-            for ep in agent_train.rollouts(agent, items, conn, bank)]
+    return [{"success": r.metrics["SR"], "revisit": len(set(r.trajectory)) < len(r.trajectory),
+             "step_limit": not r.actions or r.actions[-1] != "stop"}
+            for r in agent_train.rollouts(agent, items, conn, bank)]
 
 
 def summary(runs: list[dict]) -> dict:

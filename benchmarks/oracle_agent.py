@@ -76,19 +76,18 @@ def main() -> None:
     agent, summary = agent_train.train_agent(items, conn, bank, cfg, val)
     final, by_style = {}, {}
     for s, v in val.items():
-        metrics = [ep.task.metrics(ep.env.trajectory) for ep in agent_train.rollouts(agent, v, conn, bank,
-                                                                                   desc=f"eval {s}")]
+        metrics = [r.metrics for r in agent_train.rollouts(agent, v, conn, bank, desc=f"eval {s}")]
         final[s] = summarise(metrics)
         for style in ("step_by_step", "room_by_room", "goal_first"):
             part = [m for it, m in zip(v, metrics) if instruction_style(it.instruction) == style]
             if part:
                 r = summarise(part)
-                by_style[f"{s}/{style}"] = {"n": len(part), "success": r["success"], "oracle_success": r["oracle_success"]}
+                by_style[f"{s}/{style}"] = {"n": len(part), "SR": r["SR"], "OSR": r["OSR"]}
     result = {"features": "ground-truth labels", "feature_dim": int(bank.data.shape[-1]), "world": args.world,
               "instructions": len(items), "training": summary, "eval": final, "by_style": by_style}
     write_json(out / "oracle_agent.json", result)
-    print(json.dumps({s: round(r["success"], 4) for s, r in final.items()}))
-    print(json.dumps({k: round(r["success"], 3) for k, r in by_style.items()}))
+    print(json.dumps({s: round(r["SR"], 4) for s, r in final.items()}))
+    print(json.dumps({k: round(r["SR"], 3) for k, r in by_style.items()}))
 
 
 if __name__ == "__main__":

@@ -132,7 +132,7 @@ def test_teacher_follows_shortest_path(world):
         visited.append(obs.viewpoint)
     assert visited[-1] == "v22" and len(visited) == len(g.shortest_path("v00", "v22"))
     m = task.metrics(env.trajectory)
-    assert m["success"] == 1.0 and m["spl"] == pytest.approx(1.0) and m["nav_error"] == 0.0
+    assert m["SR"] == 1.0 and m["SPL"] == pytest.approx(1.0) and m["NE"] == 0.0
     assert obs.features.shape == (NUM_VIEWS, D)
 
 
@@ -210,7 +210,7 @@ def test_training_steps_reduce_loss(world):
         opt.step()
     assert float(trainer.teacher_loss(batch).detach()) < 0.5 * first
     res = evaluate(agent, batch, conn, bank)
-    assert 0.0 <= res["success"] <= 1.0 and res["n"] == 8
+    assert 0.0 <= res["SR"] <= 1.0 and res["n"] == 8
 
 
 # ------------------------------------------------------------------ checkpoints
@@ -328,8 +328,8 @@ def test_api_rollouts_match_batched_evaluation(world):
     agent = tiny_agent(items).eval()
     batched = evaluate(agent, items[:12], conn, bank, batch_size=5)
     api = evaluate_api(agent, items[:12], conn, bank)
-    assert batched["steps"] > 1  # the untrained policy moves, so the comparison is not trivial
-    for k in ("success", "nav_error", "steps", "path_length"):
+    assert batched["TL"] > 2  # the untrained policy moves, so the comparison is not trivial
+    for k in ("SR", "NE", "TL", "SPL", "nDTW"):
         assert api[k] == pytest.approx(batched[k], abs=1e-5)
 
 
@@ -360,7 +360,7 @@ def test_visited_flag_marks_the_way_back_and_api_matches_batched(world):
     torch.testing.assert_close(logits("v00"), logits("v11"), rtol=0, atol=0)
     batched = evaluate(agent, items[:12], conn, bank, batch_size=5)
     api = evaluate_api(agent, items[:12], conn, bank)
-    for k in ("success", "nav_error", "steps", "path_length"):
+    for k in ("SR", "NE", "TL", "SPL", "nDTW"):
         assert api[k] == pytest.approx(batched[k], abs=1e-5)
 
 
@@ -376,9 +376,15 @@ def test_feature_dropout_is_training_only_and_env_dropout_shares_one_mask(world)
         assert torch.allclose(out[i], out[i, :1].expand(5, -1))
     agent.eval()
     assert agent._env_mask(3, D, torch.device("cpu")) is None
-    plain = tiny_agent(items, feat_dropout=0.5).eval()
-    x = torch.randn(4, D)
-    torch.testing.assert_close(plain.view_embed(x, torch.zeros(4, 4)), plain.view_embed(x, torch.zeros(4, 4)))
+    # eval mode: feature dropout is off, so the model computes exactly what its twin without dropout does
+    plain = tiny_agent(items, feat_dropout=0.5)
+    twin = tiny_agent(items, feat_dropout=0.0)
+    twin.load_state_dict(plain.state_dict())  # dropout has no weights: the same model but for the rate
+    x, angle = torch.randn(4, D), torch.zeros(4, 4)
+    plain.eval(), twin.eval()
+    torch.testing.assert_close(plain.view_embed(x, angle), twin.view_embed(x, angle), rtol=0, atol=0)
+    plain.train()  # ... and in training it is on (the comparison above can tell)
+    assert not torch.allclose(plain.view_embed(x, angle), twin.view_embed(x, angle))
 
 
 # ------------------------------------------------------------------ label readout

@@ -63,9 +63,9 @@ def test_split_entry_points_train_and_validate_a_tiny_agent(tmp_path: Path):
     assert [e["iter"] for e in summary["log"]] == [2, 4] and np.isfinite(summary["final_loss"])
     assert all(torch.equal(a, b) for a, b in zip(agent.state_dict().values(), again.state_dict().values()))
     eps = rollouts.rollouts(agent, val["val_seen"], conn, bank, batch_size=4)
-    assert len(eps) == 6 and all(ep.env.done for ep in eps)
+    assert len(eps) == 6 and all(r.actions[-1] == "stop" or len(r.actions) == 15 for r in eps)
     metrics = rollouts.evaluate(agent, val["val_seen"], conn, bank, batch_size=4)
-    assert metrics["n"] == 6 and 0.0 <= metrics["success"] <= 1.0
+    assert metrics["n"] == 6 and metrics["SR"] == np.mean([r.metrics["SR"] for r in eps])
 
 
 def test_tokenizer_lives_in_avln_text_and_old_pickles_still_load():

@@ -452,3 +452,38 @@ def test_import_checker_bites(tmp_path):
         assert len(_violations([fake], FORBIDDEN_FOR_MECHANISMS)) == 2
     finally:
         fake.unlink()
+
+
+# ------------------------------------------------------------------ the one feature bank
+
+
+def test_one_bank_replays_exits_and_feeds_training(tmp_path):
+    """A lazy replay bank saved to HDF5 and loaded back replays the same exits; the training accessors
+    read the same features; a training bank (some blocks, no similarities) refuses to replay."""
+    from avln.bank import FeatureBank, extract_features
+    from avln.mechanisms.early_exit import ExitConfig
+
+    torch.manual_seed(0)
+    vit = VisionTransformer(ViTConfig(img_size=32, embed_dim=32, depth=4, num_heads=2))
+    rng = np.random.default_rng(1)
+    panos = {v: rng.integers(0, 256, (NUM_VIEWS, 32, 32, 3), dtype=np.uint8) for v in "ab"}
+    src = SimpleNamespace(panorama=lambda s, v: panos[v])
+    lazy = FeatureBank.lazy(vit, src.panorama).build([("s", "a"), ("s", "b")], progress=False)
+    assert len(lazy) == 2 and ("s", "a") in lazy
+    lazy.save(tmp_path / "replay.h5")
+    loaded = FeatureBank.load(tmp_path / "replay.h5")
+    enc = AdaptivePanoramaEncoder(vit, AdaptiveConfig(exit=ExitConfig(mode="uniform", threshold=0.9)))
+    for v in "ab":
+        online = enc.encode(panos[v], [0, 12])
+        replay = enc.encode(panos[v], [0, 12], bank=loaded.get("s", v))
+        assert np.array_equal(online.layers, replay.layers) and (online.status == ViewStatus.EXITED).any()
+        torch.testing.assert_close(online.features, replay.features, rtol=0, atol=1e-5)
+        np.testing.assert_array_equal(loaded("s", v), lazy("s", v))
+        np.testing.assert_array_equal(loaded.all_layers("s", v), lazy.all_layers("s", v))
+    train = extract_features(vit, src, [("s", "a"), ("s", "b")], layers=(2,), desc="t")
+    assert train.layers == (2, 4) and train.data.dtype == np.float16
+    np.testing.assert_allclose(train("s", "a"), lazy("s", "a"), atol=2e-2)
+    with pytest.raises(ValueError, match="cannot replay exits"):
+        train.get("s", "a")
+    with pytest.raises(KeyError):
+        loaded.get("s", "zzz")

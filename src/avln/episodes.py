@@ -279,39 +279,48 @@ def run_episodes(items: Sequence, task: Task, env: GraphEnv, agent: Agent, obser
         for it in chunk:
             s = task.start(it)
             starts.append(EpisodeStart(**{**s.__dict__, "seed": episode_seed(seed, s.episode_id)}))
-        torch.manual_seed(starts[0].seed)
-        eps = [env.reset(it, s) for it, s in zip(chunk, starts)]
-        for ep in eps:
-            observer.begin(ep)
-        acc = [_Accumulator() for _ in eps]
-        states = agent.start(starts)
-        if len(states) != len(eps):
-            raise ValueError(f"agent.start returned {len(states)} states for {len(eps)} episodes")
-        while True:
-            active = [i for i, ep in enumerate(eps) if not ep.done]
-            if not active:
-                break
-            observations = []
-            for i in active:
-                ep = eps[i]
-                feats, cost = observer.observe(ep)
-                acc[i].add(cost)
-                observations.append(StepObservation(
-                    ep.start.episode_id, ep.start.scan, ep.viewpoint, ep.heading, ep.elevation, ep.decisions,
-                    list(ep.candidates), feats, cost.status, tuple(ep.known), env.visible_objects(ep)))
-            t0 = time.perf_counter()
-            actions = agent.act([states[i] for i in active], observations)
-            dt = (time.perf_counter() - t0) / len(active)
-            if len(actions) != len(active):
-                raise ValueError(f"agent.act returned {len(actions)} actions for {len(active)} observations")
-            for i, a in zip(active, actions):
-                acc[i].agent_seconds += dt
-                env.step(eps[i], as_action(a))
-        for ep, a in zip(eps, acc):
-            observer.end(ep)
-            records.append(a.record(ep, task))
+        with torch.random.fork_rng(devices=[]):  # the caller's RNG (e.g. training's) is left as it was
+            torch.manual_seed(starts[0].seed)
+            records += _run_batch(chunk, starts, task, env, agent, observer)
         bar.update(len(chunk))
     bar.close()
+    return records
+
+
+def _run_batch(chunk: Sequence, starts: Sequence[EpisodeStart], task: Task, env: GraphEnv, agent: Agent,
+               observer: Observer) -> list[EpisodeRecord]:
+    """One batch of episodes, run to the end together."""
+    records: list[EpisodeRecord] = []
+    eps = [env.reset(it, s) for it, s in zip(chunk, starts)]
+    for ep in eps:
+        observer.begin(ep)
+    acc = [_Accumulator() for _ in eps]
+    states = agent.start(starts)
+    if len(states) != len(eps):
+        raise ValueError(f"agent.start returned {len(states)} states for {len(eps)} episodes")
+    while True:
+        active = [i for i, ep in enumerate(eps) if not ep.done]
+        if not active:
+            break
+        observations = []
+        for i in active:
+            ep = eps[i]
+            feats, cost = observer.observe(ep)
+            acc[i].add(cost)
+            observations.append(StepObservation(
+                ep.start.episode_id, ep.start.scan, ep.viewpoint, ep.heading, ep.elevation, ep.decisions,
+                list(ep.candidates), feats, cost.status, tuple(ep.known), env.visible_objects(ep)))
+        t0 = time.perf_counter()
+        actions = agent.act([states[i] for i in active], observations)
+        dt = (time.perf_counter() - t0) / len(active)
+        if len(actions) != len(active):
+            raise ValueError(f"agent.act returned {len(actions)} actions for {len(active)} observations")
+        for i, a in zip(active, actions):
+            acc[i].agent_seconds += dt
+            env.step(eps[i], as_action(a))
+    for ep, a in zip(eps, acc):
+        observer.end(ep)
+        records.append(a.record(ep, task))
     return records
 
 

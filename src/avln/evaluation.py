@@ -202,7 +202,7 @@ class Evaluator:
         if cfg.use_bank and transform is None and isinstance(self.vit, EarlyExitBackbone):
             from .bank import FeatureBank
 
-            self.bank = FeatureBank(self.vit, self.store.panorama, self.bundle.preprocess)
+            self.bank = FeatureBank.lazy(self.vit, self.store.panorama, self.bundle.preprocess)
         self.b16 = _vitb16_cost()
         self.env = GraphEnv(self.connectivity)
         self._panos: dict[tuple[str, str], np.ndarray] = {}

@@ -59,14 +59,25 @@ def episode_metrics(graph: NavGraph, trajectory: Sequence[str], reference: Seque
         shortest = graph.distance(reference[0], midstop) + graph.distance(midstop, goal)
     tl = graph.path_length(trajectory)
     n = ndtw(graph, trajectory, reference, radius)
+    out = success_metrics(ne, min((graph.distance(v, goal) for v in oracle_part), default=math.inf), tl, shortest,
+                          radius)
+    out["SR"] = success
+    out["SPL"] = success * shortest / max(tl, shortest, 1e-9)
+    out.update(nDTW=n, SDTW=success * n)
+    return out
+
+
+def success_metrics(final_distance: float, closest_distance: float, path_length: float, shortest: float,
+                    radius: float = SUCCESS_RADIUS) -> dict[str, float]:
+    """TL, NE, OSR, SR, SPL from distances to the goal: the definitions every harness shares (discrete
+    graphs here, continuous navigation in ``avln.continuous.evaluate``), with one set of key names."""
+    success = float(final_distance <= radius)
     return {
-        "TL": tl,
-        "NE": ne,
-        "OSR": float(any(graph.distance(v, goal) <= radius for v in oracle_part)),
+        "TL": float(path_length),
+        "NE": float(final_distance),
+        "OSR": float(closest_distance <= radius),
         "SR": success,
-        "SPL": success * shortest / max(tl, shortest, 1e-9),
-        "nDTW": n,
-        "SDTW": success * n,
+        "SPL": success * shortest / max(path_length, shortest, 1e-9),
     }
 
 
@@ -75,6 +86,15 @@ PERCENT_METRICS = ("OSR", "SR", "SPL", "nDTW", "SDTW")
 
 
 def aggregate(per_episode: Sequence[dict[str, float]]) -> dict[str, float]:
+    """Mean of each metric over episodes. A non-finite value (an unreachable goal: infinite NE) is left out
+    of its mean and counted under ``<metric>_nonfinite``, so it is never dropped silently."""
     if not per_episode:
         return {}
-    return {k: float(np.mean([e[k] for e in per_episode])) for k in per_episode[0]}
+    out: dict[str, float] = {}
+    for k in per_episode[0]:
+        values = [float(e[k]) for e in per_episode]
+        finite = [v for v in values if math.isfinite(v)]
+        out[k] = float(np.mean(finite)) if finite else math.nan
+        if len(finite) < len(values):
+            out[f"{k}_nonfinite"] = len(values) - len(finite)
+    return out

@@ -10,21 +10,20 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Protocol, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
 from ..geometry import NUM_VIEWS
+from ..interfaces import LabelledPanoramaSource
 
 
 #: class target of views without a label (e.g. room type -1: the view sees no room surface)
 IGNORE = -1
 
 
-class PanoramaSource(Protocol):
-    def panorama(self, scan: str, vp: str) -> np.ndarray: ...  # (36, H, W, 3) uint8
-
-    def labels(self, scan: str, vp: str) -> Mapping[str, Any]: ...
+#: what ViT pretraining reads: panoramas and free per-view labels (the harness's protocol, one definition)
+PanoramaSource = LabelledPanoramaSource
 
 
 def open_store(world_dir: str | Path) -> PanoramaSource:
@@ -106,9 +105,10 @@ class LabelSpec:
 
 
 def _as_view_array(value: Any) -> np.ndarray | None:
+    """``value`` as a per-view numeric array, or None when it is not one (e.g. ragged per-view lists)."""
     try:
         arr = np.asarray(value)
-    except Exception:
+    except ValueError:  # numpy refuses inhomogeneous nesting ("setting an array element with a sequence")
         return None
     if arr.ndim == 0 or arr.shape[0] != NUM_VIEWS or arr.dtype.kind not in "biuf":
         return None

@@ -9,7 +9,6 @@ knows the agent.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -18,12 +17,14 @@ import numpy as np
 
 from ..geometry import Candidate
 from ..graph import NavGraph, load_graph
+from ..metrics import SUCCESS_RADIUS, aggregate
+from ..tasks import TASKS
 
 #: HAMT's step limit for R2R.
 MAX_STEPS = 15
-#: R2R success radius (metres, geodesic).
-SUCCESS_RADIUS = 3.0
 STOP = -1
+#: the R2R task (step limit, success rule, teacher) the training environment shares with the harness
+R2R = TASKS["r2r"]
 
 #: ``features(scan, viewpoint) -> (36, D)`` panorama features (zeros for views not computed).
 FeatureSource = Callable[[str, str], np.ndarray]
@@ -111,31 +112,13 @@ class R2RTask:
 
     def teacher_action(self, obs: Observation) -> int:
         """Index of the candidate that is the next hop of the shortest path to the goal; STOP at the goal."""
-        if obs.viewpoint == self.goal:
-            return STOP
-        nxt = self.graph.shortest_path(obs.viewpoint, self.goal)[1]
-        for i, c in enumerate(obs.candidates):
-            if c.viewpoint == nxt:
-                return i
-        # the next hop is a neighbour no view covers (cannot happen with full-circle views); go closest
-        return int(np.argmin([self.graph.distance(c.viewpoint, self.goal) for c in obs.candidates]))
+        return R2R.teacher_action(self.graph, obs.viewpoint, obs.candidates, self.item)
 
     def metrics(self, trajectory: Sequence[str]) -> dict[str, float]:
-        """Navigation error, success (within 3 m geodesic), oracle success, path length, SPL."""
-        final = trajectory[-1]
-        ne = self.graph.distance(final, self.goal)
-        success = float(ne <= SUCCESS_RADIUS)
-        oracle = float(min(self.graph.distance(v, self.goal) for v in trajectory) <= SUCCESS_RADIUS)
-        length = self.graph.path_length(trajectory)
-        shortest = self.graph.distance(self.item.path[0], self.goal)
-        spl = success * shortest / max(length, shortest, 1e-9)
-        return {"nav_error": ne, "success": success, "oracle_success": oracle, "path_length": length, "spl": spl,
-                "steps": float(len(trajectory) - 1)}
+        """The harness's metrics (:func:`avln.metrics.episode_metrics`: TL, NE, OSR, SR, SPL, nDTW, SDTW)."""
+        return R2R.metrics(self.graph, trajectory, self.item)
 
 
 def summarise(metrics: Sequence[dict[str, float]]) -> dict[str, float]:
-    """Mean of every metric; SR/SPL etc. as fractions."""
-    if not metrics:
-        return {}
-    keys = metrics[0].keys()
-    return {k: float(np.mean([m[k] for m in metrics if not math.isinf(m[k])])) for k in keys} | {"n": len(metrics)}
+    """Mean of every metric (fractions; non-finite values counted, see :func:`avln.metrics.aggregate`)."""
+    return aggregate(metrics) | {"n": len(metrics)}

@@ -16,12 +16,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from ..graph import load_graph
+from ..cli_common import DEFAULT_WORLD
+from ..episodes import FeatureObserver, GraphEnv, mean_metrics, run_episodes
 from ..models.vit import preprocess
+from ..tasks import task_for
 from .checkpoint import load_reference
-from .env import STOP, NavEnv, R2RTask, summarise
+from .adapter import ReferenceAgent
 
 
 class ViTFeatures:
@@ -39,25 +40,17 @@ class ViTFeatures:
 
 
 def evaluate_api(agent, items, connectivity_dir: str | Path, features, desc: str = "eval") -> dict[str, float]:
-    """Greedy episodes through ``agent.start`` / ``agent.act`` (one episode at a time)."""
-    metrics = []
-    for it in tqdm(items, desc=desc, unit="ep", dynamic_ncols=True):
-        task = R2RTask(it, load_graph(connectivity_dir, it.scan))
-        env = NavEnv(connectivity_dir, features)
-        obs = task.reset(env)
-        state = agent.start(it.instruction, it.path[0])
-        while not env.done:
-            a = agent.act(state, obs.features, obs.candidates, obs.heading, obs.elevation)
-            obs = env.step(STOP if a == -1 else a)
-        metrics.append(task.metrics(env.trajectory))
-    return summarise(metrics)
+    """Greedy episodes one at a time (the published tables' batch size) through the harness's loop."""
+    records = run_episodes(list(items), task_for("r2r"), GraphEnv(connectivity_dir), ReferenceAgent(agent),
+                           FeatureObserver(features), batch_size=1, progress=desc)
+    return {**mean_metrics(records), "n": len(records)}
 
 
 def main(argv: list[str] | None = None) -> int:
     from .data import load_items, open_store
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--world", default="worlds/default")
+    p.add_argument("--world", default=DEFAULT_WORLD)
     p.add_argument("--checkpoint", default=None, help="default: the shipped avln/checkpoints/reference.pt")
     p.add_argument("--splits", nargs="+", default=["val_seen", "val_unseen"])
     p.add_argument("--threads", type=int, default=1)

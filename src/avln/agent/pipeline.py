@@ -156,7 +156,7 @@ def run(args: argparse.Namespace, trained_with: str = "avln train agent") -> int
         "features": {"layers": list(bank.layers), "viewpoints": len(bank), "wall_s": round(t_feat, 1)},
         "agent_training": {**summary, "instructions": len(train_items), "r2r_train_instructions": n_r2r},
         "eval_full_features": final,
-        "sr": {s: r["success"] for s, r in final.items()},
+        "sr": {s: r["SR"] for s, r in final.items()},
     }
     _save(out, vit, agent, meta, install=args.install)
     return 0

@@ -231,7 +231,7 @@ def train_loop(items: Sequence, connectivity_dir: str | Path, bank: FeatureBank,
         if rank == 0 and val_sets and ((it + 1) % cfg.eval_every == 0 or it + 1 == total):
             res = {k: evaluate(agent, v, connectivity_dir, val_features or bank) for k, v in val_sets.items()}
             log.append({"iter": it + 1, "loss": smooth, "wall_s": time.time() - t0,
-                        **{f"{k}_sr": r["success"] for k, r in res.items()}})
+                        **{f"{k}_sr": r["SR"] for k, r in res.items()}})
             tqdm.write(json.dumps(log[-1]))
     if group:
         group.check_in_sync(params)

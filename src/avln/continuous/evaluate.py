@@ -21,6 +21,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..cli_common import DEFAULT_WORLD
+from ..graph import DataError
+from ..metrics import success_metrics
 from .agent import DEFAULT_AGENT_CHECKPOINT, ContinuousAgent, Trajectory, load_agent
 from .encoding import CE_LSH_THRESHOLD, METHODS, make_encoder, r152_view_macs
 from .env import load_episodes, open_env
@@ -73,11 +76,8 @@ class _OraclePolicy(torch.nn.Module):
 def episode_metrics(env, traj: Trajectory, shortest: float) -> dict[str, float]:
     pos = np.array(traj.positions)
     tl = float(np.linalg.norm(np.diff(pos, axis=0), axis=1).sum()) if len(pos) > 1 else 0.0
-    ne = env.geodesic_to_goal(pos[-1])
-    osr = min(env.geodesic_to_goal(p) for p in pos) <= SUCCESS_DISTANCE
-    sr = ne <= SUCCESS_DISTANCE
-    spl = float(sr) * shortest / max(tl, shortest, 1e-9)
-    return {"TL": tl, "NE": ne, "OSR": float(osr), "SR": float(sr), "SPL": spl}
+    return success_metrics(env.geodesic_to_goal(pos[-1]), min(env.geodesic_to_goal(p) for p in pos), tl, shortest,
+                           SUCCESS_DISTANCE)
 
 
 def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS, split: str = "val_unseen",
@@ -87,7 +87,7 @@ def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS,
     """Run every method over the split's episodes; returns {'methods': {name: metrics}, ...}."""
     for m in methods:
         if m not in ALL_METHODS:
-            raise ValueError(f"unknown continuous method {m!r}; choose from {ALL_METHODS}")
+            raise DataError(f"unknown continuous method {m!r}; choose from {ALL_METHODS}")
     agent = agent or load_agent()
     episodes = load_episodes(world_dir, split, limit, per_path)
     env = open_env(world_dir, agent.config.view_size)
@@ -138,7 +138,7 @@ def _methods(text) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--world", default="worlds/default")
+    parser.add_argument("--world", default=DEFAULT_WORLD)
     parser.add_argument("--split", default="val_unseen")
     parser.add_argument("--methods", default=",".join(METHODS), help=f"comma list of {', '.join(ALL_METHODS)}")
     parser.add_argument("--limit", type=int, default=None, help="first N episodes only")
@@ -156,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
 
     With the discrete parser, a method list that is not continuous (its default) means all three
     continuous methods, and the discrete LSH default (0.85) means the continuous 0.95."""
-    torch.set_num_threads(getattr(args, "threads", 1))
+    torch.set_num_threads(getattr(args, "threads", None) or 1)  # the discrete parser's default is None
     thr = getattr(args, "lsh_threshold", CE_LSH_THRESHOLD)
     if isinstance(thr, (tuple, list)):
         thr = CE_LSH_THRESHOLD if tuple(thr) == (0.85,) else float(thr[0])
