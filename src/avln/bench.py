@@ -8,6 +8,7 @@ method in one run and interleaved panorama by panorama, so machine noise hits al
 from __future__ import annotations
 
 import json
+import pickle
 import random
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -18,6 +19,7 @@ from tqdm import tqdm
 
 from .compute import ViTCost
 from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder
+from .graph import DataError, MissingDataError
 from .mechanisms.early_exit import ExitConfig
 from .mechanisms.kext import KExtConfig
 from .models.vit import create_model
@@ -99,6 +101,24 @@ def sample_navigable_sets(n: int, seed: int, data_dir: str | None, split: str) -
     return [sorted(rng.sample(range(12, 24), rng.randint(2, 6))) for _ in range(n)]
 
 
+def load_weights(model: torch.nn.Module, path: str) -> None:
+    """Load ``--weights`` (a reference checkpoint, or a plain timm-layout state dict) into ``model``; a missing
+    file, a file that is not a torch checkpoint and weights of another architecture are the user's errors."""
+    if not Path(path).is_file():
+        raise MissingDataError(f"weights not found: {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:
+        raise DataError(f"{path}: not a torch checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:160]})") from exc
+    state = state.get("vit", state) if isinstance(state, dict) else state
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise DataError(f"{path}: expected a state dict of tensors (or a reference checkpoint with 'vit')")
+    try:
+        model.load_state_dict({k: v.float() for k, v in state.items()})
+    except RuntimeError as exc:  # missing / unexpected keys, size mismatches
+        raise DataError(f"{path}: weights do not fit {type(model).__name__}: {' '.join(str(exc).split())[:300]}") from exc
+
+
 def _methods(cfg: BenchConfig) -> dict[str, AdaptiveConfig]:
     return {
         "base": AdaptiveConfig(),
@@ -113,9 +133,7 @@ def run_bench(cfg: BenchConfig, progress: bool = True) -> BenchResult:
     torch.manual_seed(cfg.seed)
     model = create_model(cfg.model)
     if cfg.weights:
-        state = torch.load(cfg.weights, map_location="cpu", weights_only=False)
-        state = state.get("vit", state)  # a reference checkpoint, or a plain timm-layout state dict
-        model.load_state_dict({k: v.float() for k, v in state.items()})
+        load_weights(model, cfg.weights)
     model.eval()
     cost = ViTCost.from_config(model.cfg)
     size = model.cfg.img_size

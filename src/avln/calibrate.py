@@ -31,6 +31,7 @@ from typing import Callable, Iterable, Sequence
 from tqdm import tqdm
 
 from .evaluation import EvalConfig, Evaluator, MethodParams
+from .graph import DataError, MissingDataError
 
 K_VALUES = (1, 2, 3, 4, 5, 6)
 A_VALUES = (0.0, 0.007, 0.009, 0.015, 0.022)
@@ -121,19 +122,19 @@ class CalibrationConfig:
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_sr_drop, (int, float)) and 0.0 <= self.max_sr_drop <= 1.0):
-            raise ValueError(f"max SR drop is a fraction in [0, 1] (0.05 = 5 points), got {self.max_sr_drop!r}")
+            raise DataError(f"max SR drop is a fraction in [0, 1] (0.05 = 5 points), got {self.max_sr_drop!r}")
         if self.limit is not None and self.limit < 1:
-            raise ValueError(f"limit must be a positive number of instructions, got {self.limit}")
+            raise DataError(f"limit must be a positive number of instructions, got {self.limit}")
         if self.search not in SEARCHES:
-            raise ValueError(f"unknown search {self.search!r}; valid: {', '.join(SEARCHES)}")
+            raise DataError(f"unknown search {self.search!r}; valid: {', '.join(SEARCHES)}")
         if not self.k_values or any(k < 1 for k in self.k_values):
-            raise ValueError(f"k values must be >= 1, got {self.k_values}")
+            raise DataError(f"k values must be >= 1, got {self.k_values}")
         if not self.a_values or any(a < 0 for a in self.a_values):
-            raise ValueError(f"A values must be >= 0, got {self.a_values}")
+            raise DataError(f"A values must be >= 0, got {self.a_values}")
         if not self.lsh_values or any(t is not None and not 0 < t <= 1 for t in self.lsh_values):
-            raise ValueError(f"LSH thresholds must be in (0, 1] or off, got {self.lsh_values}")
+            raise DataError(f"LSH thresholds must be in (0, 1] or off, got {self.lsh_values}")
         if self.max_rounds < 1:
-            raise ValueError(f"max_rounds must be >= 1, got {self.max_rounds}")
+            raise DataError(f"max_rounds must be >= 1, got {self.max_rounds}")
 
 
 Measure = Callable[[Setting], dict]
@@ -222,7 +223,7 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
               evaluator: Evaluator | None = None) -> dict:
     """Measure base, search, and return the report dict (``chosen`` is None when nothing fits)."""
     if not Path(cfg.world_dir).is_dir():
-        raise FileNotFoundError(
+        raise MissingDataError(
             f"world {cfg.world_dir} not found: build it with `avln world build --out {cfg.world_dir}`")
     t0 = time.perf_counter()
     ev = evaluator or Evaluator(EvalConfig(cfg.world_dir, split=cfg.split, dataset=cfg.dataset, methods=("base",),

@@ -13,6 +13,11 @@ from .graph import DataError
 COMMAND_MODULES = ("stats", "bench", "world", "train", "eval", "calibrate", "robustness")
 #: ``avln demo`` is registered by the eval module
 
+#: What ``main`` reports as a one-line error with exit status 2: bad input (a missing or malformed file, an
+#: unknown name, a value out of range: :class:`DataError`, which commands raise for everything the user
+#: typed or pointed at) and argparse's own errors. Anything else is a bug and keeps its traceback.
+INPUT_ERRORS = (DataError, argparse.ArgumentError, argparse.ArgumentTypeError)
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="avln", description="Input-adaptive inference for VLN agents.")
@@ -33,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         result = args.func(args)
-    except (DataError, FileNotFoundError, ValueError) as exc:
+    except INPUT_ERRORS as exc:
         print(f"avln: error: {exc}", file=sys.stderr)
         return 2
     return int(result or 0)

@@ -83,7 +83,7 @@ def annotation_path(name: str, split: str, data_dir: str | Path) -> Path:
 
 def _check_name(name: str) -> None:
     if name not in DATASETS:
-        raise ValueError(f"unknown dataset {name!r} (choose from {', '.join(DATASETS)})")
+        raise DataError(f"unknown dataset {name!r} (choose from {', '.join(DATASETS)})")
 
 
 def _read_json_list(path: Path) -> list:

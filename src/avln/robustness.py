@@ -30,6 +30,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.signal import fftconvolve
 
+from .graph import DataError
+
 __all__ = [
     "CORRUPTIONS",
     "DENOISERS",
@@ -101,7 +103,7 @@ def _check_severity(severity: Any) -> int:
     if isinstance(severity, (bool, np.bool_)) or not isinstance(severity, (int, np.integer)) or not (
         SEVERITIES[0] <= severity <= SEVERITIES[-1]
     ):
-        raise ValueError(f"severity must be an integer in 1..5, got {severity!r}")
+        raise DataError(f"severity must be an integer in 1..5, got {severity!r}")
     return int(severity)
 
 
@@ -109,7 +111,7 @@ def _lookup(name: str) -> "Corruption":
     try:
         return CORRUPTIONS[name]
     except (KeyError, TypeError):
-        raise ValueError(f"unknown corruption {name!r}; valid: {', '.join(CORRUPTIONS)}") from None
+        raise DataError(f"unknown corruption {name!r}; valid: {', '.join(CORRUPTIONS)}") from None
 
 
 # ----------------------------------------------------------------------------- corruptions
@@ -416,7 +418,7 @@ def denoise(images: np.ndarray, method: str = "median5") -> np.ndarray:
     """Denoise raw uint8 view(s) (H,W,3) or (N,H,W,3) before encoding; returns a new array."""
     images = _check_images(images)
     if method not in DENOISERS:
-        raise ValueError(f"unknown denoiser {method!r}; valid: {', '.join(DENOISERS)}")
+        raise DataError(f"unknown denoiser {method!r}; valid: {', '.join(DENOISERS)}")
     batch = images if images.ndim == 4 else images[None]
     out = DENOISERS[method](batch)
     return out if images.ndim == 4 else out[0]
@@ -439,7 +441,7 @@ class CorruptionConfig:
         _check_severity(self.severity)
         _key_int(self.seed, "seed")
         if self.denoise is not None and self.denoise not in DENOISERS:
-            raise ValueError(f"unknown denoiser {self.denoise!r}; valid: {', '.join(DENOISERS)} or None")
+            raise DataError(f"unknown denoiser {self.denoise!r}; valid: {', '.join(DENOISERS)} or None")
 
     @property
     def label(self) -> str:

@@ -28,6 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .evaluation import COMBINATIONS, EvalConfig, Evaluator, ImageTransform, MethodParams
+from .graph import DataError, MissingDataError
 from .robustness import CORRUPTIONS, DENOISERS, SEVERITIES, CorruptionConfig, corruption_figure, denoise
 
 TABLE1_METHODS = ("base", "all")
@@ -61,19 +62,19 @@ class StudyConfig:
 
     def __post_init__(self) -> None:
         if self.severity not in SEVERITIES:
-            raise ValueError(f"severity must be one of {SEVERITIES}, got {self.severity!r}")
+            raise DataError(f"severity must be one of {SEVERITIES}, got {self.severity!r}")
         if self.limit is not None and self.limit < 1:
-            raise ValueError(f"limit must be a positive number of instructions, got {self.limit}")
+            raise DataError(f"limit must be a positive number of instructions, got {self.limit}")
         if self.denoise is not None and self.denoise not in DENOISERS:
-            raise ValueError(f"unknown denoiser {self.denoise!r}; valid: {', '.join(DENOISERS)}")
+            raise DataError(f"unknown denoiser {self.denoise!r}; valid: {', '.join(DENOISERS)}")
         for name in self.corruptions + self.table2_corruptions:
             if name not in CORRUPTIONS:
-                raise ValueError(f"unknown corruption {name!r}; valid: {', '.join(CORRUPTIONS)}")
+                raise DataError(f"unknown corruption {name!r}; valid: {', '.join(CORRUPTIONS)}")
         if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+            raise DataError(f"max_steps must be >= 1, got {self.max_steps}")
         missing = set(self.table2_corruptions) - set(self.corruptions)
         if missing:
-            raise ValueError(f"table-2 corruptions {sorted(missing)} are not among the studied corruptions")
+            raise DataError(f"table-2 corruptions {sorted(missing)} are not among the studied corruptions")
 
 
 @dataclass(frozen=True)
@@ -206,7 +207,7 @@ def run_study(cfg: StudyConfig, progress: bool = True, log: Log = _stderr,
     ``evaluator`` may pass an already-loaded clean Evaluator for the same world/split/limit/checkpoint.
     """
     if not Path(cfg.world_dir).is_dir():
-        raise FileNotFoundError(
+        raise MissingDataError(
             f"world {cfg.world_dir} not found: build it with `avln world build --out {cfg.world_dir}`")
     if evaluator is not None:
         ec = evaluator.cfg

@@ -9,6 +9,7 @@ agent's config and vocabulary, and a ``meta`` dict (training settings, SR number
 from __future__ import annotations
 
 import json
+import pickle
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -17,6 +18,7 @@ from typing import Any, Mapping
 import torch
 from torch import Tensor
 
+from ..graph import DataError, MissingDataError
 from ..models.vit import VisionTransformer, ViTConfig, load_timm_state_dict
 from .model import AgentConfig, NavAgent
 from ..text import Tokenizer
@@ -87,10 +89,14 @@ def load_reference(path: str | Path | None = None, map_location: str | torch.dev
     """Load the shipped (or a given) reference checkpoint; both models come back in eval mode, fp32."""
     path = Path(path) if path is not None else default_checkpoint_path()
     if not path.is_file():
-        raise FileNotFoundError(f"reference checkpoint not found: {path} (run `avln train all`)")
-    state = torch.load(path, map_location=map_location, weights_only=True)
-    if state.get("format") != FORMAT_VERSION:
-        raise ValueError(f"{path}: unsupported checkpoint format {state.get('format')!r}")
+        raise MissingDataError(f"reference checkpoint not found: {path} (run `avln train all`)")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:  # not a torch file, truncated, foreign pickle
+        raise DataError(f"{path}: not a reference checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:160]})") from exc
+    if not isinstance(state, dict) or state.get("format") != FORMAT_VERSION:
+        fmt = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise DataError(f"{path}: unsupported checkpoint format {fmt!r}")
     vit = VisionTransformer(ViTConfig(**state["vit_config"]))
     vit.load_state_dict(_float_state(state["vit"]))
     return ReferenceModels(vit.eval(), load_agent_state(state), dict(state.get("meta", {})))

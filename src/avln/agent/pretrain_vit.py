@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm import tqdm
 
+from ..graph import DataError
 from ..models.vit import IMAGENET_MEAN, IMAGENET_STD, VisionTransformer, vit_tiny
 from .data import (IGNORE, LabelSpec, PanoramaSource, check_no_held_out_houses, house_seeds, infer_label_specs,
                    label_targets, load_items, open_store, scan_viewpoints)
@@ -273,7 +274,7 @@ def pretrain(store: PanoramaSource, vps: Sequence[tuple[str, str]], cfg: Pretrai
         specs = [replace(s, size=max(s.size, n_rooms)) if s.name == "room" and s.kind == "class" else s
                  for s in specs]
     if not specs:
-        raise ValueError("the panorama store gives no per-view numeric labels to pretrain on")
+        raise DataError("the panorama store gives no per-view numeric labels to pretrain on")
     if cfg.dense:
         if hasattr(store, "dense_labels") and store.dense_labels(*vps[0]):
             specs = [*specs, *(LabelSpec(name, "dense", size) for name, size in store.dense_sizes.items())]

@@ -31,18 +31,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def study_config(args: argparse.Namespace):
-    """StudyConfig from parsed arguments; raises ValueError (exit 2) for values out of range."""
+    """StudyConfig from parsed arguments; raises DataError (exit 2) for values out of range."""
     from ..evaluation import MethodParams
+    from ..graph import DataError
     from ..robustness_study import StudyConfig
 
     overrides = {k: v for k, v in (("k", args.k), ("aggressiveness", args.aggressiveness),
                                    ("lsh_threshold", args.lsh_threshold)) if v is not None}
     if overrides.get("k", 1) < 1:
-        raise ValueError(f"--k must be >= 1, got {args.k}")
+        raise DataError(f"--k must be >= 1, got {args.k}")
     if not 0.0 <= overrides.get("lsh_threshold", 0.5) <= 1.0:
-        raise ValueError(f"--lsh-threshold must be in [0, 1], got {args.lsh_threshold}")
+        raise DataError(f"--lsh-threshold must be in [0, 1], got {args.lsh_threshold}")
     if overrides.get("aggressiveness", 0.0) < 0:
-        raise ValueError(f"--aggressiveness must be >= 0, got {args.aggressiveness}")
+        raise DataError(f"--aggressiveness must be >= 0, got {args.aggressiveness}")
     return StudyConfig(world_dir=args.world, severity=args.severity, split=args.split, limit=args.limit,
                        denoise=args.denoise, checkpoint=args.checkpoint, seed=args.seed,
                        params=MethodParams(**overrides), max_steps=args.max_steps)

@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from ..models.resnet import ResNet
 from ..models.vit import preprocess
+from .env import world_json
 
 
 @dataclass(frozen=True)
@@ -49,7 +50,7 @@ def load_views(world_dir: str | Path, scans: list[str], size: tuple[int, int]):
 
 def pretrain_cnn(cnn: ResNet, world_dir: str | Path, size: tuple[int, int], cfg: CNNPretrainConfig = CNNPretrainConfig(),
                  progress: bool = True) -> dict:
-    meta = json.loads((Path(world_dir) / "world.json").read_text())
+    meta = json.loads(world_json(world_dir).read_text())
     ims, rooms, objs, depth = load_views(world_dir, list(meta["splits"]["train"]), size)
     n_rooms, n_objs = len(meta["room_types"]), objs.shape[1]
     heads = nn.Linear(cnn.feature_dim, n_rooms + n_objs + 1)

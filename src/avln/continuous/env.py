@@ -17,7 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from ..geometry import view_elevation, view_heading
-from ..graph import DataError
+from ..graph import DataError, MissingDataError
 
 try:
     from ..world.continuous import Action, ContinuousConfig, ContinuousEnv, Pose
@@ -51,6 +51,14 @@ class Episode:
     @property
     def goal(self) -> str:
         return self.path[-1]
+
+
+def world_json(world_dir: str | Path) -> Path:
+    """``DIR/world.json``, the built world's metadata; a missing one is the user's error (wrong ``--world``)."""
+    path = Path(world_dir) / "world.json"
+    if not path.is_file():
+        raise MissingDataError(f"{path} not found: {world_dir} is not an embedded world (`avln world build`)")
+    return path
 
 
 def load_episodes(world_dir: str | Path, split: str, limit: int | None = None, per_path: int | None = None) -> list[Episode]:

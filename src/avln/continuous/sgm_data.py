@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..geometry import wrap_angle
-from .env import WorldEnv, open_env
+from .env import WorldEnv, open_env, world_json
 from .occupancy import DEFAULT_GRID, RadialGrid, occupancy_grid
 
 
@@ -31,7 +31,7 @@ class SGMSamples:
 
 
 def split_scans(world_dir: str | Path, split: str) -> list[str]:
-    meta = json.loads((Path(world_dir) / "world.json").read_text())
+    meta = json.loads(world_json(world_dir).read_text())
     return list(meta["splits"][split])
 
 

@@ -9,6 +9,7 @@ from typing import Iterable, Literal
 import numpy as np
 
 from ..geometry import NUM_ELEVATIONS, NUM_HEADINGS, NUM_VIEWS, view_mask
+from ..graph import DataError
 
 KextMode = Literal["index", "angular"]
 
@@ -31,7 +32,7 @@ def kext_keep(navigable: Iterable[int], k: int, mode: KextMode = "index", neighb
     Navigable views are always kept; k = 0 keeps exactly the navigable views.
     """
     if k < 0:
-        raise ValueError(f"k must be >= 0, got {k}")
+        raise DataError(f"k must be >= 0, got {k}")
     nav = view_mask(navigable)
     keep = nav.copy()
     idx = np.flatnonzero(nav)
@@ -46,7 +47,7 @@ def kext_keep(navigable: Iterable[int], k: int, mode: KextMode = "index", neighb
                 for d in range(-min(k, NUM_HEADINGS // 2), min(k, NUM_HEADINGS // 2) + 1):
                     keep[r * NUM_HEADINGS + (step + d) % NUM_HEADINGS] = True
     else:
-        raise ValueError(f"unknown k-extension mode {mode!r} (use 'index' or 'angular')")
+        raise DataError(f"unknown k-extension mode {mode!r} (use 'index' or 'angular')")
     return keep
 
 

@@ -12,11 +12,13 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 import torch
 from torch import Tensor
+
+from ..graph import DataError
 
 Metric = Literal["cosine", "ssim", "vit1"]
 #: metrics whose probe vectors the encoder computes (the cache cannot make them from pixels)
@@ -32,6 +34,10 @@ class LSHConfig:
     #: similarity used for the check: cosine of raw RGB vectors, global SSIM of grey images, or cosine of
     #: first-layer ViT activations (``vit1``: the encoder computes those probes and pays their MACs)
     metric: Metric = "cosine"
+
+    def __post_init__(self) -> None:
+        if self.metric not in get_args(Metric):  # user input (``avln eval --lsh-metric``): refuse it up front
+            raise DataError(f"unknown LSH similarity metric {self.metric!r}; choose from {', '.join(get_args(Metric))}")
 
 
 @dataclass

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..graph import DataError
 from .furniture import COLOURS, OBJECT_CATEGORIES, ROOM_TYPES
 
 PRESETS: dict[str, dict] = {
@@ -52,17 +53,22 @@ class WorldConfig:
     val_unseen_paths: int = 14  # per held-out house
     workers: int = field(default_factory=lambda: min(2, os.cpu_count() or 1))
 
+    def __post_init__(self) -> None:
+        for name in ("image_size", "label_size", "workers"):
+            if getattr(self, name) < 1:  # ``avln world build --image-size / --workers``
+                raise DataError(f"{name} must be >= 1, got {getattr(self, name)}")
+
     @staticmethod
     def from_preset(name: str, **overrides) -> "WorldConfig":
         if name not in PRESETS:
-            raise ValueError(f"unknown world preset {name!r} (choose from {', '.join(PRESETS)})")
+            raise DataError(f"unknown world preset {name!r} (choose from {', '.join(PRESETS)})")
         values = {**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}}
         return WorldConfig(preset=name, **values)
 
     def with_houses(self, n: int) -> "WorldConfig":
         """Split ``n`` houses into train / held-out like the preset does (a quarter held out, at least one)."""
         if n < 2:
-            raise ValueError("a world needs at least 2 houses (train and val_unseen)")
+            raise DataError("a world needs at least 2 houses (train and val_unseen)")
         unseen = max(1, round(n / 4))
         return replace(self, train_houses=n - unseen, val_unseen_houses=unseen)
 

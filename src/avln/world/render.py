@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import CAMERA_VFOV, NUM_VIEWS, view_elevation, view_heading
+from ..graph import DataError
 from .furniture import COLOURS, OBJECT_CATEGORIES, ROOM_TYPES
 from .house import House
 from .mjcf import house_mjcf
@@ -141,7 +142,7 @@ class Scene:
         if mode not in ("rgb", "depth", "seg"):
             raise ValueError(f"unknown render mode {mode!r} (rgb, depth or seg)")
         if not (0 < size[0] <= self.model.vis.global_.offheight and 0 < size[1] <= self.model.vis.global_.offwidth):
-            raise ValueError(f"image size {size} outside 1..{self.model.vis.global_.offheight} x "
+            raise DataError(f"image size {size} outside 1..{self.model.vis.global_.offheight} x "
                              f"1..{self.model.vis.global_.offwidth} (raise Scene(offscreen=...))")
         r = self._renderer(size[0], size[1], mode)
         self._place(position, heading, elevation)
