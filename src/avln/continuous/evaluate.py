@@ -24,7 +24,6 @@ from tqdm import tqdm
 from ..cli_common import DEFAULT_WORLD
 from ..graph import DataError
 from ..metrics import success_metrics
-from ..graph import DataError
 from .agent import DEFAULT_AGENT_CHECKPOINT, ContinuousAgent, Trajectory, load_agent
 from .encoding import CE_LSH_THRESHOLD, METHODS, make_encoder, r152_view_macs
 from .env import load_episodes, open_env
