@@ -106,3 +106,39 @@ def test_cache_rejects_bad_images_and_metrics():
     probe = cache.probe_for(flat[0], (16, 16, 3))
     assert probe.numel() == 256
     assert cache.similarity(probe, probe) == pytest.approx(1.0)
+
+
+def _ssim_reference(a: np.ndarray, b: np.ndarray) -> float:
+    """Global SSIM (one window over the whole image) of two RGB uint8 images, slowly, in float64: grey =
+    mean of R, G, B; population (co)variances; C1 = (0.01 L)^2, C2 = (0.03 L)^2 with L = 255."""
+    ga = [sum(float(c) for c in px) / 3 for row in a for px in row]
+    gb = [sum(float(c) for c in px) / 3 for row in b for px in row]
+    n = len(ga)
+    ma, mb = sum(ga) / n, sum(gb) / n
+    va = sum((x - ma) ** 2 for x in ga) / n
+    vb = sum((y - mb) ** 2 for y in gb) / n
+    cov = sum((x - ma) * (y - mb) for x, y in zip(ga, gb)) / n
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+    return (2 * ma * mb + c1) * (2 * cov + c2) / ((ma**2 + mb**2 + c1) * (va + vb + c2))
+
+
+def test_ssim_similarity_matches_a_reference_implementation():
+    cache = LSHCache(LSHConfig(metric="ssim"))
+    rng = np.random.default_rng(7)
+    a = _img(1)[0]
+    noisy = np.clip(a.astype(int) + rng.integers(-40, 41, a.shape), 0, 255).astype(np.uint8)  # correlated
+    channels = a[..., ::-1].copy()  # same pixels, R and B swapped: the grey image is the same
+    brighter = np.clip(a.astype(int) + 30, 0, 255).astype(np.uint8)
+    other = _img(2)[0]
+
+    def ours(x, y):
+        _, flat = cache.keys_for(np.stack([x, y]))
+        return cache.similarity(cache.probe_for(flat[0], x.shape), cache.probe_for(flat[1], y.shape))
+
+    for b in (noisy, brighter, other):
+        ref = _ssim_reference(a, b)
+        assert ours(a, b) == pytest.approx(ref, rel=1e-5, abs=1e-6)
+        assert ours(b, a) == pytest.approx(ref, rel=1e-5, abs=1e-6)  # symmetric
+    assert 0.3 < ours(a, noisy) < 0.99 and abs(ours(a, other)) < 0.2  # the pairs are really different
+    assert ours(a, channels) == pytest.approx(1.0)  # SSIM of grey images
+    assert _ssim_reference(a, brighter) < 1.0 and ours(a, brighter) < 0.999  # a brightness shift is not identity
