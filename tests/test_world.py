@@ -305,7 +305,12 @@ def test_render_panorama_headless(scene):
         up = scene.render((*room.centre, 1.5), view_heading(24 + k), view_elevation(24 + k), (40, 40), "seg")
         down = scene.render((*room.centre, 1.5), view_heading(k), view_elevation(k), (40, 40), "seg")
         assert name(up[0, 20]).endswith("ceiling")
-        assert name(down[39, 20]).endswith("floor") or scene.geom_object[down[39, 20]] >= 0
+        # the bottom row looks 60 degrees down from 1.5 m (the floor 0.9 m ahead), the top row straight
+        # ahead: the one is mostly floor, the other shows none (furniture may cover a few bottom pixels)
+        bottom, top = [name(g) for g in down[39]], [name(g) for g in down[0]]
+        assert sum(n.endswith("floor") for n in bottom) > len(bottom) / 2, bottom
+        assert not any(n.endswith(("floor", "ceiling")) for n in top), top
+        assert not any(n.endswith("ceiling") for n in bottom) and not any(n.endswith("floor") for n in (name(g) for g in up[0]))
 
 
 # ------------------------------------------------------------------------------------------ store
@@ -401,8 +406,9 @@ def test_world_json_and_config_errors(world):
 # ------------------------------------------------------------------------------------------ CLI
 
 
-def test_cli_show_and_map(world, tmp_path, capsys):
+def test_cli_show_and_map(world, tmp_path, capsys, monkeypatch):
     import matplotlib.image as mpimg
+    import matplotlib.pyplot as plt
 
     vp = load_graph(world / "connectivity", "house00").viewpoints
     first = next(iter(vp))
@@ -411,9 +417,34 @@ def test_cli_show_and_map(world, tmp_path, capsys):
     img = mpimg.imread(tmp_path / "p.png")
     assert img.shape[0] == 3 * 32 + 4 and img.shape[1] == 12 * 32 + 22
     pid = json.loads((world / "r2r" / "R2R_train.json").read_text())[0]
+    figures = []  # the map's figure, kept for inspection instead of closed
+    monkeypatch.setattr(plt, "close", lambda fig=None: figures.append(fig))
     assert cli_main(["world", "map", str(world), "--scan", pid["scan"], "--path-id", str(pid["path_id"]),
                      "--out", str(tmp_path / "m.png")]) == 0
+    monkeypatch.undo()
     assert (tmp_path / "m.png").stat().st_size > 5000
+    # what the map shows: the house's rooms, every graph edge, every viewpoint, the path from start to goal
+    (fig,) = figures
+    (ax,) = fig.axes
+    graph = load_graph(world / "connectivity", pid["scan"])
+    house = load_house(world / "houses" / f"{pid['scan']}.json")
+    xy = {v: graph.position(v)[:2] for v in graph.viewpoints}
+    edges = {frozenset(map(tuple, np.round(l.get_xydata(), 6))) for l in ax.lines if l.get_color() == "#3a7bd5"}
+    assert edges == {frozenset({tuple(np.round(xy[a], 6)), tuple(np.round(xy[b], 6))})
+                     for a in graph.viewpoints for b in graph.neighbours(a) if a < b}
+    (route,) = [l for l in ax.lines if l.get_color() == "#e02020"]
+    np.testing.assert_allclose(route.get_xydata(), [xy[v] for v in pid["path"]])
+    points, start, goal = ax.collections
+    assert {tuple(np.round(p, 6)) for p in points.get_offsets()} == {tuple(np.round(p, 6)) for p in xy.values()}
+    np.testing.assert_allclose(start.get_offsets(), [xy[pid["path"][0]]])
+    np.testing.assert_allclose(goal.get_offsets(), [xy[pid["path"][-1]]])
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["start", "goal"]
+    x0, y0, x1, y1 = house.bounds
+    assert ax.get_xlim() == pytest.approx((x0 - 0.3, x1 + 0.3)) and ax.get_ylim() == pytest.approx((y0 - 0.3, y1 + 0.3))
+    room_labels = [t.get_text().split("\n")[0] for t in ax.texts if "\n" in t.get_text()]
+    assert sorted(room_labels) == sorted(r.type for r in house.rooms)
+    assert ax.get_title().startswith(f"{pid['scan']} path {pid['path_id']}: {pid['instructions'][0][:40]}")
+    plt.close(fig)
     assert cli_main(["world", "show", str(world), "--scan", "nohouse", "--viewpoint", first,
                      "--out", str(tmp_path / "x.png")]) == 2
     assert cli_main(["world", "map", str(world), "--scan", "house00", "--path-id", "99999",
