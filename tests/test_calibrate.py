@@ -153,7 +153,10 @@ def test_cli_defaults_are_the_module_search_space():
 # ----------------------------------------------------------------------------- on a tiny world
 
 LIMIT = 6  # instructions come three per path: six give two paths
-SPACE = dict(k_values=(1, 2, 4), a_values=(0.0, 0.009, 0.022), lsh_values=(None, 0.8, 0.9))
+#: k = 35 keeps all 36 views around any navigable view, and with A = 0 and the cache off that setting
+#: encodes exactly what base does: its SR is base's, so every budget has a setting within it
+BASE_K = 35
+SPACE = dict(k_values=(1, 2, 4, BASE_K), a_values=(0.0, 0.009, 0.022), lsh_values=(None, 0.8, 0.9))
 
 
 @pytest.fixture(scope="module")
@@ -192,17 +195,16 @@ def test_calibrate_on_a_world_respects_the_budget(world, checkpoint, evaluator, 
         assert r["within_budget"] == ((base_sr - r["SR"]) / 100 <= max_drop + 1e-9)
     ok = [r for r in recs if r["within_budget"]]
     ch = report["chosen"]
-    if ch is None:
-        assert not ok
-    else:
-        assert ch["within_budget"] and ch["GMACs"] == min(r["GMACs"] for r in ok)
+    as_base = next(r for r in recs if r["label"] == f"k={BASE_K},A=0,lsh=off")  # where the descent starts
+    assert (as_base["SR"], as_base["GMACs"]) == (base_sr, pytest.approx(report["base"]["GMACs"]))
+    assert ch is not None and ok  # so the checks below always run
+    assert ch["within_budget"] and ch["GMACs"] == min(r["GMACs"] for r in ok)
     grid = calibrate(CalibrationConfig(search="grid", **kw), progress=False, log=lambda m: None, evaluator=evaluator)
-    assert grid["search"]["runs"] == 27 > report["search"]["runs"]
+    assert grid["search"]["runs"] == 4 * 3 * 3 > report["search"]["runs"]
     by_label = {r["label"]: r for r in grid["records"]}
     for r in recs:  # bank replay is deterministic: the same setting measures the same in both searches
         assert (r["SR"], r["GMACs"]) == (by_label[r["label"]]["SR"], by_label[r["label"]]["GMACs"])
-    if ch is not None:  # the full grid can only do as well or better
-        assert grid["chosen"]["GMACs"] <= ch["GMACs"]
+    assert grid["chosen"]["GMACs"] <= ch["GMACs"]  # the full grid can only do as well or better
 
 
 def test_cli_end_to_end_and_reproducible_with_avln_eval(world, checkpoint, tmp_path, capsys):
@@ -210,14 +212,12 @@ def test_cli_end_to_end_and_reproducible_with_avln_eval(world, checkpoint, tmp_p
 
     out = tmp_path / "cal.json"
     rc = main(["calibrate", "--world", str(world), "--checkpoint", str(checkpoint), "--limit", str(LIMIT),
-               "--max-sr-drop", "0.05", "--k-values", "1,4", "--a-values", "0,0.022", "--lsh-values", "off,0.9",
+               "--max-sr-drop", "0.05", "--k-values", f"1,4,{BASE_K}", "--a-values", "0,0.022", "--lsh-values", "off,0.9",
                "--json", str(out), "--no-progress"])
     report = json.loads(out.read_text())
-    assert rc == (0 if report["chosen"] else 1)
+    assert report["chosen"] is not None and rc == 0  # k=35 (= base) is always within budget
     assert out.with_suffix(".md").is_file() and out.with_suffix(".png").stat().st_size > 10_000
     assert report["budget"] == {"max_sr_drop": 0.05, "relative": False, "min_SR": report["base"]["SR"] - 5.0}
-    if report["chosen"] is None:
-        return
     ch = report["chosen"]
     assert capsys.readouterr().out.strip().endswith(ch["eval_command"])
     ev_out = tmp_path / "eval.json"
