@@ -17,7 +17,10 @@ from avln.evaluation import COMBINATIONS, EvalConfig, Evaluator, MethodParams, m
 from avln.tasks import task_for
 from avln.robustness import CORRUPTIONS, CorruptionConfig
 from tiny_setup import build_tiny_world, untrained_checkpoint
+from avln.compute import ViTCost
+from avln.geometry import NUM_VIEWS
 from avln.robustness_study import (
+    _add_relative_metrics,
     Condition,
     MeasuredTransform,
     StudyConfig,
@@ -156,16 +159,34 @@ def test_study_numbers_are_the_harness_numbers_for_those_images(study, proto):
     assert got["cache"]["lookups"] == expect["cache"]["lookups"] > 0 and got["hit_rate"] == expect["cache"]["hit_rate"]
 
 
-def test_study_tables_and_relative_metrics(study, tmp_path):
+def test_relative_metrics_pair_each_row_with_its_base_and_its_clean_run():
+    """Reduction vs base under the *same* condition, SR change vs the *same method* on clean images."""
+    rows = [dict(condition="clean", method="base", SR=50.0, GMACs=10.0),
+            dict(condition="clean", method="all", SR=40.0, GMACs=2.5),
+            dict(condition="blur", method="base", SR=30.0, GMACs=12.0),
+            dict(condition="blur", method="all", SR=25.0, GMACs=4.0),
+            dict(condition="blur", method="kext", SR=20.0, GMACs=6.0)]  # no clean kext run
+    _add_relative_metrics(rows)
+    got = {(r["condition"], r["method"]): (r["GMACs_reduction"], r["SR_delta_vs_clean"]) for r in rows}
+    assert got == {("clean", "base"): (1.0, 0.0), ("clean", "all"): (4.0, 0.0), ("blur", "base"): (1.0, -20.0),
+                   ("blur", "all"): (3.0, -15.0), ("blur", "kext"): (2.0, None)}
+
+
+def test_study_tables_and_relative_metrics(study, proto, tmp_path):
     cfg, report = study
     by = {(r["condition"], r["method"]): r for r in report["results"]}
     for table in report["tables"].values():
         for cond, method in table["rows"]:
             assert (cond, method) in by
+    view = ViTCost.from_config(proto.vit.cfg).full_view_macs("paper")
     for (cond, method), r in by.items():
         base = by[(cond, "base")]
-        assert r["GMACs_reduction"] == pytest.approx(base["GMACs"] / r["GMACs"])
-        assert r["SR_delta_vs_clean"] == pytest.approx(r["SR"] - by[("clean", method)]["SR"])
+        # base encodes all 36 views of every panorama in full: its GMACs follow from the panorama count alone
+        base_gmacs = base["panoramas_per_trajectory"] * NUM_VIEWS * view / 1e9
+        assert base["GMACs"] == pytest.approx(base_gmacs, rel=1e-9)
+        assert r["GMACs_reduction"] == pytest.approx(base_gmacs / r["GMACs"], rel=1e-9)
+        if cond == "clean":
+            assert r["SR_delta_vs_clean"] == 0.0
         assert (r["hit_rate"] is not None) == ("lsh" in method or method == "all")
         if "kext" in method or method == "all":  # masks views: never more compute per panorama than base
             per = r["GMACs"] / r["panoramas_per_trajectory"]
