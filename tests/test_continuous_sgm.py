@@ -115,7 +115,13 @@ def test_image_branch():
         m(torch.rand(1, 4, 24, 48))
 
 
-geomloss = pytest.importorskip("geomloss")
+try:  # the Sinkhorn loss needs geomloss (optional extra 'sgm'); only the tests that use it skip without it
+    import geomloss  # noqa: F401
+
+    HAVE_GEOMLOSS = True
+except ImportError:
+    HAVE_GEOMLOSS = False
+needs_geomloss = pytest.mark.skipif(not HAVE_GEOMLOSS, reason="geomloss not installed (pip install 'avln[sgm]')")
 
 
 def _one_hot(cells_list, eps=1e-12):
@@ -125,6 +131,7 @@ def _one_hot(cells_list, eps=1e-12):
     return q / q.sum(1, keepdim=True)
 
 
+@needs_geomloss
 def test_sinkhorn_zero_at_target_and_positive_elsewhere():
     from avln.continuous.loss import SinkhornConfig, SinkhornDivergence
 
@@ -139,6 +146,7 @@ def test_sinkhorn_zero_at_target_and_positive_elsewhere():
     assert SinkhornDivergence()(_one_hot(far), [[5 * 48 + 24]]).item() == pytest.approx(1.0, abs=0.1)
 
 
+@needs_geomloss
 def test_sinkhorn_matches_geomloss_debiased_and_pads_exactly():
     from geomloss import SamplesLoss
 
@@ -158,6 +166,7 @@ def test_sinkhorn_matches_geomloss_debiased_and_pads_exactly():
     assert alone.item() == pytest.approx(ours[1].item(), abs=1e-4)
 
 
+@needs_geomloss
 def test_sinkhorn_loss_decreases_when_optimised():
     from avln.continuous.loss import SinkhornConfig, SinkhornDivergence
 
@@ -228,6 +237,7 @@ def test_grid_custom_resolution():
     assert g.max_range == pytest.approx(4.8) and g.cell_xy().shape == (288, 2)
 
 
+@needs_geomloss
 def test_training_lowers_the_loss_on_a_fixed_toy_task():
     """Subgoals sit 1 m beyond the free gap of a ring of walls: the SGM must learn to read the scan."""
     from avln.continuous.sgm_data import SGMSamples
