@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import os
 
 import numpy as np
 import pytest
@@ -64,10 +65,32 @@ def test_encode_panorama_fills_unrendered_views_with_black(backbone):
     assert torch.allclose(res.features[14], ref.features[14], atol=1e-6)
 
 
+def _resnet152_macs_by_hand(h: int, w: int) -> int:
+    """Conv MACs of torchvision's ResNet-152 (v1.5: stride on the 3x3 conv) without its fc, counted from
+    the architecture: 7x7/2 stem, 3x3/2 max-pool, bottleneck stages of 3, 8, 36, 3 blocks, widths 64..512."""
+    def out(size, k, s, p):
+        return (size + 2 * p - k) // s + 1
+
+    h, w = out(h, 7, 2, 3), out(w, 7, 2, 3)
+    macs = 64 * h * w * 3 * 7 * 7
+    h, w = out(h, 3, 2, 1), out(w, 3, 2, 1)  # max-pool: no MACs
+    cin = 64
+    for width, blocks, stride in ((64, 3, 1), (128, 8, 2), (256, 36, 2), (512, 3, 2)):
+        for b in range(blocks):
+            s = stride if b == 0 else 1
+            ho, wo = out(h, 3, s, 1), out(w, 3, s, 1)
+            macs += width * h * w * cin  # 1x1 reduce
+            macs += width * ho * wo * width * 9  # 3x3
+            macs += 4 * width * ho * wo * width  # 1x1 expand
+            if b == 0:
+                macs += 4 * width * ho * wo * cin  # 1x1 projection shortcut
+            cin, h, w = 4 * width, ho, wo
+    return macs
+
+
 def test_r152_equivalent_cost():
     assert r152_view_macs() / 1e9 == pytest.approx(70.479, abs=1e-3)
-    # the paper's base: 18074 GMACs = about 7.1 decisions of 36 views at this cost
-    assert 18074e9 / (36 * r152_view_macs()) == pytest.approx(7.12, abs=0.01)
+    assert r152_view_macs() == _resnet152_macs_by_hand(480, 640)  # exactly, one 480x640 view
 
 
 def test_policy_masks_missing_candidates_and_carries_state():
@@ -82,19 +105,31 @@ def test_policy_masks_missing_candidates_and_carries_state():
 
 
 # ----------------------------------------------------------------------------------------- on a world
-continuous = pytest.importorskip("avln.world.continuous", reason="continuous world not in this build")
+def need_rendering() -> None:
+    """Skip (only) when this machine cannot render: MuJoCo is not installed, or it has no OpenGL backend
+    (no EGL / OSMesa). Probed on an empty model, so nothing but the GL context can fail here."""
+    try:
+        import avln.world.continuous  # noqa: F401  (imports MuJoCo, after choosing its GL backend)
+    except ModuleNotFoundError as exc:
+        if exc.name != "mujoco":
+            raise
+        pytest.skip("MuJoCo is not installed")
+    import mujoco
+
+    try:
+        mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8).close()
+    except (ImportError, RuntimeError, mujoco.FatalError) as exc:  # the GL backend's library or context
+        pytest.skip(f"no OpenGL rendering here (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): {exc}")
 
 
 @pytest.fixture(scope="module")
 def tiny_world(tmp_path_factory):
+    need_rendering()
     from avln.world.build import WorldConfig, build_world
 
     out = tmp_path_factory.mktemp("ce_world")
     cfg = dataclasses.replace(WorldConfig.from_preset("tiny", workers=1), train_paths=2, val_seen_paths=1, val_unseen_paths=2)
-    try:
-        build_world(cfg, out, progress=False)
-    except Exception as exc:  # no GL on this machine
-        pytest.skip(f"cannot build a world here: {exc!r}")
+    build_world(cfg, out, progress=False)  # where rendering works, a failed build is a failure
     return out
 
 
@@ -122,8 +157,17 @@ def test_controller_reaches_a_neighbouring_viewpoint(tiny_world):
     env.reset(ep)
     target = env.graph.position(ep.path[1])[:2]
     app = go_to(env, target)
-    assert np.linalg.norm(env.position - target) < 0.4 or app.collided
+    # a graph edge is an unobstructed straight line: the controller walks it without touching anything and
+    # ends within its rounding (15-degree turns, 0.25 m steps) of the viewpoint
+    assert not app.collided and np.linalg.norm(env.position - target) < 0.4
     assert app.distance <= np.linalg.norm(target - env.graph.position(ep.path[0])[:2]) + 0.25
+    assert app.positions and np.allclose(app.positions[-1], env.position)
+    # straight out of the house: the first wall stops the approach early, on navigable floor
+    start, away = env.position.copy(), np.array([math.sin(env.heading), math.cos(env.heading)])
+    app = go_to(env, start + 40.0 * away)
+    assert app.collided and app.actions < 60 and app.distance < 15.0 and env.navigable(env.position)
+    # (the blocked step may still slide along the wall, by at most one step)
+    assert np.linalg.norm(env.position - start) <= app.distance + env.config.forward_step + 1e-6
     env.close()
 
 
@@ -133,11 +177,20 @@ def test_episode_end_to_end_and_compute(tiny_world, tiny_agent):
 
     env = open_env(tiny_world, SIZE)
     ep = load_episodes(tiny_world, "val_unseen")[0]
-    trajs = {}
+    trajs, requested, encoders = {}, {}, {}
     for method in ("base", "sgm", "sgm+lsh"):
         enc = make_encoder(method, tiny_agent.backbone)
+        asked = requested[method] = []
+        real_encode = enc.encode
+
+        def spy(images, navigable, bank=None, real_encode=real_encode, asked=asked):
+            asked.append(sorted(set(int(v) for v in navigable)))  # the subgoal views of one decision
+            return real_encode(images, navigable, bank)
+
+        enc.encode = spy
+        encoders[method] = enc
         trajs[method] = t = tiny_agent.run_episode(env, ep, enc)
-        assert 1 <= t.decisions <= 4
+        assert 1 <= t.decisions <= 4 and len(asked) == t.decisions
         assert all(env.navigable(p) for p in t.positions)
     base, sgm, lsh = trajs["base"], trajs["sgm"], trajs["sgm+lsh"]
     assert base.views_encoded == 36 * base.decisions
@@ -146,10 +199,41 @@ def test_episode_end_to_end_and_compute(tiny_world, tiny_agent):
     assert base.decisions == sgm.decisions and np.allclose(base.positions[-1], sgm.positions[-1])
     per_view = tiny_agent.backbone.cost_model().macs_per_view
     assert sgm.macs == sgm.views_encoded * per_view
-    assert lsh.views_encoded + lsh.views_cached >= 1
+    assert sgm.views_encoded == sum(len(v) for v in requested["sgm"]) and sgm.views_cached == 0
+    # sgm+lsh: every subgoal view is looked up in the episode's cache, and the hits really happen here
+    stats = encoders["sgm+lsh"].cache.stats
+    assert lsh.views_encoded + lsh.views_cached == sum(len(v) for v in requested["sgm+lsh"]) == stats.lookups
+    assert lsh.views_cached == stats.hits > 0 and lsh.views_encoded > 0
     env.reset(ep)
     m = episode_metrics(env, sgm, env.geodesic_to_goal())
     assert set(m) == {"TL", "NE", "OSR", "SR", "SPL"} and m["NE"] >= 0 and 0 <= m["SPL"] <= 1
+    env.close()
+
+
+def test_episode_metrics_on_known_trajectories(tiny_world):
+    """Staying at the start and walking the reference path, where NE, SR, OSR, TL and SPL are known."""
+    from avln.continuous.agent import Trajectory
+    from avln.continuous.env import load_episodes, open_env
+    from avln.continuous.evaluate import SUCCESS_DISTANCE, episode_metrics
+
+    env = open_env(tiny_world, SIZE)
+    ep = load_episodes(tiny_world, "val_unseen")[0]
+    env.reset(ep)
+    shortest = env.geodesic_to_goal()
+    assert shortest > SUCCESS_DISTANCE  # so staying put fails and the two cases differ
+    start = env.position.copy()
+    stay = episode_metrics(env, Trajectory(ep.episode_id, [start], 1, 0, True), shortest)
+    assert stay == {"TL": 0.0, "NE": pytest.approx(shortest), "OSR": 0.0, "SR": 0.0, "SPL": 0.0}
+    route = [np.asarray(env.graph.position(v)[:2], np.float64) for v in ep.path]
+    length = sum(math.hypot(*(b - a)) for a, b in zip(route, route[1:]))
+    walk = episode_metrics(env, Trajectory(ep.episode_id, route, len(route), 0, True), shortest)
+    assert walk["TL"] == pytest.approx(length) and walk["NE"] == pytest.approx(0.0, abs=1e-6)
+    assert walk["SR"] == walk["OSR"] == 1.0 and walk["SPL"] == pytest.approx(shortest / max(length, shortest))
+    assert 0.5 < walk["SPL"] <= 1.0
+    # passing by the goal and walking back out: oracle success only
+    back = episode_metrics(env, Trajectory(ep.episode_id, route + route[::-1], 2 * len(route), 0, True), shortest)
+    assert back["OSR"] == 1.0 and back["SR"] == 0.0 and back["SPL"] == 0.0
+    assert back["NE"] == pytest.approx(shortest) and back["TL"] == pytest.approx(2 * length)
     env.close()
 
 
@@ -161,6 +245,21 @@ def test_evaluate_continuous_report(tiny_world, tiny_agent):
     m = rep["methods"]["sgm"]
     for k in ("TL", "NE", "OSR", "SR", "SPL", "GMACs", "GMACs_R152", "views_per_decision"):
         assert k in m
-    assert m["GMACs_R152"] == pytest.approx(m["views_encoded"] * r152_view_macs() / 1e9)
+    # against what the episode did, replayed with a fresh encoder: the views it encoded, priced at the
+    # ResNet-152 cost counted by hand and at our CNN's cost
+    from avln.continuous.env import load_episodes, open_env
+
+    env = open_env(tiny_world, SIZE)
+    enc = make_encoder("sgm", tiny_agent.backbone)
+    counts = []
+    real_encode = enc.encode
+    enc.encode = lambda images, navigable, bank=None: counts.append(len(set(navigable))) or real_encode(images, navigable, bank)
+    traj = tiny_agent.run_episode(env, load_episodes(tiny_world, "val_unseen", limit=1)[0], enc)
+    env.close()
+    views = sum(counts)
+    assert 0 < views <= 5 * traj.decisions and m["decisions"] == traj.decisions == len(counts)
+    assert m["views_encoded"] == views and m["views_per_decision"] == pytest.approx(views / len(counts))
+    assert m["GMACs_R152"] == pytest.approx(views * _resnet152_macs_by_hand(480, 640) / 1e9, rel=1e-12)
+    assert m["GMACs"] == pytest.approx(views * tiny_agent.backbone.cost_model().macs_per_view / 1e9, rel=1e-12)
     with pytest.raises(ValueError):
         evaluate_continuous(tiny_world, ["kext"], agent=tiny_agent)
