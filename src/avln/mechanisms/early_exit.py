@@ -51,8 +51,12 @@ def exit_mask(similarity, threshold, layer, min_layers: int, depth: int):
     one block at a time, ``layer`` an int) and on numpy arrays (the feature-bank replay: ``similarity``
     (N, depth), ``layer`` the (depth,) block numbers) alike, so both paths decide identically.
     """
-    allowed = (layer >= min_layers) & (layer < depth)
-    return (similarity > threshold) & (threshold < NEVER_EXIT) & allowed
+    return (similarity > threshold) & (threshold < NEVER_EXIT) & exit_allowed(layer, min_layers, depth)
+
+
+def exit_allowed(layer, min_layers: int, depth: int):
+    """May any view leave after block ``layer``? (The online pass skips the similarity where it may not.)"""
+    return (layer >= min_layers) & (layer < depth)
 
 
 def view_thresholds(rank: np.ndarray, config: ExitConfig) -> np.ndarray:

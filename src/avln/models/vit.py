@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..mechanisms.early_exit import exit_allowed, exit_mask
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -198,11 +200,11 @@ class EarlyExitMixin:
                 break
             block_rows.append(int(active.numel()))
             nh = start[1] if li == 1 and start is not None else blk(h)
-            if never or li == self.depth or li < min_layers:
+            if never or not exit_allowed(li, min_layers, self.depth):
                 h = nh
                 continue
             sim = F.cosine_similarity(nh.flatten(1), h.flatten(1), dim=1)
-            done = (sim > thr) & (thr < 1.0)
+            done = exit_mask(sim, thr, li, min_layers, self.depth)
             if bool(done.any()):
                 idx = active[done]
                 features[idx] = self.cls_feature(nh[done])
