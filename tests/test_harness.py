@@ -301,6 +301,17 @@ def test_user_agent_with_its_own_backbone_runs_every_method(tiny_world, tmp_path
     assert rows["kext"]["views_per_step"]["masked"] > 0 and rows["kext"]["GMACs"] < rows["base"]["GMACs"]
     assert rows["mue"]["views_per_step"]["exited"] > 0  # the user's own ViT exits early
     assert rows["all"]["cache"]["lookups"] > 0
+    # per-episode records beside the report, and every method paired with base on the same episodes
+    lines = [json.loads(l) for l in out.with_suffix(".episodes.jsonl").read_text().splitlines()]
+    assert len(lines) == 6 * 3 and {l["label"] for l in lines} == set(methods.split(","))
+    by = {m: {l["episode_id"]: l for l in lines if l["label"] == m} for m in methods.split(",")}
+    assert all(set(by[m]) == set(by["base"]) for m in by)
+    assert rows["base"]["paired_vs_base"] is None
+    for m in methods.split(",")[1:]:
+        d = rows[m]["paired_vs_base"]["SR"]
+        expect = 100 * np.mean([by[m][e]["metrics"]["SR"] - by["base"][e]["metrics"]["SR"] for e in by["base"]])
+        assert d["diff"] == pytest.approx(expect) and d["ci_low"] <= d["diff"] <= d["ci_high"]
+        assert rows[m]["SR"] - rows["base"]["SR"] == pytest.approx(expect)
     # the rule: never revisit, at most 3 moves; same trajectories whatever the method (navigable views are
     # always computed in full, and the rule reads only those)
     from avln.evaluation import EvalConfig, Evaluator, MethodParams

@@ -153,6 +153,8 @@ def summarise(logs: Sequence[EpisodeRecord], encoder: AdaptivePanoramaEncoder | 
     out.update(
         episodes=len(logs),
         panoramas_per_trajectory=panos / len(logs),
+        # SR's binomial standard error in points: std (ddof 0) of 0/1 successes = sqrt(p(1-p)), over sqrt(n)
+        SR_se=100.0 * float(np.std([l.metrics["SR"] for l in logs])) / math.sqrt(len(logs)),
         GMACs=float(np.mean([l.macs_paper for l in logs])) / 1e9,
         GMACs_full=float(np.mean([l.macs_full for l in logs])) / 1e9,
         GFLOPs=float(np.mean([l.flops for l in logs])) / 1e9,
@@ -248,7 +250,8 @@ class Evaluator:
     def run(self) -> dict:
         cfg = self.cfg
         runs = expand_runs(cfg.methods, cfg.params, cfg.sweeps)
-        results = []
+        results: list[dict] = []
+        episodes: dict[str, list[dict]] = {}
         bar = tqdm(runs, desc="methods", disable=not self.progress)
         for name, params in bar:
             label = run_label(name, params, cfg.sweeps)
@@ -262,7 +265,12 @@ class Evaluator:
                 summary["online_matches_bank"] = [l.trajectory for l in logs] == [l.trajectory for l in timed_logs]
             results.append({"method": name, "label": label, "params": asdict(params),
                             "config": method_config(name, params).name, **summary})
+            episodes[label] = [episode_row(l) for l in logs]  # rows, JSON-ready
         base = next((r for r in results if r["method"] == "base"), None)
+        if base is not None and len(results) > 1:
+            paired = paired_vs(base["label"], episodes, seed=cfg.seed)
+            for r in results:
+                r["paired_vs_base"] = paired.get(r["label"])
         for r in results:
             if base is not None:
                 r["GMACs_reduction"] = base["GMACs"] / r["GMACs"] if r["GMACs"] else math.inf
@@ -274,7 +282,29 @@ class Evaluator:
             "agent": self.meta,
             "bank": None if self.bank is None else {"entries": len(self.bank)},
             "results": results,
+            "episodes": episodes,
         }
+
+
+def paired_vs(baseline: str, episodes: dict[str, list[EpisodeRecord]], seed: int = 0) -> dict[str, dict]:
+    """Each method against ``baseline`` on the same episodes: SR and SPL differences (percentage points) with
+    a paired bootstrap 95% interval, and McNemar's exact test for SR (``avln.paired``)."""
+    from .paired import compare_methods
+
+    rows = {label: [{"episode_id": r["episode_id"], **r["metrics"]} for r in recs] for label, recs in episodes.items()}
+    out = compare_methods(rows, baseline=baseline, metrics=("SR", "SPL"), seed=seed)
+    return {label: {m: {k: v[k] for k in ("diff", "ci_low", "ci_high", "se", "resolved") if k in v}
+                    | ({"mcnemar_p": v["mcnemar"]["p_exact"], "discordant": v["mcnemar"]["discordant"]}
+                       if "mcnemar" in v else {})
+                    for m, v in res.items()} for label, res in out.items()}
+
+
+def episode_row(record: EpisodeRecord) -> dict:
+    """One episode of one method, as the report's ``.episodes.jsonl`` keeps it (per-step view statuses are
+    summed into ``views``; everything needed to pair methods on the same episodes is kept)."""
+    row = asdict(record)
+    row.pop("view_status")
+    return row
 
 
 def precomputed_observer(features, config: AdaptiveConfig):
@@ -313,6 +343,14 @@ class MaskedFeatureObserver:
         return feats, StepCost(status=status)
 
 
+def paired_cell(d: dict | None) -> str:
+    """``-5.9 [-9.5, -2.4] (p 0.002)``: a paired SR difference in points, its interval, McNemar's p."""
+    if not d or d.get("discordant", 1) == 0 and d["diff"] == 0:
+        return "-" if not d else "0.0 (same episodes)"
+    p = f" (p {d['mcnemar_p']:.3g})" if "mcnemar_p" in d else ""
+    return f"{d['diff']:+.1f} [{d['ci_low']:+.1f}, {d['ci_high']:+.1f}]{p}"
+
+
 def markdown_table(report: dict) -> str:
     cols = [("label", "method", "{}"), ("TL", "TL", "{:.2f}"), ("NE", "NE", "{:.2f}"), ("OSR", "OSR", "{:.1f}"),
             ("SR", "SR", "{:.1f}"), ("SPL", "SPL", "{:.1f}"), ("nDTW", "nDTW", "{:.1f}"), ("SDTW", "SDTW", "{:.1f}"),
@@ -320,46 +358,47 @@ def markdown_table(report: dict) -> str:
             ("GFLOPs", "GFLOPs", "{:.1f}"), ("GMACs_vit_b16_equiv", "B/16-eq. GMACs", "{:.0f}"),
             ("mean_exit_layer", "exit layer", "{:.1f}"), ("hit_rate", "cache hit", "{:.2f}"),
             ("wall_ms_per_step", "ms/step", "{:.1f}"), ("wall_speedup", "wall speedup", "{:.2f}x")]
-    lines = ["| " + " | ".join(c[1] for c in cols) + " | views/step (full/exited/cached/masked) |",
-             "|" + "---|" * (len(cols) + 1)]
+    lines = ["| " + " | ".join(c[1] for c in cols) + " | SR - base [95% CI] (McNemar p) | views/step (full/exited/cached/masked) |",
+             "|" + "---|" * (len(cols) + 2)]
     for r in report["results"]:
         cells = []
         for key, _, fmt in cols:
             v = (r.get("cache") or {}).get("hit_rate") if key == "hit_rate" else r.get(key)
             cells.append("-" if v is None else fmt.format(v))
+        cells.append(paired_cell((r.get("paired_vs_base") or {}).get("SR")))
         vps = r["views_per_step"]
         cells.append("/".join(f"{vps[k]:.1f}" for k in ("full", "exited", "cached", "masked")))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def plot_sr_vs_gmacs(report: dict, out_png: str | Path) -> None:
-    import matplotlib
+def plot_sr_vs_gmacs(report: dict, out_png: str | Path) -> "SRComputePlot":
+    """The report's SR-vs-GMACs figure, drawn by the one plot every report shares
+    (:func:`avln.plots.plot_sr_vs_compute`: 95% intervals, merged labels, Pareto frontier); returns what
+    it drew."""
+    from .plots import plot_sr_vs_compute
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.5, 4.5))
-    for r in report["results"]:
-        ax.scatter(r["GMACs"], r["SR"], s=30)
-        ax.annotate(r["label"], (r["GMACs"], r["SR"]), fontsize=7, xytext=(3, 3), textcoords="offset points")
-    ax.set_xlabel("GMACs per trajectory (paper convention)")
-    ax.set_ylabel("SR (%)")
-    cfg = report["config"]
-    ax.set_title(f"SR vs compute: {cfg['dataset']} {cfg['split']} ({report['results'][0]['episodes']} instr.)")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out_png, dpi=130)
-    plt.close(fig)
+    cfg, rows = report["config"], report["results"]
+    title = f"SR vs compute: {cfg['dataset']} {cfg['split']} ({rows[0]['episodes']} instr.)"
+    return plot_sr_vs_compute(rows, title, out_png)
 
 
 def write_report(report: dict, out_json: str | Path) -> dict[str, Path]:
     """JSON + markdown table + SR-vs-GMACs plot beside it."""
     out_json = Path(out_json)
     out_json.parent.mkdir(parents=True, exist_ok=True)
+    episodes = report.get("episodes")
+    report = {k: v for k, v in report.items() if k != "episodes"}
     out_json.write_text(json.dumps(report, indent=2, default=str))
+    paths: dict[str, Path] = {}
+    if episodes:
+        paths["episodes"] = out_json.with_suffix(".episodes.jsonl")
+        with paths["episodes"].open("w") as f:
+            for label, rows in episodes.items():
+                for row in rows:
+                    f.write(json.dumps({"label": label, **row}, default=str) + "\n")
     md = out_json.with_suffix(".md")
     md.write_text(markdown_table(report) + "\n")
     png = out_json.with_suffix(".png")
     plot_sr_vs_gmacs(report, png)
-    return {"json": out_json, "markdown": md, "plot": png}
+    return {"json": out_json, "markdown": md, "plot": png, **paths}
