@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 
+from ..cli_common import add_world_argument
 from .model import READOUT_MODES
 from .train_config import AgentTrainConfig
 
@@ -53,7 +54,7 @@ def _add_agent_options(parser: argparse.ArgumentParser) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--world", default="worlds/default", help="embedded world directory")
+    add_world_argument(parser, "embedded world directory")
     parser.add_argument("--out", default=DEFAULT_RUN, help="run directory holding vit.pt; features and the "
                         "checkpoint are written here")
     parser.add_argument("--seed", type=int, default=0)
