@@ -1,6 +1,8 @@
 """The evaluation harness on a tiny embedded world with an untrained agent: the bank replays online
 encoding exactly, compute is accounted exactly, reports are written, the CLI runs end to end."""
 
+import dataclasses
+import itertools
 import json
 import math
 import os
@@ -14,8 +16,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from avln.compute import ViTCost
 from avln.encoder import AdaptivePanoramaEncoder, ViewStatus
 from avln.evaluation import (
-    EvalConfig, Evaluator, MethodParams, expand_runs, method_config, method_mechanisms, write_report,
+    EvalConfig, Evaluator, MethodParams, expand_runs, method_config, method_mechanisms, plot_sr_vs_gmacs,
+    summarise, write_report,
 )
+from avln.plots import Z95
+from matplotlib.image import imread
 from avln.graph import NavGraph, Viewpoint
 from avln.metrics import dtw, episode_metrics, ndtw
 from tiny_setup import build_tiny_world, untrained_checkpoint
@@ -94,6 +99,23 @@ def test_vit1_cache_metric_banked_equals_online_and_pays_for_its_probes(evaluato
     torch.testing.assert_close(evaluator.bank.get(scan, vps[0]).probes[:2], by_hand, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("name", ["kext+thresholds", "mue", "all", "kext+lsh"])
+def test_whole_episodes_replayed_from_the_bank_equal_online_episodes(evaluator, name):
+    """Whole episodes, not single panoramas: with exits and cache hits really happening, the bank-replayed
+    run takes the same trajectories with the same per-step view statuses, exit layers and compute."""
+    params = MethodParams(k=2, aggressiveness=0.02, mue_threshold=0.97, lsh_threshold=0.85)
+    banked, bl = evaluator.evaluate(name, params, online=False)
+    online, ol = evaluator.evaluate(name, params, online=True)
+    assert [l.trajectory for l in bl] == [l.trajectory for l in ol]
+    assert [l.view_status for l in bl] == [l.view_status for l in ol]
+    assert [l.exit_layers for l in bl] == [l.exit_layers for l in ol]
+    assert [l.macs_paper for l in bl] == [l.macs_paper for l in ol] and banked["GMACs"] == online["GMACs"]
+    if "thresholds" in name or name in ("mue", "all"):
+        assert banked["views_per_step"]["exited"] > 0, "no view exited: the test would not test exits"
+    if "lsh" in name or name == "all":
+        assert banked["cache"]["hits"] == online["cache"]["hits"] > 0, "no cache hit: the test would not test the cache"
+
+
 def test_methods_agree_online_and_banked_and_account_compute(evaluator):
     cost = ViTCost.from_config(evaluator.vit.cfg)
     base_bank, logs = evaluator.evaluate("base", PARAMS, online=False)
@@ -121,7 +143,35 @@ def test_report_files(evaluator, tmp_path):
     paths = write_report(report, tmp_path / "eval.json")
     assert json.loads(paths["json"].read_text())["results"][0]["method"] == "base"
     assert "| base |" in paths["markdown"].read_text()
-    assert paths["plot"].stat().st_size > 1000
+    # what the plot shows: every method at its (GMACs, SR) with SR's 95% interval from its binomial standard
+    # error, every method named once, the frontier exactly the non-dominated methods
+    shown = plot_sr_vs_gmacs(report, tmp_path / "again.png")
+    rows = report["results"]
+    assert [(p.label, p.GMACs, p.SR) for p in shown.points] == [(r["label"], r["GMACs"], r["SR"]) for r in rows]
+    for p, r in zip(shown.points, rows):
+        sr = r["SR"] / 100
+        assert r["SR_se"] == pytest.approx(100 * math.sqrt(sr * (1 - sr) / r["episodes"]), abs=1e-9)
+        assert p.ci95 == pytest.approx(Z95 * r["SR_se"], abs=1e-9)
+    assert sorted(m for l in shown.labels for m in l.members) == sorted(labels)
+    for a, b in itertools.combinations([l.bbox for l in shown.labels], 2):
+        assert not (a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]), (a, b)
+    beats = lambda o, r: o["GMACs"] <= r["GMACs"] and o["SR"] >= r["SR"] and (o["GMACs"], o["SR"]) != (r["GMACs"], r["SR"])
+    front = [r for r in rows if r["label"] in shown.frontier]
+    assert not any(beats(o, f) for o in rows for f in front)  # nothing beats a frontier point
+    assert all(any(f["GMACs"] <= r["GMACs"] and f["SR"] >= r["SR"] for f in front) for r in rows)  # it covers all
+    assert shown.axes.get_title() == f"SR vs compute: r2r val_unseen ({base['episodes']} instr.)"
+    # write_report draws that same figure
+    assert np.array_equal(imread(paths["plot"]), imread(tmp_path / "again.png"))
+
+
+def test_summary_sr_standard_error_is_binomial_over_episodes(evaluator):
+    summary, logs = evaluator.evaluate("base", PARAMS, online=False)
+    assert summary["SR_se"] == pytest.approx(100 * math.sqrt(summary["SR"] / 100 * (1 - summary["SR"] / 100) / len(logs)))
+    # with successes and failures mixed (the untrained agent may fail every episode): 1 of 4 -> sqrt(3/16)/2
+    mixed = [dataclasses.replace(l, metrics={**l.metrics, "SR": float(i == 0)}) for i, l in enumerate(logs)]
+    again = summarise(mixed, None, timed=False)
+    assert len(mixed) == 4 and again["SR"] == 25.0
+    assert again["SR_se"] == pytest.approx(100 * math.sqrt(0.25 * 0.75 / 4))
 
 
 def test_eval_cli_end_to_end(world, checkpoint, tmp_path, capsys):

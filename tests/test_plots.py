@@ -1,0 +1,132 @@
+"""The one SR-vs-compute plot every report draws: what it shows (points, intervals, merged and separated
+labels, the Pareto frontier), checked on the figure's own artists, not on a file's size."""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from avln.plots import (
+    X_LABEL, Y_LABEL, Z95, merged_text, pareto_front, plot_sr_vs_compute, short_labels, sr_standard_error,
+)
+
+#: the embedded world's paper-methods rows (eval_paper_methods.json): all/kext+lsh and
+#: kext/kext+thresholds measure the same SR at GMACs that differ in the fourth digit
+PAPER = [("base", 73.0027, 47.2222), ("mue", 66.1774, 41.2698), ("kext", 34.5071, 41.2698),
+         ("kext+lsh", 12.5258, 45.2381), ("kext+thresholds", 34.5369, 41.2698), ("all", 12.5287, 45.2381)]
+
+
+def _rows(spec, episodes=252):
+    return [{"label": l, "GMACs": g, "SR": s, "episodes": episodes} for l, g, s in spec]
+
+
+def _overlap(a, b) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def _drawn(plot):
+    """(x, y, y_low, y_high) of every errorbar the axes hold, read back from the artists themselves."""
+    out = []
+    for c in plot.axes.containers:
+        line, _, (bars,) = c.lines[0], c.lines[1], c.lines[2]
+        for (x, y), seg in zip(line.get_xydata(), bars.get_segments()):
+            out.append((float(x), float(y), float(seg[0][1]), float(seg[1][1])))
+    return sorted(out)
+
+
+def test_standard_error_prefers_the_rows_own_then_binomial():
+    assert sr_standard_error({"SR": 40.0, "episodes": 100, "SR_se": 1.5}) == 1.5
+    assert sr_standard_error({"SR": 40.0, "episodes": 100}) == pytest.approx(100 * math.sqrt(0.4 * 0.6 / 100))
+    assert sr_standard_error({"SR": 0.0, "episodes": 10}) == 0.0
+    assert sr_standard_error({"SR": 40.0}) is None
+
+
+def test_pareto_front_is_exactly_the_non_dominated_rows():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        rows = [{"GMACs": float(g), "SR": float(s)} for g, s in rng.integers(0, 6, size=(8, 2))]
+        front = pareto_front(rows)
+        key = lambda i: (rows[i]["GMACs"], rows[i]["SR"])
+        dominated = {i for i, j in itertools.permutations(range(len(rows)), 2)
+                     if rows[j]["GMACs"] <= rows[i]["GMACs"] and rows[j]["SR"] >= rows[i]["SR"] and key(i) != key(j)}
+        # one representative (the first) of each non-dominated (GMACs, SR) pair, cheapest first
+        expect = sorted({key(i): i for i in reversed(range(len(rows))) if i not in dominated}.values(), key=key)
+        assert front == expect
+
+
+def test_paper_methods_plot_shows_points_intervals_merged_labels_and_frontier(tmp_path):
+    rows = _rows(PAPER)
+    rows[1]["SR_se"] = 2.0  # a row that brings its own standard error is drawn with it
+    plot = plot_sr_vs_compute(rows, "SR vs compute: test", tmp_path / "p.png")
+
+    assert [(p.label, p.GMACs, p.SR) for p in plot.points] == [(l, g, s) for l, g, s in PAPER]
+    for p, r in zip(plot.points, rows):
+        se = 2.0 if p.label == "mue" else 100 * math.sqrt(r["SR"] / 100 * (1 - r["SR"] / 100) / 252)
+        assert p.ci95 == pytest.approx(Z95 * se)
+    # the figure draws those: one errorbar per row at (GMACs, SR), spanning SR +- ci95
+    assert _drawn(plot) == pytest.approx(sorted((p.GMACs, p.SR, p.SR - p.ci95, p.SR + p.ci95) for p in plot.points))
+
+    # coinciding methods share one label; the others keep their own
+    assert sorted(l.text for l in plot.labels) == ["all = kext+lsh", "base", "kext = kext+thresholds", "mue"]
+    assert {l.text: l.members for l in plot.labels}["all = kext+lsh"] == ("all", "kext+lsh")
+    boxes = [l.bbox for l in plot.labels]
+    assert not any(_overlap(a, b) for a, b in itertools.combinations(boxes, 2))
+    assert not any(_overlap(b, plot.legend_bbox) for b in boxes)
+    ax_box = plot.axes.get_window_extent(plot.figure.canvas.get_renderer())
+    assert all(ax_box.x0 <= b[0] and b[2] <= ax_box.x1 and ax_box.y0 <= b[1] and b[3] <= ax_box.y1 for b in boxes)
+
+    # frontier: the cheaper of the coinciding pair, then base; drawn as a post-step line through them
+    assert plot.frontier == ["kext+lsh", "base"]
+    assert [p.label for p in plot.points if p.frontier] == ["base", "kext+lsh"]
+    handles, names = plot.axes.get_legend_handles_labels()
+    (step,) = [h for h, n in zip(handles, names) if n.startswith("Pareto frontier")]
+    assert step.get_drawstyle() == "steps-post"
+    assert step.get_xydata().tolist() == [[12.5258, 45.2381], [73.0027, 47.2222]]
+
+    assert plot.axes.get_xlabel() == X_LABEL and plot.axes.get_ylabel() == Y_LABEL
+    assert plot.axes.get_title() == "SR vs compute: test" and plot.axes.get_xlim()[0] == 0.0
+
+    from matplotlib.image import imread
+
+    assert imread(tmp_path / "p.png").shape[:2] == (round(4.8 * 130), round(7.0 * 130))
+
+
+def test_close_but_distinct_points_get_separate_labels_that_do_not_overlap():
+    """Six settings one episode apart at about the same compute: none coincide, all six labels are placed
+    without touching each other or any marker."""
+    spec = [(f"k={k}", 10.0 + 0.05 * k, 40.0 + 100 / 252 * k) for k in range(6)] + [("base", 70.0, 47.0)]
+    plot = plot_sr_vs_compute(_rows(spec), "t")
+    assert sorted(l.text for l in plot.labels) == sorted(l for l, _, _ in spec)
+    assert all(len(l.members) == 1 for l in plot.labels)
+    boxes = [l.bbox for l in plot.labels]
+    assert not any(_overlap(a, b) for a, b in itertools.combinations(boxes, 2))
+    to_px = plot.axes.transData.transform
+    r = 5.5 * 130 / 72
+    for label, (x, y) in itertools.product(plot.labels, (to_px((p.GMACs, p.SR)) for p in plot.points)):
+        assert not _overlap(label.bbox, (x - r, y - r, x + r, y + r))
+    assert plot.frontier == [l for l, _, _ in spec]  # each costs more and gains an episode
+
+
+def test_groups_labelled_rows_and_decorations():
+    rows = _rows([("a", 5.0, 40.0), ("b", 20.0, 50.0), ("c", 30.0, 45.0)])
+    rows[2]["group"] = "over"
+    plot = plot_sr_vs_compute(rows, "t", groups={"over": {"color": "0.6", "label": "over budget"}},
+                              labelled=lambda r: r["label"] != "c",
+                              decorate=lambda ax: ax.axhline(42.0, label="budget"))
+    assert [l.text for l in plot.labels] == ["b", "a"]  # c is drawn, not named; highest SR placed first
+    assert [p.group for p in plot.points] == ["", "", "over"] and plot.frontier == ["a", "b"]
+    names = plot.axes.get_legend_handles_labels()[1]
+    assert {"over budget", "budget", "SR, 95% interval"} <= set(names)
+    with pytest.raises(ValueError):
+        plot_sr_vs_compute([], "t")
+
+
+def test_sweep_labels_drop_what_they_share():
+    labels = ["kext+lsh[lsh_threshold=0.7,lsh_metric=cosine]", "kext+lsh[lsh_threshold=0.8,lsh_metric=ssim]"]
+    assert short_labels(labels) == (["0.7,cosine", "0.8,ssim"], "kext+lsh[lsh_threshold,lsh_metric]")
+    assert short_labels(["kext[k=1]", "kext[k=2]"]) == (["k=1", "k=2"], "kext")
+    assert short_labels(["base", "kext[k=1]"]) == (["base", "kext[k=1]"], None)
+    assert merged_text(["kext+lsh", "all"]) == "all = kext+lsh"
+    assert merged_text(["0.7,ssim", "0.8,ssim"]) == "0.7|0.8,ssim"
+    assert merged_text(["k=1,A=0,lsh=0.8", "k=1,A=0,lsh=0.9"]) == "k=1,A=0,lsh=0.8|0.9"
