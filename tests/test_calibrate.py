@@ -4,10 +4,13 @@ reported ``avln eval`` flags reproduce the numbers), and the CLI's errors."""
 
 import itertools
 import json
+import math
 import os
 
+import numpy as np
 import pytest
 import torch
+from matplotlib.image import imread
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -24,8 +27,11 @@ from avln.calibrate import (
     coordinate_descent,
     grid_search,
     pareto,
+    plot,
+    plot_calibration,
     write_calibration,
 )
+from avln.plots import Z95
 from avln.evaluation import EvalConfig, Evaluator, MethodParams
 from tiny_setup import build_tiny_world, untrained_checkpoint
 
@@ -126,7 +132,26 @@ def test_calibrate_report_on_a_synthetic_landscape(tmp_path):
     paths = write_calibration(report, tmp_path / "cal.json")
     assert json.loads(paths["json"].read_text())["chosen"]["label"] == ch["label"]
     assert f"**chosen: {ch['label']}**" in paths["markdown"].read_text()
-    assert paths["plot"].stat().st_size > 10_000
+    # what the plot shows: base and every setting at their (GMACs, SR), grouped by the budget, with the
+    # binomial 95% interval over the report's episodes; the frontier is the records' one
+    shown = plot_calibration(report)
+    by = {p.label: p for p in shown.points}
+    assert len(by) == len(shown.points) == len(recs) + 1
+    for r in recs + [dict(report["base"], label="base")]:
+        group = "base" if r["label"] == "base" else "within" if r["within_budget"] else "over"
+        sr = r["SR"] / 100
+        assert (by[r["label"]].GMACs, by[r["label"]].SR, by[r["label"]].group) == (r["GMACs"], r["SR"], group)
+        assert by[r["label"]].ci95 == pytest.approx(Z95 * 100 * math.sqrt(sr * (1 - sr) / report["episodes"]))
+    assert [l for l in shown.frontier if l != "base"] == [r["label"] for r in front]
+    assert ("base" in shown.frontier) == (not any(r["GMACs"] <= BASE_GMACS and r["SR"] >= BASE_SR for r in recs))
+    # named: the frontier, base and the chosen setting; the budget line and the chosen star are drawn
+    assert sorted(m for l in shown.labels for m in l.members) == sorted(set(shown.frontier) | {"base", ch["label"]})
+    handles, names = shown.axes.get_legend_handles_labels()
+    drawn = dict(zip(names, handles))
+    assert list(drawn["SR budget"].get_ydata()) == [report["budget"]["min_SR"]] * 2
+    assert drawn[f"chosen {ch['label']}"].get_offsets().tolist() == [[ch["GMACs"], ch["SR"]]]
+    assert {"within budget", "over budget", "base"} <= set(names)
+    assert np.array_equal(imread(paths["plot"]), imread(shown.save(tmp_path / "again.png")))
 
 
 def test_eval_flags_parse_back_to_the_setting():
@@ -216,7 +241,8 @@ def test_cli_end_to_end_and_reproducible_with_avln_eval(world, checkpoint, tmp_p
                "--json", str(out), "--no-progress"])
     report = json.loads(out.read_text())
     assert report["chosen"] is not None and rc == 0  # k=35 (= base) is always within budget
-    assert out.with_suffix(".md").is_file() and out.with_suffix(".png").stat().st_size > 10_000
+    assert out.with_suffix(".md").is_file()  # and the plot beside it is the one of this report:
+    assert np.array_equal(imread(out.with_suffix(".png")), imread(plot(report, tmp_path / "again.png")))
     assert report["budget"] == {"max_sr_drop": 0.05, "relative": False, "min_SR": report["base"]["SR"] - 5.0}
     ch = report["chosen"]
     assert capsys.readouterr().out.strip().endswith(ch["eval_command"])

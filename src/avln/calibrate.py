@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from .evaluation import EvalConfig, Evaluator, MethodParams
 from .graph import DataError, MissingDataError
+from .plots import SRComputePlot, pareto_front, plot_sr_vs_compute
 
 K_VALUES = (1, 2, 3, 4, 5, 6)
 A_VALUES = (0.0, 0.007, 0.009, 0.015, 0.022)
@@ -192,12 +193,7 @@ def grid_search(runs: Runs, k_values: Sequence[int], a_values: Sequence[float],
 
 def pareto(records: Sequence[dict]) -> list[dict]:
     """Records no other record beats on both GMACs (lower) and SR (higher), cheapest first."""
-    front, best_sr = [], -math.inf
-    for r in sorted(records, key=lambda r: (r["GMACs"], -r["SR"])):
-        if r["SR"] > best_sr:
-            front.append(r)
-            best_sr = r["SR"]
-    return front
+    return [records[i] for i in pareto_front(records)]  # the frontier the plot draws, by the same rule
 
 
 def eval_command(cfg: CalibrationConfig, s: Setting) -> list[str]:
@@ -311,37 +307,38 @@ def markdown(report: dict) -> str:
 
 
 def plot(report: dict, out_png: str | Path) -> Path:
-    """GMACs vs SR of every setting tried, the frontier, the budget line, base and the chosen point."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    """SR against GMACs of base and every setting tried, by the plot every report shares
+    (:func:`avln.plots.plot_sr_vs_compute`), plus the budget line and the chosen setting."""
+    return plot_calibration(report).save(out_png)
 
-    fig = Figure(figsize=(6.5, 4.5))
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    recs = report["records"]
-    for ok, colour, name in ((False, "0.6", "over budget"), (True, "tab:blue", "within budget")):
-        pts = [r for r in recs if r["within_budget"] == ok]
-        if pts:
-            ax.scatter([r["GMACs"] for r in pts], [r["SR"] for r in pts], s=18, c=colour, label=name)
-    front = sorted((r for r in recs if r["pareto"]), key=lambda r: r["GMACs"])
-    ax.plot([r["GMACs"] for r in front], [r["SR"] for r in front], "-", c="tab:blue", lw=1, alpha=0.6, label="frontier")
-    b = report["base"]
-    ax.scatter([b["GMACs"]], [b["SR"]], marker="s", s=50, c="k", label="base")
-    ax.axhline(report["budget"]["min_SR"], ls="--", c="tab:red", lw=1, label="SR budget")
-    if report["chosen"]:
-        c = report["chosen"]
-        ax.scatter([c["GMACs"]], [c["SR"]], marker="*", s=220, facecolors="none", edgecolors="tab:red", lw=1.5,
-                   label=f"chosen {c['label']}")
-    ax.set_xlabel("GMACs per trajectory (paper convention)")
-    ax.set_ylabel("SR (%)")
-    ax.set_title(f"Calibration: {report['config']['split']} ({report['episodes']} instr.)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=130)
-    return out_png
+
+def plot_calibration(report: dict, out_png: str | Path | None = None) -> SRComputePlot:
+    """What :func:`plot` draws: settings coloured by budget, base, the frontier over all of them (its
+    settings labelled, with base and the chosen one), the SR budget line and the chosen setting's star."""
+    b, ch = report["base"], report["chosen"]
+
+    def row(r: dict, group: str) -> dict:
+        s = r["summary"]
+        return {"label": r.get("label", "base"), "SR": r["SR"], "GMACs": r["GMACs"], "group": group,
+                "SR_se": s.get("SR_se"), "episodes": s.get("episodes", report["episodes"])}
+
+    # base last: a setting that ties it is the frontier point, as in the records' ``pareto`` flags
+    rows = [row(r, "within" if r["within_budget"] else "over") for r in report["records"]] + [row(b, "base")]
+    groups = {"base": {"color": "k", "marker": "s", "label": "base"},
+              "within": {"color": "tab:blue", "label": "within budget"},
+              "over": {"color": "0.6", "label": "over budget"}}
+    front = {rows[i]["label"] for i in pareto_front(rows)}
+    named = front | {"base"} | ({ch["label"]} if ch else set())
+
+    def decorate(ax) -> None:
+        ax.axhline(report["budget"]["min_SR"], ls="--", c="tab:red", lw=1, label="SR budget")
+        if ch:
+            ax.scatter([ch["GMACs"]], [ch["SR"]], marker="*", s=220, facecolors="none", edgecolors="tab:red",
+                       lw=1.5, zorder=6, label=f"chosen {ch['label']}")
+
+    title = f"Calibration: {report['config']['split']} ({report['episodes']} instr.)"
+    return plot_sr_vs_compute(rows, title, out_png, groups=groups, labelled=lambda r: r["label"] in named,
+                              decorate=decorate)
 
 
 def write_calibration(report: dict, out_json: str | Path) -> dict[str, Path]:
