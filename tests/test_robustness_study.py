@@ -15,7 +15,10 @@ from avln.encoder import AdaptiveConfig, AdaptivePanoramaEncoder
 from avln.episodes import EncoderObserver, run_episodes
 from avln.evaluation import COMBINATIONS, EvalConfig, Evaluator, MethodParams, method_config, summarise
 from avln.tasks import task_for
-from avln.robustness import CORRUPTIONS, CorruptionConfig
+from avln.robustness import CORRUPTIONS, CorruptionConfig, corruption_figure
+from avln.datasets import load_dataset
+from avln.world.store import PanoramaStore
+from matplotlib.image import imread
 from tiny_setup import build_tiny_world, untrained_checkpoint
 from avln.compute import ViTCost
 from avln.geometry import NUM_VIEWS
@@ -200,8 +203,22 @@ def test_study_tables_and_relative_metrics(study, proto, tmp_path):
     assert json.loads(paths["json"].read_text())["results"][0]["condition"] == "clean"
     md = paths["markdown"].read_text()
     assert md.count("## Table") == 4 and "| Low Lighting (s3) + median5 | kext+lsh |" in md
-    assert paths["figure"].stat().st_size > 10_000 and paths["figure_denoised"].stat().st_size > 10_000
+    # the figures show the split's first start panorama, clean and under each corruption at the study's
+    # severity and seed; the second one denoised with the study's denoiser
+    pano, where = _first_start_panorama(cfg.world_dir, cfg.split)
+    assert json.loads(paths["json"].read_text())["figure_panorama"] == where
+    plain = imread(corruption_figure(pano, cfg.severity, tmp_path / "plain.png", seed=cfg.seed))
+    denoised = imread(corruption_figure(pano, cfg.severity, tmp_path / "dn.png", seed=cfg.seed, denoise_method="median5"))
+    assert np.array_equal(imread(paths["figure"]), plain) and np.array_equal(imread(paths["figure_denoised"]), denoised)
+    assert not np.array_equal(plain, denoised)
     assert markdown(report) == md
+
+
+def _first_start_panorama(world_dir: str, split: str) -> tuple[np.ndarray, str]:
+    """The panorama the study's figures show: where the split's first instruction starts."""
+    item = load_dataset("r2r", split, world_dir)[0]
+    with PanoramaStore(world_dir) as store:
+        return store.panorama(item.scan, item.path[0]), f"{item.scan}/{item.path[0]}"
 
 
 def test_cli_end_to_end(world, checkpoint, tmp_path, capsys):
@@ -215,7 +232,10 @@ def test_cli_end_to_end(world, checkpoint, tmp_path, capsys):
     assert {c["label"] for c in report["conditions"]} == {"clean"} | {f"{c}-s3" for c in CORRUPTIONS}
     assert {(r["condition"], r["method"]) for r in report["results"]} >= {(f"{c}-s3", "all") for c in CORRUPTIONS}
     assert report["config"]["severity"] == 3 and report["config"]["params"]["k"] == MethodParams().k
-    assert (out / "corruptions.png").stat().st_size > 10_000 and (out / "robustness.md").is_file()
+    assert (out / "robustness.md").is_file() and not (out / "corruptions_median5.png").exists()
+    pano, where = _first_start_panorama(str(world), "val_seen")
+    assert report["figure_panorama"] == where
+    assert np.array_equal(imread(out / "corruptions.png"), imread(corruption_figure(pano, 3, tmp_path / "c.png", seed=0)))
     captured = capsys.readouterr()
     assert "Table 2" in captured.out and "estimate" in captured.err
 
