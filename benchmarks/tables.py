@@ -1,8 +1,9 @@
 """The markdown tables of README.md / benchmarks/README.md, printed from the saved `avln eval` results.
 
-    python benchmarks/tables.py benchmarks/results/eval_k_sweep.json [--style sweep|main|lsh|mue|timed|tasks]
+    python benchmarks/tables.py benchmarks/results/eval_k_sweep.json [--style sweep|main|lsh|mue|timed|tasks|robustness]
 
-Tables in the READMEs are pasted from this output, so they always match the JSON next to them.
+Tables in the READMEs are pasted from this output, each with the command that prints it beside it;
+tests/test_readme_tables.py re-runs those commands and fails when a README table differs from its JSON.
 """
 
 from __future__ import annotations
@@ -85,27 +86,50 @@ def tasks(rows: list[dict], base: dict | None, task: str = "") -> list[str]:
             for r in rows]
 
 
-STYLES = {"sweep": sweep, "main": main_table, "lsh": lsh, "mue": mue, "timed": timed, "tasks": tasks}
+def robustness(rows: list[dict], base: dict | None) -> list[str]:
+    """`avln robustness` (robustness.json): base and `all` under each condition without a denoiser."""
+    by = {(r["condition"], r["method"]): r for r in rows}
+    out = ["| condition | base SR | all SR | all: MACs reduction vs base | all: cache hit rate |",
+           "|---|---|---|---|---|"]
+    for cond in dict.fromkeys(r["condition"] for r in rows):
+        if "+" in cond or (cond, "all") not in by:  # denoised conditions are "<corruption>+<denoiser>"
+            continue
+        b, a = by[(cond, "base")], by[(cond, "all")]
+        name = cond.rsplit("-s", 1)[0].replace("_", " ")
+        out.append(f"| {name} | {b['SR']:.1f} | {a['SR']:.1f} | {a['GMACs_reduction']:.2f}x | {a['hit_rate']:.2f} |")
+    return out
+
+
+STYLES = {"sweep": sweep, "main": main_table, "lsh": lsh, "mue": mue, "timed": timed, "tasks": tasks,
+          "robustness": robustness}
 TASK_HEADER = ["| task | method | SR | GMACs/traj. | MACs reduction | cache hit |", "|---|---|---|---|---|---|"]
 
 
-def main() -> None:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("results", nargs="+", type=Path, help="JSON files written by `avln eval --json`")
     p.add_argument("--style", choices=list(STYLES), default="sweep")
     p.add_argument("--base", type=Path, default=None, help="results file whose first row is the reference "
                    "for MACs reduction / SR drop (default: the first row)")
-    args = p.parse_args()
-    base = json.loads(args.base.read_text())["results"][0] if args.base else None
-    if args.style == "tasks":
-        print("\n".join(TASK_HEADER))
-    for path in args.results:
-        data = json.loads(path.read_text())
-        if args.style == "tasks":
-            lines = tasks(data["results"], base, task=_task_name(data))
+    return p
+
+
+def render(results: list[Path], style: str = "sweep", base_file: Path | None = None) -> str:
+    """The table these results files make in ``style``, as printed (without the trailing newline)."""
+    base = json.loads(Path(base_file).read_text())["results"][0] if base_file else None
+    lines = list(TASK_HEADER) if style == "tasks" else []
+    for path in results:
+        data = json.loads(Path(path).read_text())
+        if style == "tasks":
+            lines += tasks(data["results"], base, task=_task_name(data))
         else:
-            lines = STYLES[args.style](data["results"], base)
-        print("\n".join(lines))
+            lines += STYLES[style](data["results"], base)
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parser().parse_args(argv)
+    print(render(args.results, args.style, args.base))
 
 
 def _task_name(data: dict) -> str:
