@@ -130,3 +130,31 @@ def test_sweep_labels_drop_what_they_share():
     assert merged_text(["kext+lsh", "all"]) == "all = kext+lsh"
     assert merged_text(["0.7,ssim", "0.8,ssim"]) == "0.7|0.8,ssim"
     assert merged_text(["k=1,A=0,lsh=0.8", "k=1,A=0,lsh=0.9"]) == "k=1,A=0,lsh=0.8|0.9"
+
+
+def test_committed_reports_replot_with_merged_labels_and_frontier(tmp_path):
+    """benchmarks/replot.py on the committed JSON: the paper-methods figure names the coinciding pairs once
+    and puts kext+lsh and base on the frontier; the calibration report is replotted too, a bench one not."""
+    import importlib.util
+    import json
+    import shutil
+    from pathlib import Path
+
+    from avln.evaluation import plot_sr_vs_gmacs
+
+    results = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+    report = json.loads((results / "eval_paper_methods.json").read_text())
+    plot = plot_sr_vs_gmacs(report, tmp_path / "p.png")
+    assert sorted(l.text for l in plot.labels) == ["all = kext+lsh", "base", "kext = kext+thresholds", "mue"]
+    assert plot.frontier == ["kext+lsh", "base"]
+    base = plot.points[0]
+    assert base.label == "base" and base.ci95 == pytest.approx(Z95 * 100 * math.sqrt(0.4722 * 0.5278 / 252), rel=1e-3)
+
+    spec = importlib.util.spec_from_file_location("replot", results.parent / "replot.py")
+    replot = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(replot)
+    for name, drawn in (("calibrate.json", True), ("eval_k_sweep.json", True), ("bench_vit_tiny_k4.json", False)):
+        shutil.copy(results / name, tmp_path / name)
+        out = replot.replot(tmp_path / name)
+        assert (out == (tmp_path / name).with_suffix(".png")) if drawn else out is None
+        assert out is None or out.is_file()
