@@ -40,6 +40,9 @@ def test_bad_input_is_a_one_line_error_with_status_2(tmp_path, capsys):
         (["world", "build", "--preset", "tiny", "--houses", "1", "--out", str(tmp_path / "w")], ("at least 2 houses",)),
         (["world", "build", "--preset", "tiny", "--image-size", "0", "--out", str(tmp_path / "w")], ("image_size",)),
         (["world", "map", str(empty), "--scan", "house00", "--out", str(tmp_path / "m.png")], ("unknown scan",)),
+        (["eval", "--world", str(empty), "--denoise", "blur9"], ("unknown denoiser 'blur9'",)),
+        (["eval", "--world", str(empty), "--agent", "no_such_module_xyz:make"], ("cannot import module",)),
+        (["train", "agent", "--world", str(empty), "--out", str(tmp_path / "run")], ("vit.pt not found", "avln train vit")),
     ]
     for argv, words in cases:
         assert main(argv) == 2, argv

@@ -180,11 +180,12 @@ class Evaluator:
     once; evaluates many methods through the one episode loop (:func:`avln.episodes.run_episodes`)."""
 
     def __init__(self, cfg: EvalConfig, transform: ImageTransform | None = None, progress: bool = True):
-        from .agents import load_agent
+        from .agents import load_agent, resolve_factory
         from .datasets import load_dataset
         from .interfaces import AgentContext, EarlyExitBackbone
         from .sources import open_source
 
+        resolve_factory(cfg.agent)  # a bad --agent fails before any data is read
         self.cfg, self.transform, self.progress = cfg, transform, progress
         world = Path(cfg.world_dir)
         self.connectivity = world / "connectivity"

@@ -15,6 +15,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from ..geometry import NUM_VIEWS
+from ..graph import DataError, MissingDataError
 from ..interfaces import LabelledPanoramaSource
 
 
@@ -54,7 +55,7 @@ def house_seeds(world_dir: str | Path) -> dict[str, int]:
     """scan -> generator seed of every house of an embedded world (from its world.json)."""
     path = Path(world_dir) / "world.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: not an embedded world (`avln world build`)")
+        raise MissingDataError(f"{path} not found: not an embedded world (`avln world build`)")
     return {scan: int(h["seed"]) for scan, h in json.loads(path.read_text())["houses"].items()}
 
 
@@ -81,7 +82,7 @@ def check_no_held_out_houses(world_dir: str | Path, other_world: str | Path, opt
     held_out = {seed for scan, seed in house_seeds(world_dir).items() if scan in unseen}
     leaked = sorted(scan for scan, seed in house_seeds(other_world).items() if seed in held_out)
     if leaked:
-        raise ValueError(f"{option} {other_world} contains held-out houses of {world_dir} ({', '.join(leaked[:5])}): "
+        raise DataError(f"{option} {other_world} contains held-out houses of {world_dir} ({', '.join(leaked[:5])}): "
                          "build it with another --seed")
 
 

@@ -12,6 +12,7 @@ from typing import Sequence
 
 import torch
 
+from ..graph import DataError, MissingDataError
 from .cli_args import agent_config_from_args, feature_layers
 from .data_parallel import train_data_parallel
 from .features import FeatureBank
@@ -84,7 +85,7 @@ def with_agent_worlds(vit, world: str | Path, out: Path, cfg: AgentTrainConfig, 
 
     tags = [world_tag(w) for w in cfg.agent_worlds]
     if len(set(tags)) != len(tags):
-        raise ValueError(f"--agent-world directories need distinct names (their scans are renamed <scan>@<name>): {tags}")
+        raise DataError(f"--agent-world directories need distinct names (their scans are renamed <scan>@<name>): {tags}")
     parts, extra = [(bank, str)], []
     for w, tag in zip(cfg.agent_worlds, tags):
         items = extra_world_items(world, w, cfg.agent_world_aug_paths, cfg.seed)  # refuses a leaking world first
@@ -103,7 +104,7 @@ def _load_run_vit(out: Path):
 
     path = out / "vit.pt"
     if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: run `avln train vit --out {out}` first")
+        raise MissingDataError(f"{path} not found: run `avln train vit --out {out}` first")
     state = torch.load(path, map_location="cpu", weights_only=False)
     vit = vit_tiny(img_size=112)
     vit.load_state_dict(state["vit"])
@@ -113,7 +114,7 @@ def _load_run_vit(out: Path):
 def _readout_of(vit_state: dict, path: Path) -> Readout:
     """The label heads saved with the run's ViT, as the agent's frozen readout."""
     if "heads" not in vit_state or "targets" not in vit_state.get("summary", {}):
-        raise ValueError(f"{path} has no label heads: --readout needs a ViT from `avln train vit`")
+        raise DataError(f"{path} has no label heads: --readout needs a ViT from `avln train vit`")
     return LabelReadout.groups_and_weights(vit_state["heads"], vit_state["summary"]["targets"])
 
 

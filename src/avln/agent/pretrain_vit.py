@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm import tqdm
 
+from ..cli_common import DEFAULT_WORLD
 from ..graph import DataError
 from ..models.vit import IMAGENET_MEAN, IMAGENET_STD, VisionTransformer, vit_tiny
 from .data import (IGNORE, LabelSpec, PanoramaSource, check_no_held_out_houses, house_seeds, infer_label_specs,
@@ -359,7 +360,7 @@ def average_precision(score: np.ndarray, positive: np.ndarray) -> float:
 
 # ------------------------------------------------------------------ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--world", default="worlds/default", help="embedded world directory")
+    parser.add_argument("--world", default=DEFAULT_WORLD, help="embedded world directory")
     parser.add_argument("--out", default="runs/reference", help="run directory (vit.pt is written here)")
     d = PretrainConfig()
     parser.add_argument("--steps", type=int, default=d.steps)

@@ -65,8 +65,14 @@ def image_transform(args: argparse.Namespace):
     """Corruption (and denoising) of raw views before the encoder and the cache see them."""
     if args.corruption is None and args.denoise is None:
         return None
-    from ..robustness import CorruptionConfig
+    from ..robustness import DENOISERS, CorruptionConfig, denoise
 
+    if args.corruption is None:  # clean views, denoised (what a denoiser costs on clean input)
+        if args.denoise not in DENOISERS:
+            from ..graph import DataError
+
+            raise DataError(f"unknown denoiser {args.denoise!r}; valid: {', '.join(DENOISERS)}")
+        return lambda images, key: denoise(images, args.denoise)
     cfg = CorruptionConfig(args.corruption, args.severity, args.seed, denoise=args.denoise)
     return lambda images, key: cfg.apply(images, *key)
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-DEFAULT_WORLD = "worlds/default"
+from ..cli_common import DEFAULT_WORLD
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from ..cli_common import DEFAULT_WORLD
 from ..text import Tokenizer
 from ..models.resnet import ResNet
 from .cnn_pretrain import CNNPretrainConfig, pretrain_cnn
@@ -176,7 +177,7 @@ def train_policy(rollouts: list[Rollout], tokenizer: Tokenizer, visual_dim: int,
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = ImitationConfig()
-    parser.add_argument("--world", default="worlds/default")
+    parser.add_argument("--world", default=DEFAULT_WORLD)
     parser.add_argument("--sgm", default=str(DEFAULT_SGM), help="trained SGM checkpoint")
     parser.add_argument("--out", default=str(DEFAULT_AGENT_CHECKPOINT))
     parser.add_argument("--paths", type=int, default=None, help="first N training paths only")

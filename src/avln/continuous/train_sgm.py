@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..cli_common import DEFAULT_WORLD
 from .loss import SinkhornConfig, SinkhornDivergence
 from .sgm import SGMConfig, SubgoalUNet, num_parameters, save_sgm
 from .sgm_data import SGMSamples, make_samples
@@ -102,7 +103,7 @@ def train(train_data: SGMSamples, cfg: SGMTrainConfig, model_cfg: SGMConfig = SG
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = SGMTrainConfig()
-    parser.add_argument("--world", default="worlds/default", help="embedded world directory")
+    parser.add_argument("--world", default=DEFAULT_WORLD, help="embedded world directory")
     parser.add_argument("--out", default=str(DEFAULT_CHECKPOINT), help="checkpoint to write")
     parser.add_argument("--train-poses", type=int, default=d.train_poses)
     parser.add_argument("--val-poses", type=int, default=d.val_poses)
