@@ -99,10 +99,19 @@ def test_vit1_cache_metric_banked_equals_online_and_pays_for_its_probes(evaluato
     torch.testing.assert_close(evaluator.bank.get(scan, vps[0]).probes[:2], by_hand, atol=1e-5, rtol=1e-5)
 
 
+@pytest.fixture(scope="module")
+def walking_evaluator(world, tmp_path_factory):
+    """An untrained agent that walks rather than stopping at once, so the episode's cache has a history."""
+    path = untrained_checkpoint(world, tmp_path_factory.mktemp("walk") / "ref.pt", limit=4,
+                                accept=lambda s: s["panoramas_per_trajectory"] > 2)
+    return Evaluator(EvalConfig(str(world), split="val_seen", limit=4, checkpoint=str(path)), progress=False)
+
+
 @pytest.mark.parametrize("name", ["kext+thresholds", "mue", "all", "kext+lsh"])
-def test_whole_episodes_replayed_from_the_bank_equal_online_episodes(evaluator, name):
+def test_whole_episodes_replayed_from_the_bank_equal_online_episodes(walking_evaluator, name):
     """Whole episodes, not single panoramas: with exits and cache hits really happening, the bank-replayed
     run takes the same trajectories with the same per-step view statuses, exit layers and compute."""
+    evaluator = walking_evaluator
     params = MethodParams(k=2, aggressiveness=0.02, mue_threshold=0.97, lsh_threshold=0.85)
     banked, bl = evaluator.evaluate(name, params, online=False)
     online, ol = evaluator.evaluate(name, params, online=True)
