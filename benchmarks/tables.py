@@ -38,13 +38,20 @@ def sweep(rows: list[dict], base: dict | None) -> list[str]:
 
 def main_table(rows: list[dict], base: dict | None) -> list[str]:
     ref = base or rows[0]
-    out = ["| method | SR | SPL | nDTW | GMACs/traj. (ViT-Tiny/112) | B/16-equiv. GMACs | MACs reduction | rel. SR drop | views/step full/exited/cached/masked | cache hit |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+    out = ["| method | SR | SPL | nDTW | GMACs/traj. (ViT-Tiny/112) | B/16-equiv. GMACs | MACs reduction | rel. SR drop | SR - base, paired [95% CI] | views/step full/exited/cached/masked | cache hit |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         drop = (ref["SR"] - r["SR"]) / ref["SR"] * 100 if ref["SR"] else 0.0
         out.append(f"| {r['label']} | {r['SR']:.1f} | {r['SPL']:.1f} | {r['nDTW']:.1f} | {r['GMACs']:.1f} | "
-                   f"{r['GMACs_vit_b16_equiv']:.0f} | {ref['GMACs'] / r['GMACs']:.2f}x | {drop:.1f}% | {_views(r)} | {_hit(r)} |")
+                   f"{r['GMACs_vit_b16_equiv']:.0f} | {ref['GMACs'] / r['GMACs']:.2f}x | {drop:.1f}% | {_paired(r)} | "
+                   f"{_views(r)} | {_hit(r)} |")
     return out
+
+
+def _paired(r: dict) -> str:
+    """The paired SR difference to base in points with its bootstrap 95% interval (``-`` without one)."""
+    d = (r.get("paired_vs_base") or {}).get("SR")
+    return "-" if not d else f"{d['diff']:+.1f} [{d['ci_low']:+.1f}, {d['ci_high']:+.1f}]"
 
 
 def lsh(rows: list[dict], base: dict | None) -> list[str]:
