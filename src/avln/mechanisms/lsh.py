@@ -108,6 +108,9 @@ class LSHCache:
         self.stats = CacheStats()
         self.nbytes = 0
         self._next_id = 0
+        #: opaque id of the entry the last :meth:`lookup` served (None: a miss), so a caller can tell which
+        #: of its inserts (``insert`` returns the id) a hit came from; ids are never reused within a cache
+        self.last_hit_id: int | None = None
 
     def reset(self) -> None:
         """Forget everything (call at the start of each episode); statistics are kept."""
@@ -148,6 +151,7 @@ class LSHCache:
     def lookup(self, key: int, probe: Tensor) -> Tensor | None:
         """Embedding of the most similar entry in ``key``'s bucket if it beats the threshold."""
         self.stats.lookups += 1
+        self.last_hit_id = None
         best, best_id = -np.inf, None
         for eid in self.buckets.get(key, []):
             s = self.similarity(probe, self.entries[eid][1].probe)
@@ -156,17 +160,19 @@ class LSHCache:
         if best_id is None or best <= self.config.threshold:
             return None
         self.stats.hits += 1
+        self.last_hit_id = best_id
         self.entries.move_to_end(best_id)
         return self.entries[best_id][1].embedding
 
-    def insert(self, key: int, probe: Tensor, embedding: Tensor) -> None:
+    def insert(self, key: int, probe: Tensor, embedding: Tensor) -> int | None:
+        """Store an entry; returns its id (None if it can never fit the byte budget)."""
         probe = probe.detach().contiguous()
         if self.config.metric == "cosine" and probe.dtype != torch.uint8 and bool(((probe >= 0) & (probe <= 255) & (probe == probe.round())).all()):
             probe = probe.to(torch.uint8)  # raw RGB: 4x smaller, and exact
         embedding = embedding.detach().clone()
         nbytes = probe.numel() * probe.element_size() + embedding.numel() * embedding.element_size()
         if nbytes > self.config.max_bytes:
-            return  # would never fit
+            return None  # would never fit
         while self.nbytes + nbytes > self.config.max_bytes:
             self._evict_oldest()
         eid = self._next_id
@@ -176,6 +182,7 @@ class LSHCache:
         self.nbytes += nbytes
         self.stats.inserts += 1
         self.stats.peak_bytes = max(self.stats.peak_bytes, self.nbytes)
+        return eid
 
     def _evict_oldest(self) -> None:
         eid, (key, entry) = self.entries.popitem(last=False)
