@@ -70,6 +70,10 @@ class PanoramaResult:
     block_rows: list[int] = field(default_factory=list)  # rows per block (budgeted batch sizes)
     seconds: float = 0.0
     probe_views: int = 0  # views that ran patch embedding + block 1 for the ``vit1`` cache metric
+    #: (36,) id of the cache entry each cached view was served from, and of the entry each encoded view was
+    #: stored as (-1: none): opaque integers the caller maps to where it saw them (provenance of hits)
+    hit_ids: np.ndarray = field(default_factory=lambda: np.full(NUM_VIEWS, -1, dtype=np.int64))
+    entry_ids: np.ndarray = field(default_factory=lambda: np.full(NUM_VIEWS, -1, dtype=np.int64))
 
     def probe_macs(self, cost: ViTCost) -> int:
         """MACs of the ``vit1`` probes under another cost model (they are in ``overhead_macs`` already)."""
@@ -166,6 +170,8 @@ class AdaptivePanoramaEncoder:
         features = torch.zeros(NUM_VIEWS, dim)
         status = np.full(NUM_VIEWS, ViewStatus.MASKED, dtype=np.int64)
         layers = np.zeros(NUM_VIEWS, dtype=np.int64)
+        hit_ids = np.full(NUM_VIEWS, -1, dtype=np.int64)
+        entry_ids = np.full(NUM_VIEWS, -1, dtype=np.int64)
         overhead = 0
         probe_views = 0
         kept = np.flatnonzero(keep)
@@ -190,6 +196,7 @@ class AdaptivePanoramaEncoder:
                 if hit is not None:
                     features[v] = hit.to(features.dtype)
                     status[v] = ViewStatus.CACHED
+                    hit_ids[v] = -1 if cache.last_hit_id is None else cache.last_hit_id
             overhead += cache.stats.hash_macs + cache.stats.compare_macs - before
 
         # 2. one budgeted batch for everything still to encode
@@ -215,13 +222,40 @@ class AdaptivePanoramaEncoder:
                 overhead += checks * self.cost.exit_check_macs()
             if cache is not None:
                 for j, v in enumerate(todo):
-                    cache.insert(keys[v], probes[v], features[v])
+                    eid = cache.insert(keys[v], probes[v], features[v])
+                    entry_ids[v] = -1 if eid is None else eid
         if model_metric:
             # a probed view that was then encoded reused its block 1; the probes of cache hits were extra work
             probe_views = int(len(kept) - len(todo))
             overhead += probe_views * self.cost.first_layer_macs()
         return PanoramaResult(features, status, layers, thresholds, int(overhead), block_rows,
-                              time.perf_counter() - t0, probe_views)
+                              time.perf_counter() - t0, probe_views, hit_ids, entry_ids)
+
+    @torch.inference_mode()
+    def own_features(self, images: np.ndarray, views: np.ndarray, thresholds: np.ndarray,
+                     bank: "BankEntry | None" = None) -> Tensor:
+        """What ``views`` of this panorama would have been encoded to with the cache off (same exit
+        thresholds, same autocast): free from ``bank``, else one extra backbone pass, which is not part of
+        any :class:`PanoramaResult` (callers keep it out of their timing and MACs)."""
+        views = np.asarray(views, dtype=np.int64)
+        if not len(views):
+            return torch.zeros(0, self.backbone.embed_dim)
+        thr = np.asarray(thresholds, dtype=np.float32)[views]
+        if bank is not None:
+            return bank.run(views, thr, self._exit_min_layers())[0].float()
+        return self._run(images[views], thr)[0].float()
+
+    def served_fidelity(self, result: PanoramaResult, images: np.ndarray, bank: "BankEntry | None" = None
+                        ) -> np.ndarray:
+        """(36,) cosine between each cached view's served embedding and its own (:meth:`own_features`);
+        NaN for views that were not cached. It says how much of what the cache serves is the view asked for."""
+        out = np.full(NUM_VIEWS, np.nan)
+        cached = np.flatnonzero(result.status == ViewStatus.CACHED)
+        if len(cached):
+            own = self.own_features(images, cached, result.thresholds, bank)
+            served = result.features[torch.from_numpy(cached)].float()
+            out[cached] = torch.nn.functional.cosine_similarity(served, own, dim=1).double().numpy()
+        return out
 
     def _model_probes(self, images: np.ndarray, views: np.ndarray, bank: "BankEntry | None"
                       ) -> tuple[Tensor, tuple[Tensor, Tensor] | None]:
