@@ -153,6 +153,15 @@ class StepCost:
     seconds: float = 0.0
     status: np.ndarray | None = None  # (36,) ViewStatus
     exit_layers: tuple[int, ...] = ()  # blocks run by the views that exited early
+    #: per cache hit: cosine of the served embedding to the view's own, and where the served entry was seen
+    #: (one of :data:`HIT_PROVENANCE`)
+    hit_fidelity: tuple[float, ...] = ()
+    hit_provenance: tuple[str, ...] = ()
+
+
+#: where a cache hit's entry was seen: the same view of the same viewpoint (a revisit), the same view index at
+#: a graph neighbour of the current viewpoint, or anything else
+HIT_PROVENANCE = ("same_view_revisit", "same_direction_adjacent", "other")
 
 
 class Observer(Protocol):
@@ -186,21 +195,30 @@ class EncoderObserver:
 
     ``bank`` (``bank.get(scan, vp) -> BankEntry``) replays exits instead of running the backbone (same
     result, tested); ``transform(images, (episode_id, step))`` corrupts views before the encoder and the
-    cache see them; ``b16`` prices the same block counts as ViT-B/16 for the paper-comparable column."""
+    cache see them; ``b16`` prices the same block counts as ViT-B/16 for the paper-comparable column.
+
+    ``fidelity``: for every cache hit, measure the cosine of the served embedding to the view's own (free
+    with a bank; online, an extra backbone pass outside the step's seconds and MACs) and record where the
+    served entry was seen (:data:`HIT_PROVENANCE`), from the entry ids the cache returns."""
 
     def __init__(self, encoder, panorama: Callable[[str, str], np.ndarray], bank=None,
-                 transform: ImageTransform | None = None, b16: ViTCost | None = None):
+                 transform: ImageTransform | None = None, b16: ViTCost | None = None, fidelity: bool = True):
         from .models.vit import VIT_B16_CONFIG
 
         self.encoder, self.panorama, self.bank, self.transform = encoder, panorama, bank, transform
         self.b16 = b16 or ViTCost.from_config(VIT_B16_CONFIG)
         self._caches: dict[str, Any] = {}
+        self.fidelity = fidelity
+        #: per episode: cache entry id -> (viewpoint, view index) it was inserted from
+        self._seen: dict[str, dict[int, tuple[str, int]]] = {}
 
     def begin(self, ep: EpisodeState) -> None:
         self._caches[ep.start.episode_id] = self.encoder.new_cache()
+        self._seen[ep.start.episode_id] = {}
 
     def end(self, ep: EpisodeState) -> None:
         cache = self._caches.pop(ep.start.episode_id, None)
+        self._seen.pop(ep.start.episode_id, None)
         self.encoder.absorb_stats(cache)
 
     def observe(self, ep: EpisodeState) -> tuple[np.ndarray, StepCost]:
@@ -211,15 +229,42 @@ class EncoderObserver:
         if self.transform is not None:
             images = self.transform(images, (ep.start.episode_id, ep.decisions))
         enc, cost = self.encoder, self.encoder.cost
-        res = enc.encode(images, navigable_views(ep.candidates), bank=None if self.bank is None else self.bank.get(scan, vp),
-                         cache=self._caches.get(ep.start.episode_id))
+        entry = None if self.bank is None else self.bank.get(scan, vp)
+        res = enc.encode(images, navigable_views(ep.candidates), bank=entry, cache=self._caches.get(ep.start.episode_id))
+        fidelity, provenance = self._hits(ep, images, res, entry)
         step = StepCost(
             macs_paper=res.macs(cost, "paper"), macs_full=res.macs(cost, "full"),
             flops=sum(cost.flop_counter_flops(int(l)) for l in res.layers) + 2 * res.overhead_macs,
             vitb16_macs_paper=sum(self.b16.view_macs(int(l), "paper") for l in res.layers) + res.probe_macs(self.b16),
             seconds=res.seconds, status=res.status,
-            exit_layers=tuple(int(l) for l, s in zip(res.layers, res.status) if s == ViewStatus.EXITED))
+            exit_layers=tuple(int(l) for l, s in zip(res.layers, res.status) if s == ViewStatus.EXITED),
+            hit_fidelity=fidelity, hit_provenance=provenance)
         return res.features.numpy(), step
+
+    def _hits(self, ep: EpisodeState, images: np.ndarray, res, entry) -> tuple[tuple[float, ...], tuple[str, ...]]:
+        """Fidelity and provenance of this step's cache hits, in view order (after the timed encode, so
+        neither its seconds nor its MACs see the side pass); remembers where this step's inserts came from."""
+        from .encoder import ViewStatus
+
+        seen = self._seen.setdefault(ep.start.episode_id, {})
+        hits = np.flatnonzero(res.status == ViewStatus.CACHED)
+        fidelity: tuple[float, ...] = ()
+        provenance: list[str] = []
+        if self.fidelity and len(hits):
+            # 6 decimals: well inside float32's agreement of bank and online, and half the size in the sidecar
+            fidelity = tuple(round(float(f), 6) for f in self.encoder.served_fidelity(res, images, entry)[hits])
+            adjacent = set(ep.graph.neighbours(ep.viewpoint))
+            for v in hits:
+                src_vp, src_view = seen.get(int(res.hit_ids[v]), (None, -1))
+                if src_view == v and src_vp == ep.viewpoint:
+                    provenance.append(HIT_PROVENANCE[0])
+                elif src_view == v and src_vp in adjacent:
+                    provenance.append(HIT_PROVENANCE[1])
+                else:
+                    provenance.append(HIT_PROVENANCE[2])
+        for v in np.flatnonzero(res.entry_ids >= 0):
+            seen[int(res.entry_ids[v])] = (ep.viewpoint, int(v))
+        return fidelity, tuple(provenance)
 
 
 # ------------------------------------------------------------------ records and the loop
@@ -250,6 +295,10 @@ class EpisodeRecord:
     exit_layers: list[int]
     encoder_seconds: float
     agent_seconds: float
+    #: per cache hit, in step then view order: cosine of the served embedding to the view's own, and where
+    #: the served entry was seen (:data:`HIT_PROVENANCE`); empty when not measured
+    hit_fidelity: list[float] = field(default_factory=list)
+    hit_provenance: list[str] = field(default_factory=list)
 
     @property
     def instr_id(self) -> str:  # the R2R name of an episode id
@@ -335,6 +384,8 @@ class _Accumulator:
     panoramas: int = 0
     status: list[list[int]] = field(default_factory=list)
     exit_layers: list[int] = field(default_factory=list)
+    hit_fidelity: list[float] = field(default_factory=list)
+    hit_provenance: list[str] = field(default_factory=list)
 
     def add(self, c: StepCost) -> None:
         self.macs_paper += c.macs_paper
@@ -346,6 +397,8 @@ class _Accumulator:
         if c.status is not None:
             self.status.append([int(s) for s in c.status])
         self.exit_layers += list(c.exit_layers)
+        self.hit_fidelity += list(c.hit_fidelity)
+        self.hit_provenance += list(c.hit_provenance)
 
     def record(self, ep: EpisodeState, task: Task) -> EpisodeRecord:
         counts = {n: 0 for n in VIEW_STATUS_NAMES}
@@ -358,7 +411,7 @@ class _Accumulator:
             ep.start.episode_id, ep.start.scan, ep.start.seed, list(ep.trajectory), [_action_str(a) for a in ep.actions],
             None if ep.stop is None else ep.stop.object_id, task.metrics(ep.graph, ep.trajectory, ep.item, ep.stop),
             self.macs_paper, self.macs_full, self.flops, self.vitb16, self.panoramas, counts, self.status,
-            self.exit_layers, self.encoder_seconds, self.agent_seconds)
+            self.exit_layers, self.encoder_seconds, self.agent_seconds, self.hit_fidelity, self.hit_provenance)
 
 
 def mean_metrics(records: Iterable[EpisodeRecord]) -> dict[str, float]:

@@ -166,12 +166,31 @@ def summarise(logs: Sequence[EpisodeRecord], encoder: AdaptivePanoramaEncoder | 
     out["cache"] = None if cache is None else {
         "hit_rate": cache.stats.hit_rate, "lookups": cache.stats.lookups, "hits": cache.stats.hits,
         "evictions": cache.stats.evictions, "peak_bytes": cache.stats.peak_bytes,
-        "max_bytes": cache.config.max_bytes,
+        "max_bytes": cache.config.max_bytes, **hit_fidelity(logs),
     }
     out["wall_ms_per_step"] = (
         1000.0 * sum(l.encoder_seconds + l.agent_seconds for l in logs) / panos if timed else None
     )
     out["encoder_ms_per_step"] = 1000.0 * sum(l.encoder_seconds for l in logs) / panos if timed else None
+    return out
+
+
+def hit_fidelity(logs: Sequence[EpisodeRecord]) -> dict:
+    """What the cache served, over every hit of ``logs``: median and 10th percentile of the cosine between a
+    served embedding and the view's own, the share of hits at >= 0.9, and the share of each provenance
+    (:data:`avln.episodes.HIT_PROVENANCE`). A hit rate alone cannot tell a repeat from a wrong view; these can.
+    Values are None when no hit was measured."""
+    from .episodes import HIT_PROVENANCE
+
+    fid = np.array([f for l in logs for f in l.hit_fidelity], dtype=np.float64)
+    prov = [p for l in logs for p in l.hit_provenance]
+    n = len(fid)
+    out: dict = {"fidelity_hits": n,
+                 "fidelity_median": float(np.median(fid)) if n else None,
+                 "fidelity_p10": float(np.percentile(fid, 10)) if n else None,
+                 "share_fidelity_ge_0.9": float((fid >= 0.9).mean()) if n else None}
+    for name in HIT_PROVENANCE:
+        out[f"share_{name}"] = prov.count(name) / len(prov) if prov else None
     return out
 
 
@@ -352,19 +371,25 @@ def paired_cell(d: dict | None) -> str:
     return f"{d['diff']:+.1f} [{d['ci_low']:+.1f}, {d['ci_high']:+.1f}]{p}"
 
 
+#: markdown columns read from a result's ``cache`` entry
+CACHE_COLUMNS = ("hit_rate", "fidelity_median", "share_fidelity_ge_0.9")
+
+
 def markdown_table(report: dict) -> str:
     cols = [("label", "method", "{}"), ("TL", "TL", "{:.2f}"), ("NE", "NE", "{:.2f}"), ("OSR", "OSR", "{:.1f}"),
             ("SR", "SR", "{:.1f}"), ("SPL", "SPL", "{:.1f}"), ("nDTW", "nDTW", "{:.1f}"), ("SDTW", "SDTW", "{:.1f}"),
             ("GMACs", "GMACs", "{:.1f}"), ("GMACs_reduction", "MACs red.", "{:.2f}x"),
             ("GFLOPs", "GFLOPs", "{:.1f}"), ("GMACs_vit_b16_equiv", "B/16-eq. GMACs", "{:.0f}"),
             ("mean_exit_layer", "exit layer", "{:.1f}"), ("hit_rate", "cache hit", "{:.2f}"),
+            ("fidelity_median", "hit fidelity (median)", "{:.2f}"),
+            ("share_fidelity_ge_0.9", "hits >= 0.9", "{:.2f}"),
             ("wall_ms_per_step", "ms/step", "{:.1f}"), ("wall_speedup", "wall speedup", "{:.2f}x")]
     lines = ["| " + " | ".join(c[1] for c in cols) + " | SR - base [95% CI] (McNemar p) | views/step (full/exited/cached/masked) |",
              "|" + "---|" * (len(cols) + 2)]
     for r in report["results"]:
         cells = []
         for key, _, fmt in cols:
-            v = (r.get("cache") or {}).get("hit_rate") if key == "hit_rate" else r.get(key)
+            v = (r.get("cache") or {}).get(key) if key in CACHE_COLUMNS else r.get(key)
             cells.append("-" if v is None else fmt.format(v))
         cells.append(paired_cell((r.get("paired_vs_base") or {}).get("SR")))
         vps = r["views_per_step"]
