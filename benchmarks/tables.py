@@ -38,14 +38,20 @@ def sweep(rows: list[dict], base: dict | None) -> list[str]:
 
 def main_table(rows: list[dict], base: dict | None) -> list[str]:
     ref = base or rows[0]
-    out = ["| method | SR | SPL | nDTW | GMACs/traj. (ViT-Tiny/112) | B/16-equiv. GMACs | MACs reduction | rel. SR drop | SR - base, paired [95% CI] | views/step full/exited/cached/masked | cache hit |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = ["| method | SR | SPL | nDTW | GMACs/traj. (ViT-Tiny/112) | B/16-equiv. GMACs | MACs reduction | rel. SR drop | SR - base, paired [95% CI] | views/step full/exited/cached/masked | cache hit | hit fidelity median / p10 |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         drop = (ref["SR"] - r["SR"]) / ref["SR"] * 100 if ref["SR"] else 0.0
         out.append(f"| {r['label']} | {r['SR']:.1f} | {r['SPL']:.1f} | {r['nDTW']:.1f} | {r['GMACs']:.1f} | "
                    f"{r['GMACs_vit_b16_equiv']:.0f} | {ref['GMACs'] / r['GMACs']:.2f}x | {drop:.1f}% | {_paired(r)} | "
-                   f"{_views(r)} | {_hit(r)} |")
+                   f"{_views(r)} | {_hit(r)} | {_fidelity(r)} |")
     return out
+
+
+def _fidelity(r: dict) -> str:
+    """Median and 10th percentile of the cosine between what a hit served and the view's own embedding."""
+    c = r.get("cache") or {}
+    return "-" if c.get("fidelity_median") is None else f"{c['fidelity_median']:.2f} / {c['fidelity_p10']:.2f}"
 
 
 def _paired(r: dict) -> str:
