@@ -1,6 +1,7 @@
 """The MatterSim adapter walks the 36 views in avln's order (checked against a fake discretized simulator)."""
 
 import math
+import sys
 from types import SimpleNamespace
 
 import numpy as np
@@ -101,3 +102,69 @@ def test_mattersim_without_discretized_views_is_refused():
 
     with pytest.raises(RuntimeError, match="discretized"):
         MatterSimPanoramas(Continuous(True)).panorama("scan", "vp")
+
+
+def test_habitat_graph_panoramas_stand_on_the_floor_below_each_viewpoint(tmp_path, monkeypatch):
+    """``HabitatGraphPanoramas.panorama(scan, vp)``: the agent stands at the viewpoint's camera position minus
+    its height, in habitat's y-up frame (x, z, -y), turned through the 36 views; one simulator per scan."""
+    import json
+    import types
+
+    from avln.geometry import view_elevation, view_heading
+    from avln.sources import HabitatGraphPanoramas
+
+    class Quat:
+        def __init__(self, rv):
+            self.rv = tuple(rv)
+
+        def __mul__(self, other):
+            return ("yaw", self.rv[1], "pitch", other.rv[0])
+
+    monkeypatch.setitem(sys.modules, "quaternion", types.SimpleNamespace(from_rotation_vector=Quat))
+
+    class Agent:
+        def __init__(self):
+            self.states = []
+
+        def get_state(self):
+            return types.SimpleNamespace(position=None, rotation=None, sensor_states=None)
+
+        def set_state(self, state, reset_sensors=True, infer_sensor_states=True):
+            self.states.append((tuple(state.position), state.rotation))
+
+    class Sim:
+        def __init__(self, scan):
+            self.scan, self.agent, self.closed = scan, Agent(), False
+
+        def get_agent(self, i):
+            return self.agent
+
+        def get_sensor_observations(self):
+            return {"rgb": np.full((8, 8, 4), len(self.agent.states), np.uint8)}
+
+        def close(self):
+            self.closed = True
+
+    conn = tmp_path / "connectivity"
+    conn.mkdir()
+    pose = np.eye(4)
+    pose[:3, 3] = (1.0, 2.0, 1.6)
+    other = np.eye(4)
+    other[:3, 3] = (3.0, 2.0, 1.6)
+    items = [{"image_id": n, "pose": p.reshape(-1).tolist(), "included": True, "visible": [True, True],
+              "unobstructed": [i != j for j in range(2)], "height": 1.5} for i, (n, p) in enumerate([("a", pose), ("b", other)])]
+    (conn / "s1_connectivity.json").write_text(json.dumps(items))
+    (conn / "s2_connectivity.json").write_text(json.dumps(items))
+    sims = []
+    src = HabitatGraphPanoramas(conn, lambda scan: sims.append(Sim(scan)) or sims[-1])
+    pano = src.panorama("s1", "a")
+    assert pano.shape == (36, 8, 8, 3) and pano.dtype == np.uint8
+    assert [int(pano[i, 0, 0, 0]) for i in (0, 35)] == [1, 36]  # one observation per view, in view order
+    for p, _ in sims[0].agent.states:  # floor z = 1.6 - 1.5, in habitat's (x, z, -y)
+        assert p == pytest.approx((1.0, 0.1, -2.0))
+    for ix, (_, rot) in enumerate(sims[0].agent.states):
+        assert rot == ("yaw", pytest.approx(-view_heading(ix)), "pitch", pytest.approx(view_elevation(ix)))
+    src.panorama("s1", "b")
+    assert len(sims) == 1  # same scan, same simulator
+    src.panorama("s2", "a")
+    assert len(sims) == 2 and sims[0].closed and sims[1].scan == "s2"
