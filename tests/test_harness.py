@@ -30,7 +30,7 @@ from avln.interfaces import (Agent, AgentBundle, AgentContext, Backbone, CostMod
 from avln.mechanisms.kext import KExtConfig
 from avln.mechanisms.lsh import LSHConfig
 from avln.models.vit import ViTConfig, VisionTransformer
-from avln.tasks import Task, task_for
+from avln.tasks import task_for
 
 ROOT = Path(__file__).resolve().parents[1]
 SRC = ROOT / "src" / "avln"

@@ -14,26 +14,28 @@ import copy
 import itertools
 import json
 import math
-import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Iterable, Sequence
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from .compute import ViTCost
-from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder, PanoramaResult, ViewStatus
-from .geometry import NUM_VIEWS, navigable_views
+from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder, ViewStatus
 from .episodes import EncoderObserver, EpisodeRecord, GraphEnv, ImageTransform, run_episodes
+from .geometry import navigable_views
 from .graph import DataError
 from .mechanisms.early_exit import ExitConfig
 from .mechanisms.kext import KExtConfig
 from .mechanisms.lsh import LSHConfig
-from .metrics import PERCENT_METRICS, aggregate, episode_metrics
+from .metrics import PERCENT_METRICS, aggregate
 from .models.vit import VIT_B16_CONFIG
 from .tasks import task_for
+
+if TYPE_CHECKING:
+    from .plots import SRComputePlot
 
 MECHANISMS = ("kext", "thresholds", "lsh", "mue")
 PAPER_METHODS = ("base", "mue", "kext", "kext+lsh", "kext+thresholds", "all")
@@ -366,7 +368,7 @@ class MaskedFeatureObserver:
 def paired_cell(d: dict | None) -> str:
     """``-5.9 [-9.5, -2.4] (p 0.002)``: a paired SR difference in points, its interval, McNemar's p."""
     if not d or d.get("discordant", 1) == 0 and d["diff"] == 0:
-        return "-" if not d else "0.0 (same episodes)"
+        return "-" if not d else "+0.0 (no episode differs)"
     p = f" (p {d['mcnemar_p']:.3g})" if "mcnemar_p" in d else ""
     return f"{d['diff']:+.1f} [{d['ci_low']:+.1f}, {d['ci_high']:+.1f}]{p}"
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..geometry import Candidate
 from ..graph import NavGraph, load_graph
-from ..metrics import SUCCESS_RADIUS, aggregate
+from ..metrics import SUCCESS_RADIUS, aggregate  # noqa: F401  (SUCCESS_RADIUS: re-exported by avln.agent)
 from ..tasks import TASKS
 
 #: HAMT's step limit for R2R.

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from ..cli_common import DEFAULT_WORLD, add_world_argument, floats, ints, key_value, strs
+from ..cli_common import add_world_argument, floats, ints, key_value, strs
 
 
 def add_eval_arguments(p: argparse.ArgumentParser) -> None:
