@@ -190,13 +190,14 @@ class AdaptivePanoramaEncoder:
             for j, v in enumerate(kept):
                 keys[v] = key_list[j]
                 probes[v] = model_probes[j] if model_probes is not None else cache.probe_for(flat[j], images.shape[1:])
-                if nav[v] and not self.config.cache_navigable:
-                    continue
-                hit = cache.lookup(keys[v], probes[v])
+            # one vectorised check per bucket for the whole panorama (nothing is inserted before step 3)
+            asked = [v for v in kept if self.config.cache_navigable or not nav[v]]
+            hits = cache.lookup_many([keys[v] for v in asked], [probes[v] for v in asked])
+            for v, hit, hit_id in zip(asked, hits, cache.last_hit_ids):
                 if hit is not None:
                     features[v] = hit.to(features.dtype)
                     status[v] = ViewStatus.CACHED
-                    hit_ids[v] = -1 if cache.last_hit_id is None else cache.last_hit_id
+                    hit_ids[v] = -1 if hit_id is None else hit_id
             overhead += cache.stats.hash_macs + cache.stats.compare_macs - before
 
         # 2. one budgeted batch for everything still to encode

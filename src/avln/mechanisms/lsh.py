@@ -6,13 +6,17 @@ a lookup compares the view only with the entries of its bucket and returns the m
 embedding if the similarity exceeds the threshold (0.85 standard VLN, 0.95 continuous). The cache lives
 for one episode, holds at most ``max_bytes`` (least recently used entries are evicted) and counts
 hits, misses and the multiply-accumulates it spent hashing and comparing.
+
+A bucket's check is one float64 matrix product per panorama (:meth:`LSHCache.lookup_many`); candidates
+that this near-exact check cannot separate from the float32 reference loop (ties, near-ties, a best near
+the threshold) are re-decided by the reference's own similarity, so the answers are the loop's exactly.
 """
 
 from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Literal, get_args
+from typing import Literal, Sequence, get_args
 
 import numpy as np
 import torch
@@ -23,6 +27,12 @@ from ..graph import DataError
 Metric = Literal["cosine", "ssim", "vit1"]
 #: metrics whose probe vectors the encoder computes (the cache cannot make them from pixels)
 MODEL_METRICS = ("vit1",)
+#: bound on |float32 reference similarity - vectorised similarity| (observed: <= 4e-7 on 112x112 views, the
+#: vectorised cosine using the reference's own float32 norms; ~5e-5 if it used exact norms); what it cannot
+#: decide with this margin goes to the reference similarity
+_SLACK = 1e-4
+#: rows of float64 a bucket's check materialises at once (~16 MiB)
+_CHUNK_ELEMENTS = 2**21
 
 
 @dataclass(frozen=True)
@@ -86,6 +96,48 @@ class _Entry:
     probe: Tensor  # the vector similarity is computed on (flat; raw RGB is kept as uint8)
     embedding: Tensor
     nbytes: int
+    #: (sum of squares, the reference's float32 norm, float64 mean and population variance) of the probe,
+    #: for the vectorised check
+    moments: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+
+def _f64(t: Tensor) -> Tensor:
+    """float64 of the float32 values the reference compares (exact: no second rounding)."""
+    return t.double() if t.dtype in (torch.uint8, torch.float32) else t.float().double()
+
+
+def _reference_norm(probe: Tensor) -> Tensor:
+    """The float32 norm ``cosine_similarity`` divides by, computed the same way: its rounding (~1e-5 at
+    37632 elements) is most of the reference's error, so the vectorised cosine shares it. (Another thread
+    count at lookup than at insert may round it differently; that stays well inside ``_SLACK``.)"""
+    return torch.linalg.vector_norm(probe.float(), 2, dim=0, keepdim=True)
+
+
+def _moments(probe: Tensor, centred: bool) -> tuple[float, float, float, float]:
+    """What the vectorised check needs of an entry, once at insert: for cosine the reference norm (and its
+    square for the :func:`_unusual` guard), for SSIM (``centred``) the float64 sum of squares, mean and
+    population variance."""
+    if not probe.numel() or probe.dim() != 1:
+        return 0.0, 0.0, 0.0, 0.0  # the check hands such probes to the reference
+    if not centred:
+        norm = float(_reference_norm(probe))
+        return norm * norm, norm, 0.0, 0.0
+    p = _f64(probe)
+    mean = p.mean()
+    return float(torch.dot(p, p)), 0.0, float(mean), float(((p - mean) ** 2).mean())
+
+
+def _unusual(sum_sq: Tensor) -> Tensor:
+    """Probes whose float32 reference may overflow or clamp norms to eps: the reference decides those."""
+    return (sum_sq > 1e30) | ((sum_sq > 0) & (sum_sq < 1e-12))
+
+
+def _is_uint8_valued(probe: Tensor) -> bool:
+    """Every element an integer in 0..255 (what ``insert`` may store as uint8); two passes, not five."""
+    if not probe.is_floating_point() or not probe.numel():
+        return bool(((probe >= 0) & (probe <= 255) & (probe == probe.round())).all())
+    lo, hi = torch.aminmax(probe)
+    return bool(lo >= 0) and bool(hi <= 255) and torch.equal(probe.to(torch.uint8).to(probe.dtype), probe)
 
 
 def _ssim_global(a: Tensor, b: Tensor) -> float:
@@ -111,6 +163,10 @@ class LSHCache:
         #: opaque id of the entry the last :meth:`lookup` served (None: a miss), so a caller can tell which
         #: of its inserts (``insert`` returns the id) a hit came from; ids are never reused within a cache
         self.last_hit_id: int | None = None
+        #: ids :meth:`lookup_many` served, one per lookup (None: a miss)
+        self.last_hit_ids: list[int | None] = []
+        #: lookups the vectorised check handed to the reference similarity (a measure of its margin only)
+        self.rechecks = 0
 
     def reset(self) -> None:
         """Forget everything (call at the start of each episode); statistics are kept."""
@@ -141,7 +197,14 @@ class LSHCache:
         return flat_rgb
 
     def similarity(self, a: Tensor, b: Tensor) -> float:
-        self.stats.compare_macs += a.numel() * (5 if self.config.metric == "ssim" else 3)
+        self.stats.compare_macs += a.numel() * self._macs_per_element()
+        return self._similarity(a, b)
+
+    def _macs_per_element(self) -> int:
+        return 5 if self.config.metric == "ssim" else 3
+
+    def _similarity(self, a: Tensor, b: Tensor) -> float:
+        """The reference similarity (float32), uncounted: what every decision is defined by."""
         a, b = a.float(), b.float()
         if self.config.metric == "ssim":
             return _ssim_global(a, b)
@@ -149,7 +212,110 @@ class LSHCache:
 
     # -- lookup / insert ----------------------------------------------------------------------------
     def lookup(self, key: int, probe: Tensor) -> Tensor | None:
-        """Embedding of the most similar entry in ``key``'s bucket if it beats the threshold."""
+        """Embedding of the most similar entry in ``key``'s bucket if it beats the threshold (the first
+        such entry in insertion order on a tie); vectorised, the same answer as :meth:`_lookup_reference`."""
+        return self.lookup_many([key], [probe])[0]
+
+    def lookup_many(self, keys: Sequence[int], probes: Sequence[Tensor]) -> list[Tensor | None]:
+        """:meth:`lookup` of each (key, probe) in turn, with one matrix product per bucket: lookups do not
+        change any bucket, so answers, statistics, ``last_hit_id(s)`` and LRU order are those of the loop."""
+        if len(keys) != len(probes):
+            raise ValueError(f"{len(keys)} keys but {len(probes)} probes")
+        chosen: list[int | None] = [None] * len(keys)
+        groups: dict[int, list[int]] = {}
+        for j, key in enumerate(keys):
+            groups.setdefault(key, []).append(j)
+        for key, js in groups.items():
+            ids = self.buckets.get(key)
+            if ids:
+                for j, eid in zip(js, self._choose(ids, [probes[j] for j in js])):
+                    chosen[j] = eid
+        out: list[Tensor | None] = []
+        per_element = self._macs_per_element()
+        for key, probe, eid in zip(keys, probes, chosen):
+            self.stats.lookups += 1
+            self.stats.compare_macs += probe.numel() * per_element * len(self.buckets.get(key, ()))
+            self.last_hit_id = eid
+            if eid is None:
+                out.append(None)
+                continue
+            self.stats.hits += 1
+            self.entries.move_to_end(eid)
+            out.append(self.entries[eid][1].embedding)
+        self.last_hit_ids = chosen
+        return out
+
+    def _choose(self, ids: list[int], queries: list[Tensor]) -> list[int | None]:
+        """The entry of bucket ``ids`` the reference loop serves each query (None: a miss).
+
+        Similarities in float64 are (nearly) exact where the reference rounds in float32; entries within
+        ``_SLACK`` of a query's best, or a best within ``_SLACK`` of the threshold, are re-decided with the
+        reference similarity, so ties go to the first in bucket order, as in the loop. Anything unusual
+        (shapes, non-finite values, tiny or huge norms: NaN rows) goes to the reference as a whole."""
+        sim = self._similarities(ids, queries)
+        thr = self.config.threshold
+        best, arg = sim.max(1)  # NaN rows: NaN best, so neither sure case below
+        near = sim >= best[:, None] - 2 * _SLACK  # the only entries that may be the reference's best
+        sure_miss = (best + _SLACK <= thr).tolist()
+        sure_hit = ((near.sum(1) == 1) & (best - _SLACK > thr)).tolist()
+        finite = torch.isfinite(sim).all(1).tolist()
+        out: list[int | None] = []
+        for i, (q_probe, j) in enumerate(zip(queries, arg.tolist())):
+            if finite[i] and sure_miss[i]:
+                out.append(None)
+            elif finite[i] and sure_hit[i]:
+                out.append(ids[j])
+            else:
+                self.rechecks += 1
+                cands = ids if not finite[i] else [ids[k] for k in torch.nonzero(near[i]).flatten().tolist()]
+                out.append(self._reference_choice(cands, q_probe))
+        return out
+
+    def _similarities(self, ids: list[int], queries: list[Tensor]) -> Tensor:
+        """(queries, entries) float64 similarities, one matrix product per chunk of the bucket's probes;
+        NaN rows/columns where the float64 values may not stand for the reference (see :meth:`_choose`)."""
+        entries = [self.entries[e][1] for e in ids]
+        d = entries[0].probe.numel()
+        if d == 0 or not all(t.dim() == 1 and t.numel() == d for t in [*(e.probe for e in entries), *queries]):
+            return torch.full((len(queries), len(ids)), float("nan"), dtype=torch.float64)
+        mom = torch.tensor([e.moments for e in entries], dtype=torch.float64)  # (n, 4)
+        q = torch.stack([_f64(t) for t in queries])  # (m, d)
+        step = max(1, _CHUNK_ELEMENTS // d)
+        dots = []
+        for i in range(0, len(entries), step):
+            rows = [e.probe for e in entries[i : i + step]]
+            if len({r.dtype for r in rows}) > 1:
+                rows = [r.float() for r in rows]
+            dots.append(q @ _f64(torch.stack(rows)).T)
+        dot = torch.cat(dots, 1)  # (m, n)
+        if self.config.metric == "ssim":
+            c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+            mq = q.mean(1, keepdim=True)
+            vq = ((q - mq) ** 2).mean(1, keepdim=True)
+            me, ve = mom[:, 2], mom[:, 3]
+            cov = dot / d - mq * me
+            sim = ((2 * mq * me + c1) * (2 * cov + c2)) / ((mq**2 + me**2 + c1) * (vq + ve + c2))
+            qsq = (d * (vq + mq**2))[:, 0]
+        else:
+            eps = 1e-8  # torch's cosine_similarity clamps norms to eps; tiny norms go to the reference anyway
+            qn = torch.cat([_reference_norm(t) for t in queries]).double()
+            sim = dot / (qn.clamp_min(eps)[:, None] * mom[:, 1].clamp_min(eps))
+            qsq = qn**2
+        sim[_unusual(qsq)] = float("nan")
+        sim[:, _unusual(mom[:, 0])] = float("nan")
+        return sim
+
+    def _reference_choice(self, ids: list[int], probe: Tensor) -> int | None:
+        """The reference loop's decision over ``ids`` (in order), uncounted."""
+        best, best_id = -np.inf, None
+        for eid in ids:
+            s = self._similarity(probe, self.entries[eid][1].probe)
+            if s > best:
+                best, best_id = s, eid
+        return None if best_id is None or best <= self.config.threshold else best_id
+
+    def _lookup_reference(self, key: int, probe: Tensor) -> Tensor | None:
+        """The original one-entry-at-a-time loop: the slow reference :meth:`lookup` is tested against."""
         self.stats.lookups += 1
         self.last_hit_id = None
         best, best_id = -np.inf, None
@@ -164,10 +330,19 @@ class LSHCache:
         self.entries.move_to_end(best_id)
         return self.entries[best_id][1].embedding
 
+    def _lookup_many_reference(self, keys: Sequence[int], probes: Sequence[Tensor]) -> list[Tensor | None]:
+        """:meth:`lookup_many` as the reference loop (tests swap it in for :meth:`lookup_many`)."""
+        out, ids = [], []
+        for key, probe in zip(keys, probes):
+            out.append(self._lookup_reference(key, probe))
+            ids.append(self.last_hit_id)
+        self.last_hit_ids = ids
+        return out
+
     def insert(self, key: int, probe: Tensor, embedding: Tensor) -> int | None:
         """Store an entry; returns its id (None if it can never fit the byte budget)."""
         probe = probe.detach().contiguous()
-        if self.config.metric == "cosine" and probe.dtype != torch.uint8 and bool(((probe >= 0) & (probe <= 255) & (probe == probe.round())).all()):
+        if self.config.metric == "cosine" and probe.dtype != torch.uint8 and _is_uint8_valued(probe):
             probe = probe.to(torch.uint8)  # raw RGB: 4x smaller, and exact
         embedding = embedding.detach().clone()
         nbytes = probe.numel() * probe.element_size() + embedding.numel() * embedding.element_size()
@@ -177,7 +352,7 @@ class LSHCache:
             self._evict_oldest()
         eid = self._next_id
         self._next_id += 1
-        self.entries[eid] = (key, _Entry(probe, embedding, nbytes))
+        self.entries[eid] = (key, _Entry(probe, embedding, nbytes, _moments(probe, self.config.metric == "ssim")))
         self.buckets.setdefault(key, []).append(eid)
         self.nbytes += nbytes
         self.stats.inserts += 1
