@@ -217,7 +217,8 @@ class Evaluator:
         if not self.items:
             raise DataError(f"no instructions in {cfg.dataset}/{cfg.split} of {world}")
         self.store = open_source(cfg.source, world, cfg.source_options)
-        first = self.store.panorama(self.items[0].scan, self.items[0].path[0])
+        self._panos: dict[tuple[str, str], np.ndarray] = {}
+        first = self.panorama(self.items[0].scan, self.items[0].path[0])
         ctx = AgentContext(str(world), cfg.checkpoint, tuple(first.shape[1:3]), dict(cfg.agent_options))
         self.bundle = load_agent(cfg.agent, ctx)
         self.agent, self.meta = self.bundle.agent, self.bundle.meta
@@ -226,10 +227,10 @@ class Evaluator:
         if cfg.use_bank and transform is None and isinstance(self.vit, EarlyExitBackbone):
             from .bank import FeatureBank
 
-            self.bank = FeatureBank.lazy(self.vit, self.store.panorama, self.bundle.preprocess)
+            # the bank reads through the same panorama cache as the encoder: each viewpoint is read once
+            self.bank = FeatureBank.lazy(self.vit, self.panorama, self.bundle.preprocess)
         self.b16 = _vitb16_cost()
         self.env = GraphEnv(self.connectivity)
-        self._panos: dict[tuple[str, str], np.ndarray] = {}
 
     def with_transform(self, transform: ImageTransform | None) -> "Evaluator":
         """An evaluator for another image condition sharing this one's world, models and panorama cache
