@@ -27,7 +27,8 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--methods", default="base,mue,kext,kext+lsh,kext+thresholds,all",
                    help="comma list: base, all, or '+'-joined kext/thresholds/lsh/mue; 'combinations' = all 7")
     p.add_argument("--k", type=ints, default=(4,), help="k-extension k (list or range '1..6' sweeps)")
-    p.add_argument("--kext-mode", choices=["index", "angular"], default="index")
+    p.add_argument("--kext-mode", choices=["index", "angular", "random"], default="index",
+                   help="index (the paper), angular (wraps around), random (ablation: as many views as index, at random)")
     p.add_argument("--aggressiveness", type=floats, default=(9e-4,), help="A in T = exp(-A R) (list sweeps)")
     p.add_argument("--lsh-threshold", type=floats, default=(0.85,), help="cache similarity threshold (list sweeps)")
     p.add_argument("--lsh-metric", type=strs, default=("cosine",), help="cosine (raw RGB), ssim or vit1 (first-layer ViT activations) (list sweeps)")
