@@ -20,12 +20,14 @@ from avln.calibrate import (
     K_VALUES,
     LSH_VALUES,
     Budget,
+    DECISION_RULES,
     CalibrationConfig,
     Runs,
     Setting,
     calibrate,
     coordinate_descent,
     grid_search,
+    markdown,
     pareto,
     plot,
     plot_calibration,
@@ -117,7 +119,8 @@ def test_nothing_within_budget():
 
 def test_calibrate_report_on_a_synthetic_landscape(tmp_path):
     ev = FakeEvaluator(_coupled_sr)
-    report = calibrate(CalibrationConfig("/", max_sr_drop=0.05), progress=False, log=lambda m: None, evaluator=ev)
+    report = calibrate(CalibrationConfig("/", max_sr_drop=0.05, decide="point"), progress=False, log=lambda m: None,
+                       evaluator=ev)
     names = [(n, p) for n, p in ev.calls]
     assert len(names) == len(set(names)) == report["search"]["runs"] + 1  # memoised; +1 for base
     recs = report["records"]
@@ -154,6 +157,70 @@ def test_calibrate_report_on_a_synthetic_landscape(tmp_path):
     assert np.array_equal(imread(paths["plot"]), imread(shown.save(tmp_path / "again.png")))
 
 
+class EpisodeEvaluator:
+    """Duck-typed Evaluator with per-episode outcomes: base succeeds on the first ``base_hits`` of ``n``
+    episodes; a setting's outcomes are ``outcomes(setting)`` (a 0/1 list), so paired intervals are known."""
+
+    def __init__(self, outcomes, n: int = 200, base_hits: int = 120):
+        self.outcomes, self.n = outcomes, n
+        self.base = [1.0] * base_hits + [0.0] * (n - base_hits)
+        self.items, self.meta, self.bank = [None] * n, {}, object()
+
+    def _run(self, succ, gmacs):
+        from types import SimpleNamespace
+
+        logs = [SimpleNamespace(episode_id=str(i), metrics={"SR": v, "SPL": v}) for i, v in enumerate(succ)]
+        sr = 100 * sum(succ) / len(succ)
+        return {"SR": sr, "SPL": sr, "GMACs": gmacs}, logs
+
+    def evaluate(self, name: str, params: MethodParams, online: bool):
+        if name == "base":
+            return self._run(self.base, BASE_GMACS)
+        s = Setting(params.k, params.aggressiveness if "thresholds" in name else 0.0,
+                    params.lsh_threshold if "lsh" in name else None)
+        return self._run(self.outcomes(self.base, s), _gmacs(s))
+
+
+def test_the_interval_rule_refuses_a_drop_the_data_cannot_bound():
+    """k=1 loses 8 of 200 episodes (4 points, inside a 5-point budget as a point estimate, but its paired
+    interval reaches past -5); k=2 changes 4 episodes each way (SR equal to base); everything else is base.
+    The interval rule must pick k=2, the point rule k=1; both agree with the bootstrap recomputed here."""
+    from avln.paired import paired_difference
+
+    def outcomes(base, s: Setting):
+        out = list(base)
+        if s.k == 1:
+            out[:8] = [0.0] * 8
+        elif s.k == 2:
+            out[:4] = [0.0] * 4
+            out[-4:] = [1.0] * 4
+        return out
+
+    space = dict(k_values=(1, 2, 4), a_values=(0.0,), lsh_values=(None,))
+    chosen = {}
+    for decide in ("interval", "point"):
+        ev = EpisodeEvaluator(outcomes)
+        rep = calibrate(CalibrationConfig("/", max_sr_drop=0.05, decide=decide, **space), progress=False,
+                        log=lambda m: None, evaluator=ev)
+        chosen[decide] = rep["chosen"]["k"]
+        assert rep["budget"]["decide"] == decide and rep["budget"]["points"] == pytest.approx(5.0)
+        for r in rep["records"]:
+            mine = paired_difference([100 * v for v in ev.base], [100 * v for v in outcomes(ev.base, Setting(r["k"]))])
+            assert r["paired_SR"]["ci_low"] == pytest.approx(mine["ci_low"])
+            assert r["within_budget"] == (mine["ci_low"] >= -5.0 if decide == "interval" else r["SR"] >= 55.0)
+        assert "lower bound of the paired" in markdown(rep) or decide == "point"
+    k1 = paired_difference([100 * v for v in ev.base], [100 * v for v in outcomes(ev.base, Setting(1))])
+    assert k1["diff"] == pytest.approx(-4.0) and k1["ci_low"] < -5.0  # the premise of the test
+    assert chosen == {"interval": 2, "point": 1}
+    with pytest.raises(ValueError, match="paired"):  # no per-episode records: the interval rule cannot judge
+        Runs(lambda s: {"SR": 60.0, "GMACs": 1.0}, Budget(60.0, 0.05), "interval")(Setting(1), "x")
+    with pytest.raises(ValueError, match="decision"):
+        CalibrationConfig("/", max_sr_drop=0.05, decide="median")
+    # relative budgets convert to points of base SR
+    assert Budget(60.0, 0.05, relative=True).points == pytest.approx(3.0)
+    assert Budget(60.0, 0.05, relative=True).interval_within(-3.0) and not Budget(60.0, 0.05, True).interval_within(-3.1)
+
+
 def test_eval_flags_parse_back_to_the_setting():
     import argparse
 
@@ -173,6 +240,7 @@ def test_cli_defaults_are_the_module_search_space():
     args = build_parser().parse_args(["calibrate", "--max-sr-drop", "0.05"])
     assert (args.k_values, args.a_values, args.lsh_values) == (K_VALUES, A_VALUES, LSH_VALUES)
     assert args.split == "val_seen" and args.search == "descent" and not args.relative
+    assert args.decide == "interval" == CalibrationConfig("/", max_sr_drop=0.05).decide
 
 
 # ----------------------------------------------------------------------------- on a tiny world
@@ -216,8 +284,9 @@ def test_calibrate_on_a_world_respects_the_budget(world, checkpoint, evaluator, 
     kw = dict(world_dir=str(world), max_sr_drop=max_drop, limit=LIMIT, checkpoint=str(checkpoint), **SPACE)
     report = calibrate(CalibrationConfig(**kw), progress=False, log=lambda m: None, evaluator=evaluator)
     base_sr, recs = report["base"]["SR"], report["records"]
-    for r in recs:  # the verdict is the budget applied to the SR that run measured
-        assert r["within_budget"] == ((base_sr - r["SR"]) / 100 <= max_drop + 1e-9)
+    for r in recs:  # the verdict is the budget applied to the paired interval that run measured
+        assert r["within_budget"] == (r["paired_SR"]["ci_low"] >= -100 * max_drop - 1e-9)
+        assert r["paired_SR"]["diff"] == pytest.approx(r["SR"] - base_sr)
     ok = [r for r in recs if r["within_budget"]]
     ch = report["chosen"]
     as_base = next(r for r in recs if r["label"] == f"k={BASE_K},A=0,lsh=off")  # where the descent starts
@@ -243,7 +312,8 @@ def test_cli_end_to_end_and_reproducible_with_avln_eval(world, checkpoint, tmp_p
     assert report["chosen"] is not None and rc == 0  # k=35 (= base) is always within budget
     assert out.with_suffix(".md").is_file()  # and the plot beside it is the one of this report:
     assert np.array_equal(imread(out.with_suffix(".png")), imread(plot(report, tmp_path / "again.png")))
-    assert report["budget"] == {"max_sr_drop": 0.05, "relative": False, "min_SR": report["base"]["SR"] - 5.0}
+    assert report["budget"] == {"max_sr_drop": 0.05, "relative": False, "min_SR": report["base"]["SR"] - 5.0,
+                                "points": 5.0, "decide": "interval", "rule": DECISION_RULES["interval"]}
     ch = report["chosen"]
     assert capsys.readouterr().out.strip().endswith(ch["eval_command"])
     ev_out = tmp_path / "eval.json"

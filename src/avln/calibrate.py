@@ -14,6 +14,13 @@ expensive. Finally the answer is the cheapest within-budget setting among *all* 
 never worse than the descent's end point, and is itself a measured run (the "final check" is the
 measurement). Typically 15-30 runs instead of the 150 of the full grid; ``search="grid"`` runs the
 full grid when the non-separable interactions matter more than the time.
+
+"Within budget" is decided on the paired comparison with base on the same episodes (``decide="interval"``,
+the default): a setting fits when the *lower* bound of the paired bootstrap 95% interval of its SR minus
+base SR is no lower than minus the budget (in SR points), i.e. the data exclude, at 97.5% one-sided
+confidence, a drop larger than the budget. A setting whose point estimate is inside the budget but whose
+interval reaches past it is *not* within budget: on a few hundred episodes that is most settings, which is
+the honest answer. ``decide="point"`` compares the point estimate, as before (and as the paper does).
 """
 
 from __future__ import annotations
@@ -38,6 +45,8 @@ K_VALUES = (1, 2, 3, 4, 5, 6)
 A_VALUES = (0.0, 0.007, 0.009, 0.015, 0.022)
 LSH_VALUES: tuple[float | None, ...] = (None, 0.8, 0.85, 0.9, 0.95)
 SEARCHES = ("descent", "grid")
+#: how "within budget" is decided: on the paired interval's lower bound, or on the point estimate
+DECISIONS = ("interval", "point")
 #: tolerance of the budget comparison (SR fractions come from a few dozen episodes; exact ties count)
 EPS = 1e-9
 
@@ -96,7 +105,18 @@ class Budget:
         return (self.base_sr - sr) / 100.0
 
     def within(self, sr: float) -> bool:
+        """The point-estimate rule: the measured SR itself is within budget."""
         return self.drop(sr) <= self.max_drop + EPS
+
+    @property
+    def points(self) -> float:
+        """The allowed drop in SR points (5.0 for an absolute 0.05; 0.05 x base SR when relative)."""
+        return self.max_drop * self.base_sr if self.relative else 100.0 * self.max_drop
+
+    def interval_within(self, ci_low: float) -> bool:
+        """The interval rule: the lower bound of the paired interval of (setting SR - base SR), in points,
+        excludes a drop larger than the budget."""
+        return ci_low >= -self.points - EPS
 
     @property
     def min_sr(self) -> float:
@@ -120,6 +140,7 @@ class CalibrationConfig:
     lsh_values: tuple[float | None, ...] = LSH_VALUES
     max_rounds: int = 3
     params: MethodParams = field(default_factory=MethodParams)
+    decide: str = "interval"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_sr_drop, (int, float)) and 0.0 <= self.max_sr_drop <= 1.0):
@@ -136,23 +157,36 @@ class CalibrationConfig:
             raise DataError(f"LSH thresholds must be in (0, 1] or off, got {self.lsh_values}")
         if self.max_rounds < 1:
             raise DataError(f"max_rounds must be >= 1, got {self.max_rounds}")
+        if self.decide not in DECISIONS:
+            raise DataError(f"unknown budget decision {self.decide!r}; valid: {', '.join(DECISIONS)}")
 
 
 Measure = Callable[[Setting], dict]
 
 
 class Runs:
-    """Memoised measurements in the order they were made; ``measure`` returns a harness summary."""
+    """Memoised measurements in the order they were made; ``measure`` returns a harness summary, which for
+    ``decide="interval"`` carries ``paired_vs_base["SR"]`` (the paired comparison with base)."""
 
-    def __init__(self, measure: Measure, budget: Budget):
-        self.measure, self.budget = measure, budget
+    def __init__(self, measure: Measure, budget: Budget, decide: str = "point"):
+        if decide not in DECISIONS:
+            raise ValueError(f"unknown budget decision {decide!r}; valid: {', '.join(DECISIONS)}")
+        self.measure, self.budget, self.decide = measure, budget, decide
         self.records: dict[Setting, dict] = {}
+
+    def within(self, summary: dict) -> bool:
+        if self.decide == "point":
+            return self.budget.within(summary["SR"])
+        paired = (summary.get("paired_vs_base") or {}).get("SR")
+        if paired is None:
+            raise ValueError("the interval rule needs the paired comparison with base (per-episode records)")
+        return self.budget.interval_within(paired["ci_low"])
 
     def __call__(self, s: Setting, step: str) -> dict:
         if s not in self.records:
             summary = self.measure(s)
             self.records[s] = {"setting": s, "step": step, "SR": summary["SR"], "GMACs": summary["GMACs"],
-                               "summary": summary, "within_budget": self.budget.within(summary["SR"])}
+                               "summary": summary, "within_budget": self.within(summary)}
         return self.records[s]
 
     def cheapest(self, settings: Iterable[Setting]) -> Setting | None:
@@ -232,17 +266,17 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
     log(f"calibrate: {len(ev.items)} instructions of {cfg.dataset}/{cfg.split}, {cfg.search} search "
         f"(full grid: {n_grid} settings), bank mode")
     bar = tqdm(desc="calibrate", unit="run", disable=not progress)
-    base, _ = ev.evaluate("base", cfg.params, online=False)
+    base, base_logs = ev.evaluate("base", cfg.params, online=False)
     bar.update()
     budget = Budget(base["SR"], cfg.max_sr_drop, cfg.relative)
 
     def measure(s: Setting) -> dict:
         bar.set_postfix_str(s.label)
-        summary, _ = ev.evaluate(s.method, s.params(cfg.params), online=False)
+        summary, logs = ev.evaluate(s.method, s.params(cfg.params), online=False)
         bar.update()
-        return summary
+        return {**summary, "paired_vs_base": paired_with_base(base_logs, logs, cfg.seed)}
 
-    runs = Runs(measure, budget)
+    runs = Runs(measure, budget, cfg.decide)
     if cfg.search == "grid":
         grid_search(runs, cfg.k_values, cfg.a_values, cfg.lsh_values)
         endpoint = None
@@ -258,7 +292,8 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
             "label": s.label, "k": s.k, "aggressiveness": s.aggressiveness, "lsh_threshold": s.lsh_threshold,
             "method": s.method, "step": r["step"], "SR": r["SR"], "SPL": r["summary"]["SPL"], "GMACs": r["GMACs"],
             "GMACs_reduction": base["GMACs"] / r["GMACs"] if r["GMACs"] else math.inf,
-            "SR_drop": budget.drop(r["SR"]), "within_budget": r["within_budget"], "pareto": id(r) in front,
+            "SR_drop": budget.drop(r["SR"]), "paired_SR": (r["summary"].get("paired_vs_base") or {}).get("SR"),
+            "within_budget": r["within_budget"], "pareto": id(r) in front,
             "chosen": s == chosen, "summary": r["summary"],
         })
     report = {
@@ -266,7 +301,8 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
         "agent": ev.meta,
         "episodes": len(ev.items),
         "base": {"SR": base["SR"], "SPL": base["SPL"], "GMACs": base["GMACs"], "summary": base},
-        "budget": {"max_sr_drop": cfg.max_sr_drop, "relative": cfg.relative, "min_SR": budget.min_sr},
+        "budget": {"max_sr_drop": cfg.max_sr_drop, "relative": cfg.relative, "min_SR": budget.min_sr,
+                   "points": budget.points, "decide": cfg.decide, "rule": DECISION_RULES[cfg.decide]},
         "search": {"name": cfg.search, "runs": len(records), "grid_size": n_grid,
                    "descent_endpoint": None if endpoint is None else endpoint.label},
         "records": records,
@@ -281,6 +317,24 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
     return report
 
 
+DECISION_RULES = {
+    "interval": "lower bound of the paired 95% bootstrap interval of (SR - base SR) >= -budget",
+    "point": "measured SR >= base SR - budget (point estimate)",
+}
+
+
+def paired_with_base(base_logs: Sequence, logs: Sequence, seed: int = 0) -> dict | None:
+    """The paired comparison of a run with base on the same episodes (SR and SPL in points, bootstrap 95%
+    interval, McNemar for SR; :func:`avln.evaluation.paired_vs`); None without per-episode records."""
+    if not base_logs or not logs:
+        return None
+    from .evaluation import paired_vs
+
+    rows = {name: [{"episode_id": l.episode_id, "metrics": l.metrics} for l in recs]
+            for name, recs in (("base", base_logs), ("run", logs))}
+    return paired_vs("base", rows, seed=seed)["run"]
+
+
 def markdown(report: dict) -> str:
     """The chosen setting, then every setting tried (cheapest first); * = Pareto frontier."""
     b, budget = report["base"], report["budget"]
@@ -289,18 +343,22 @@ def markdown(report: dict) -> str:
     lines = [f"# Calibration ({report['episodes']} instructions, {report['config']['split']}, "
              f"{search['name']} search: {search['runs']} of {search['grid_size']} settings)",
              "", f"base: SR {b['SR']:.1f}, {b['GMACs']:.2f} GMACs/trajectory; budget: {kind} SR drop <= "
-             f"{budget['max_sr_drop']:g} (SR >= {budget['min_SR']:.1f})", ""]
+             f"{budget['max_sr_drop']:g} (SR >= {budget['min_SR']:.1f})",
+             "", f"within budget: {budget.get('rule', DECISION_RULES['point'])}", ""]
     ch = report["chosen"]
     if ch is None:
         lines.append("**no setting within budget** (run base)")
     else:
         lines += [f"**chosen: {ch['label']}** ({ch['method']}): SR {ch['SR']:.1f}, {ch['GMACs']:.2f} GMACs "
                   f"({ch['GMACs_reduction']:.2f}x less than base)", "", f"    {ch['eval_command']}"]
-    lines += ["", "| setting | method | SR | SPL | SR drop | GMACs | MACs red. | within | frontier |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    from .evaluation import paired_cell
+
+    lines += ["", "| setting | method | SR | SPL | SR drop | SR - base, paired | GMACs | MACs red. | within | frontier |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(report["records"], key=lambda r: (r["GMACs"], -r["SR"])):
         name = f"**{r['label']}**" if r["chosen"] else r["label"]
         lines.append(f"| {name} | {r['method']} | {r['SR']:.1f} | {r['SPL']:.1f} | {r['SR_drop']:+.3f} | "
+                     f"{paired_cell(r.get('paired_SR'))} | "
                      f"{r['GMACs']:.2f} | {r['GMACs_reduction']:.2f}x | {'yes' if r['within_budget'] else 'no'} | "
                      f"{'*' if r['pareto'] else ''} |")
     return "\n".join(lines) + "\n"

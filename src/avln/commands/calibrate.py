@@ -16,6 +16,7 @@ DEFAULT_K = "1..6"
 DEFAULT_A = "0,0.007,0.009,0.015,0.022"
 DEFAULT_LSH = "off,0.8,0.85,0.9,0.95"
 SEARCHES = ("descent", "grid")
+DECISIONS = ("interval", "point")
 
 
 def _list(kind: type, allow_off: bool = False):
@@ -61,6 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"A candidates; 0 = no early exit (default {DEFAULT_A})")
     p.add_argument("--lsh-values", type=_list(float, allow_off=True), default=DEFAULT_LSH,
                    help=f"LSH threshold candidates; off = no cache (default {DEFAULT_LSH})")
+    p.add_argument("--decide", choices=DECISIONS, default="interval",
+                   help="within budget when the lower bound of the paired 95%% interval of (SR - base SR) is "
+                        ">= -budget (interval, default), or when the measured SR is (point, the paper's way)")
     p.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md table, .png plot)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
@@ -72,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = CalibrationConfig(world_dir=args.world, max_sr_drop=args.max_sr_drop, relative=args.relative,
                             split=args.split, dataset=args.dataset, limit=args.limit, checkpoint=args.checkpoint,
                             seed=args.seed, search=args.search, k_values=args.k_values, a_values=args.a_values,
-                            lsh_values=args.lsh_values)
+                            lsh_values=args.lsh_values, decide=args.decide)
     report = calibrate(cfg, progress=not args.no_progress)
     print(markdown(report))
     if args.out:
