@@ -152,15 +152,20 @@ def test_report_files(evaluator, tmp_path):
     paths = write_report(report, tmp_path / "eval.json")
     assert json.loads(paths["json"].read_text())["results"][0]["method"] == "base"
     assert "| base |" in paths["markdown"].read_text()
-    # what the plot shows: every method at its (GMACs, SR) with SR's 95% interval from its binomial standard
-    # error, every method named once, the frontier exactly the non-dominated methods
+    # what the plot shows: every method at its (GMACs, SR) with base's binomial 95% interval and every other
+    # method's paired one (base SR + the paired interval of its difference), every method named once, the
+    # frontier exactly the non-dominated methods
     shown = plot_sr_vs_gmacs(report, tmp_path / "again.png")
     rows = report["results"]
     assert [(p.label, p.GMACs, p.SR) for p in shown.points] == [(r["label"], r["GMACs"], r["SR"]) for r in rows]
     for p, r in zip(shown.points, rows):
         sr = r["SR"] / 100
         assert r["SR_se"] == pytest.approx(100 * math.sqrt(sr * (1 - sr) / r["episodes"]), abs=1e-9)
-        assert p.ci95 == pytest.approx(Z95 * r["SR_se"], abs=1e-9)
+        if r["label"] == "base":
+            assert not p.paired and p.ci95 == pytest.approx(Z95 * r["SR_se"], abs=1e-9)
+        else:
+            d = r["paired_vs_base"]["SR"]
+            assert p.paired and p.interval == pytest.approx((base["SR"] + d["ci_low"], base["SR"] + d["ci_high"]))
     assert sorted(m for l in shown.labels for m in l.members) == sorted(labels)
     for a, b in itertools.combinations([l.bbox for l in shown.labels], 2):
         assert not (a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]), (a, b)

@@ -42,6 +42,26 @@ def test_standard_error_prefers_the_rows_own_then_binomial():
     assert sr_standard_error({"SR": 40.0}) is None
 
 
+def test_rows_with_a_paired_comparison_get_base_plus_the_paired_interval(tmp_path):
+    """A method's bar is base SR + the paired interval of its difference (asymmetric, narrower than its
+    binomial one); base, with no pairing, keeps its binomial bar. Read back from the drawn artists."""
+    from avln.plots import sr_interval
+
+    rows = _rows([("base", 73.0, 47.2), ("kext", 34.5, 41.3), ("all", 12.5, 45.2)], episodes=1092)
+    rows[1]["paired_vs_base"] = {"SR": {"diff": -5.9, "ci_low": -8.0, "ci_high": -4.1}}
+    rows[2]["paired_vs_base"] = {"SR": {"diff": -2.0, "ci_low": -3.0, "ci_high": 0.5}}
+    plot = plot_sr_vs_compute(rows, "paired", tmp_path / "p.png")
+    by = {p.label: p for p in plot.points}
+    assert not by["base"].paired and by["kext"].paired and by["all"].paired
+    assert by["kext"].interval == pytest.approx((47.2 - 8.0, 47.2 - 4.1))
+    assert by["all"].interval == pytest.approx((47.2 - 3.0, 47.2 + 0.5))
+    se = 100 * math.sqrt(0.472 * 0.528 / 1092)
+    assert by["base"].interval == pytest.approx((47.2 - Z95 * se, 47.2 + Z95 * se))
+    assert sr_interval(rows[0]) == (by["base"].interval, False)
+    assert _drawn(plot) == pytest.approx(sorted((p.GMACs, p.SR, *p.interval) for p in plot.points))
+    assert by["all"].ci95 == pytest.approx(1.75)
+
+
 def test_pareto_front_is_exactly_the_non_dominated_rows():
     rng = np.random.default_rng(0)
     for _ in range(50):

@@ -378,7 +378,8 @@ def plot_calibration(report: dict, out_png: str | Path | None = None) -> SRCompu
     def row(r: dict, group: str) -> dict:
         s = r["summary"]
         return {"label": r.get("label", "base"), "SR": r["SR"], "GMACs": r["GMACs"], "group": group,
-                "SR_se": s.get("SR_se"), "episodes": s.get("episodes", report["episodes"])}
+                "SR_se": s.get("SR_se"), "episodes": s.get("episodes", report["episodes"]),
+                "paired_vs_base": s.get("paired_vs_base")}
 
     # base last: a setting that ties it is the frontier point, as in the records' ``pareto`` flags
     rows = [row(r, "within" if r["within_budget"] else "over") for r in report["records"]] + [row(b, "base")]

@@ -30,7 +30,7 @@ Z95 = 1.959963984540054
 #: points closer than this fraction of both axis spans coincide: one marker position, one merged label
 MERGE_FRACTION = 0.01
 X_LABEL = "GMACs per trajectory (paper convention)"
-Y_LABEL = "SR (%), bars: 95% interval"
+Y_LABEL = "SR (%), bars: 95% interval (paired vs base where measured)"
 DPI = 130
 _LABEL_FONT = 7.0
 #: a label crossing another point's error bar is as bad as one moved this many points from its own
@@ -115,16 +115,41 @@ def merged_text(texts: Sequence[str]) -> str:
     return " = ".join(sorted(texts))
 
 
+def sr_interval(row: Mapping) -> tuple[tuple[float, float] | None, bool]:
+    """The 95% interval drawn for a row, in SR points, and whether it is paired.
+
+    A row with a paired comparison to base (``paired_vs_base["SR"]``: the bootstrap interval of the
+    difference on the same episodes) gets base SR + that interval, i.e. ``SR - diff + [ci_low, ci_high]``:
+    where the method's SR lies *relative to base*, with the paired uncertainty, which is far narrower than
+    two independent intervals. Any other row (base itself, a report without base) gets the binomial
+    SR +- Z95 * :func:`sr_standard_error`. (None, False) when neither is known."""
+    paired = (row.get("paired_vs_base") or {}).get("SR")
+    if paired is not None:
+        origin = float(row["SR"]) - float(paired["diff"])
+        return (origin + float(paired["ci_low"]), origin + float(paired["ci_high"])), True
+    se = sr_standard_error(row)
+    if se is None:
+        return None, False
+    return (float(row["SR"]) - Z95 * se, float(row["SR"]) + Z95 * se), False
+
+
 @dataclass(frozen=True)
 class PlotPoint:
-    """One row as drawn: ``ci95`` is the half-width of its interval in SR points (None: no bar)."""
+    """One row as drawn: ``interval`` the (low, high) of its 95% interval in SR points (None: no bar),
+    ``paired`` whether that interval is the paired one (:func:`sr_interval`)."""
 
     label: str
     GMACs: float
     SR: float
-    ci95: float | None
+    interval: tuple[float, float] | None
     group: str
     frontier: bool
+    paired: bool = False
+
+    @property
+    def ci95(self) -> float | None:
+        """Half-width of the interval (its mean distance from SR for an asymmetric paired one)."""
+        return None if self.interval is None else (self.interval[1] - self.interval[0]) / 2.0
 
 
 @dataclass(frozen=True)
@@ -183,16 +208,20 @@ def plot_sr_vs_compute(rows: Sequence[Mapping], title: str, out_png: str | Path 
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     on_front = set(pareto_front(rows))
-    points = [PlotPoint(str(r["label"]), float(r["GMACs"]), float(r["SR"]),
-                        None if (se := sr_standard_error(r)) is None else Z95 * se,
-                        str(r.get("group", "")), i in on_front) for i, r in enumerate(rows)]
+    points = []
+    for i, r in enumerate(rows):
+        interval, paired = sr_interval(r)
+        points.append(PlotPoint(str(r["label"]), float(r["GMACs"]), float(r["SR"]), interval,
+                                str(r.get("group", "")), i in on_front, paired))
 
     for name in dict.fromkeys(p.group for p in points):  # groups in first-seen order
         style = {**_DEFAULT_STYLE, **groups.get(name, {})}
         for front_only in (True, False):  # the frontier's intervals in full, the others' faint
             pts = [p for p in points if p.group == name and p.frontier == front_only]
             if pts:
-                bar = ax.errorbar([p.GMACs for p in pts], [p.SR for p in pts], yerr=[p.ci95 or 0.0 for p in pts],
+                yerr = [[p.SR - p.interval[0] if p.interval else 0.0 for p in pts],
+                        [p.interval[1] - p.SR if p.interval else 0.0 for p in pts]]
+                bar = ax.errorbar([p.GMACs for p in pts], [p.SR for p in pts], yerr=yerr,
                                   fmt=style["marker"], color=style["color"], ms=5, capsize=3, lw=0,
                                   elinewidth=1.2 if front_only else 0.8, zorder=3,
                                   label=style["label"] if front_only or not any(
@@ -281,8 +310,8 @@ def _place_labels(ax: "Axes", renderer, points: Sequence[PlotPoint], shown: Sequ
     to_px = ax.transData.transform
     centres = [to_px((p.GMACs, p.SR)) for p in points]
     markers = [(x - r_px, y - r_px, x + r_px, y + r_px) for x, y in centres]
-    bars = [(x - 2.0, to_px((p.GMACs, p.SR - p.ci95))[1], x + 2.0, to_px((p.GMACs, p.SR + p.ci95))[1])
-            if p.ci95 else None for p, (x, _) in zip(points, centres)]
+    bars = [(x - 2.0, to_px((p.GMACs, p.interval[0]))[1], x + 2.0, to_px((p.GMACs, p.interval[1]))[1])
+            if p.interval and p.interval[1] > p.interval[0] else None for p, (x, _) in zip(points, centres)]
     taken: list[tuple[float, float, float, float]] = [legend_bbox]
     step = _LABEL_FONT + 2.0
     near = (6.0, 4.0)  # just above right of the point: no leader line needed
