@@ -117,3 +117,20 @@ def test_argparse_errors_keep_status_2(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["stats", "r2r", "--ks", "a,b"])
     assert exc.value.code == 2 and "--ks" in capsys.readouterr().err
+
+
+def test_demo_evaluates_a_stated_subset_by_default(tmp_path, monkeypatch, capsys):
+    """``avln demo`` stays minutes on a fresh machine: the first DEMO_LIMIT instructions, said so; --limit 0
+    runs the whole split (what the published tables use)."""
+    import avln.commands.eval as eval_cmd
+    from avln.cli import build_parser
+
+    (tmp_path / "world.json").write_text("{}")  # an existing world: no build
+    seen = []
+    monkeypatch.setattr(eval_cmd, "run_eval", lambda a: seen.append(a) or 0)
+    for extra, limit in (([], eval_cmd.DEMO_LIMIT), (["--limit", "0"], None), (["--limit", "9"], 9)):
+        args = build_parser().parse_args(["demo", "--world", str(tmp_path), "--out", str(tmp_path / "o"), *extra])
+        assert args.func(args) == 0
+        assert seen[-1].limit == limit and seen[-1].out == str(tmp_path / "o" / "eval.json")
+        err = capsys.readouterr().err
+        assert (f"the first {limit} val_unseen instructions (a subset" in err) == (limit is not None)

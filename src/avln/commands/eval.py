@@ -49,6 +49,11 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md table, .png plot)")
 
 
+#: ``avln demo`` evaluates this many val_unseen instructions by default: the first 6 of the 26 held-out
+#: houses (the split before session 10), so a fresh machine finishes in minutes
+DEMO_LIMIT = 252
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate the reference agent with input-adaptive methods")
     add_eval_arguments(p)
@@ -56,7 +61,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d = sub.add_parser("demo", help="the main job: build the embedded world if needed, evaluate the paper's methods")
     add_world_argument(d)
     d.add_argument("--out", default="runs/demo")
-    d.add_argument("--limit", type=int, default=None)
+    d.add_argument("--limit", type=int, default=DEMO_LIMIT,
+                   help=f"first N val_unseen instructions (default {DEMO_LIMIT}: the first 6 held-out houses, a few "
+                        "minutes; 0 = the whole split, as the published tables)")
     d.add_argument("--timing", action="store_true", help="also time every method online (slower)")
     d.set_defaults(func=run_demo)
 
@@ -128,6 +135,9 @@ def run_demo(args: argparse.Namespace) -> int:
 
         print(f"building the embedded world in {world} (one time) ...", file=sys.stderr)
         build_world(WorldConfig(), world, progress=True)
+    if args.limit:
+        print(f"demo: the first {args.limit} val_unseen instructions (a subset; the published tables use the "
+              f"whole split: `avln demo --limit 0` or `avln eval --world {world}`)", file=sys.stderr)
     parser = argparse.ArgumentParser()
     add_eval_arguments(parser)
     eval_args = parser.parse_args(["--world", str(world), "--json", str(Path(args.out) / "eval.json")]
