@@ -9,6 +9,8 @@ import os
 
 import numpy as np
 import pytest
+
+import avln.evaluation as evaluation
 import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -149,6 +151,19 @@ def test_report_files(evaluator, tmp_path):
     base = report["results"][0]
     assert base["GMACs_reduction"] == 1.0
     assert all(r["GMACs"] <= base["GMACs"] + 1e-9 for r in report["results"][1:3])
+    # the cache judged by what it adds: `all` against `kext+thresholds` (the same run, cache off), paired
+    by = {r["label"]: r for r in report["results"]}
+    added = by["all"]["cache_vs_uncached"]
+    assert added["against"] == "kext+thresholds" and "cache_vs_uncached" not in by["kext"]
+    assert added["GMACs_saving"] == pytest.approx(by["kext+thresholds"]["GMACs"] / by["all"]["GMACs"])
+    assert added["SR"]["diff"] == pytest.approx(by["all"]["SR"] - by["kext+thresholds"]["SR"])
+    fake = [{"method": "kext", "label": "a", "params": {"k": 2, "lsh_threshold": 0.8}},
+            {"method": "kext", "label": "b", "params": {"k": 4, "lsh_threshold": 0.8}},
+            {"method": "kext+lsh", "label": "c", "params": {"k": 4, "lsh_threshold": 0.9}},
+            {"method": "lsh", "label": "d", "params": {"k": 4, "lsh_threshold": 0.9}},
+            {"method": "base", "label": "e", "params": {"k": 4, "lsh_threshold": 0.8}}]
+    assert [evaluation.uncached_twin(r, fake)["label"] if evaluation.uncached_twin(r, fake) else None
+            for r in fake] == [None, None, "b", "e", None]
     paths = write_report(report, tmp_path / "eval.json")
     assert json.loads(paths["json"].read_text())["results"][0]["method"] == "base"
     assert "| base |" in paths["markdown"].read_text()

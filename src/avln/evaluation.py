@@ -29,7 +29,7 @@ from .geometry import navigable_views
 from .graph import DataError
 from .mechanisms.early_exit import ExitConfig
 from .mechanisms.kext import KExtConfig
-from .mechanisms.lsh import LSHConfig
+from .mechanisms.lsh import DEFAULT_PRESET, LSHConfig
 from .metrics import PERCENT_METRICS, aggregate
 from .models.vit import VIT_B16_CONFIG
 from .tasks import task_for
@@ -50,9 +50,12 @@ class MethodParams:
     k: int = 4
     kext_mode: str = "index"
     aggressiveness: float = 9e-4
-    lsh_threshold: float = 0.85
-    lsh_metric: str = "cosine"
-    lsh_bits: int = 10
+    #: the LSH cache's design (``avln.mechanisms.lsh.PRESETS``: ``honest``, the default, or ``paper``); the
+    #: threshold, metric and bits below override the design's own where not None
+    lsh_cache: str = DEFAULT_PRESET
+    lsh_threshold: float | None = None
+    lsh_metric: str | None = None
+    lsh_bits: int | None = None
     mue_threshold: float = 0.99
 
 
@@ -80,7 +83,8 @@ def method_config(name: str, p: MethodParams) -> AdaptiveConfig:
         exit_cfg = ExitConfig(mode="rank", aggressiveness=p.aggressiveness)
     elif "mue" in parts:
         exit_cfg = ExitConfig(mode="uniform", threshold=p.mue_threshold)
-    lsh = LSHConfig(bits=p.lsh_bits, threshold=p.lsh_threshold, metric=p.lsh_metric) if "lsh" in parts else None
+    lsh = (LSHConfig.preset(p.lsh_cache, bits=p.lsh_bits, threshold=p.lsh_threshold, metric=p.lsh_metric)
+           if "lsh" in parts else None)
     return AdaptiveConfig(kext=kext, exit=exit_cfg, lsh=lsh)
 
 
@@ -95,7 +99,7 @@ def relevant_params(name: str) -> tuple[str, ...]:
     if "mue" in parts:
         out.append("mue_threshold")
     if "lsh" in parts:
-        out += ["lsh_threshold", "lsh_metric"]
+        out += ["lsh_cache", "lsh_threshold", "lsh_metric"]
     return tuple(out)
 
 
@@ -294,6 +298,14 @@ class Evaluator:
             paired = paired_vs(base["label"], episodes, seed=cfg.seed)
             for r in results:
                 r["paired_vs_base"] = paired.get(r["label"])
+        for r in results:  # what the cache adds: each cached run against the same run with the cache off
+            twin = uncached_twin(r, results)
+            if twin is not None:
+                paired = paired_vs(twin["label"], {twin["label"]: episodes[twin["label"]],
+                                                   r["label"]: episodes[r["label"]]}, seed=cfg.seed)[r["label"]]
+                r["cache_vs_uncached"] = {"against": twin["label"],
+                                          "GMACs_saving": twin["GMACs"] / r["GMACs"] if r["GMACs"] else math.inf,
+                                          **paired}
         for r in results:
             if base is not None:
                 r["GMACs_reduction"] = base["GMACs"] / r["GMACs"] if r["GMACs"] else math.inf
@@ -307,6 +319,21 @@ class Evaluator:
             "results": results,
             "episodes": episodes,
         }
+
+
+def uncached_twin(result: dict, results: Sequence[dict]) -> dict | None:
+    """The run among ``results`` that is ``result`` with the LSH cache switched off (same mechanisms but
+    the cache, same parameters but the cache's), or None: how a cache's saving and SR cost are judged."""
+    parts = method_mechanisms(result["method"])
+    if "lsh" not in parts:
+        return None
+    lsh_fields = {f for f in result["params"] if f.startswith("lsh_")}
+    same = lambda p: {k: v for k, v in p.items() if k not in lsh_fields}
+    for other in results:
+        if method_mechanisms(other["method"]) == parts - {"lsh"} and (
+                not (parts - {"lsh"}) or same(other["params"]) == same(result["params"])):
+            return other
+    return None
 
 
 def paired_vs(baseline: str, episodes: dict[str, list[EpisodeRecord]], seed: int = 0) -> dict[str, dict]:
