@@ -36,20 +36,24 @@ def _probe_pool(rng: np.random.Generator, metric: str, n: int, dim: int) -> list
     out = [torch.from_numpy(np.asarray(x, np.float64)).float() for x in imgs + near + shifted + bright + flat]
     if metric == "ssim":  # grey probes: thirds, not integers
         out = [p / 3 for p in out]
+    if metric == "ncc":  # mean-centred thumbnails (``probe_for``): signed, non-integer; flat views centre to 0
+        out = [lsh.centred(p / 7) for p in out]
     return out + out[: n // 2]
 
 
-def _run_sequence(metric: str, seed: int, threshold: float, max_bytes: int, steps: int = 30
-                  ) -> tuple[LSHCache, LSHCache]:
-    """One episode of panoramas: look every view up (vectorised vs reference), then insert the misses."""
+def _run_sequence(metric: str, seed: int, threshold: float, max_bytes: int, steps: int = 30, radius: int = 0,
+                  key: str = "rgb") -> tuple[LSHCache, LSHCache]:
+    """One episode of panoramas: look every view up (vectorised vs reference), then insert the misses.
+    ``radius``: multi-probe, so a lookup's candidates are the union of several buckets."""
     rng = np.random.default_rng(seed)
     dim = 48
     pool = _probe_pool(rng, metric, 6, dim)
-    cfg = LSHConfig(bits=2, threshold=threshold, metric=metric, max_bytes=max_bytes)
+    bits = 2 if radius == 0 else 3
+    cfg = LSHConfig(bits=bits, threshold=threshold, metric=metric, max_bytes=max_bytes, probe_radius=radius, key=key)
     vec, ref = LSHCache(cfg), LSHCache(cfg)
     for step in range(steps):
         views = rng.integers(0, len(pool), rng.integers(1, 9))
-        keys = [int(k) for k in rng.integers(0, 3, len(views))]  # few buckets: many candidates each
+        keys = [int(k) for k in rng.integers(0, 3 if radius == 0 else 8, len(views))]  # few buckets: many candidates
         probes = [pool[v].clone() for v in views]
         got = vec.lookup_many(keys, probes)
         want = ref._lookup_many_reference(keys, probes)
@@ -67,7 +71,7 @@ def _run_sequence(metric: str, seed: int, threshold: float, max_bytes: int, step
     return vec, ref
 
 
-@pytest.mark.parametrize("metric", ["cosine", "ssim", "vit1"])
+@pytest.mark.parametrize("metric", ["cosine", "ssim", "vit1", "ncc"])
 @pytest.mark.parametrize("seed", range(6))
 def test_vectorised_lookup_equals_the_reference_loop(metric, seed):
     # thresholds: everything hits, the paper's, and one that only (near-)duplicates pass
@@ -77,6 +81,22 @@ def test_vectorised_lookup_equals_the_reference_loop(metric, seed):
     assert vec.stats == ref.stats and vec.stats.lookups > 100
     assert vec.stats.evictions > 0  # the byte budget was hit, and evicted the same entries
     assert vec.rechecks < vec.stats.lookups  # not every lookup needed the reference similarity
+    if threshold != -1.0:
+        assert 0 < vec.stats.hits < vec.stats.lookups
+
+
+@pytest.mark.parametrize("metric", ["ncc", "cosine", "ssim"])
+@pytest.mark.parametrize("radius", [1, 2])
+@pytest.mark.parametrize("seed", range(3))
+def test_multi_probe_lookup_equals_the_reference_loop(metric, radius, seed):
+    """The honest design's multi-probe (candidates from several buckets, in insertion order) and thumbnail
+    key: the same answers, ties, statistics, LRU order and evictions as the loop."""
+    threshold = [-1.0, 0.9, 0.999][seed]
+    entry = 48 * (1 if metric == "cosine" else 4) + 8 * 4
+    vec, ref = _run_sequence(metric, seed, threshold, max_bytes=(3 if threshold < 0 else 9) * entry,
+                             radius=radius, key="thumbnail")
+    assert vec.stats == ref.stats and vec.stats.lookups > 100 and vec.stats.evictions > 0
+    assert vec.stats.compare_macs > 0 and vec.rechecks < vec.stats.lookups
     if threshold != -1.0:
         assert 0 < vec.stats.hits < vec.stats.lookups
 
@@ -130,11 +150,12 @@ def test_mixed_probe_dtypes_chunks_and_unusual_probes(monkeypatch):
         vec.lookup(0, torch.ones(49))
 
 
-@pytest.mark.parametrize("metric", ["cosine", "ssim", "vit1"])
+@pytest.mark.parametrize("metric", ["cosine", "ssim", "vit1", "ncc"])
 def test_float64_check_is_far_inside_the_slack_of_the_float32_reference(metric):
-    """What the exactness argument rests on: |reference - vectorised| << _SLACK, on full-size views."""
+    """What the exactness argument rests on: |reference - vectorised| << _SLACK, on full-size views (ncc:
+    16x16 thumbnails)."""
     rng = np.random.default_rng(11)
-    dim = {"cosine": 112 * 112 * 3, "ssim": 112 * 112, "vit1": 384}[metric]
+    dim = {"cosine": 112 * 112 * 3, "ssim": 112 * 112, "vit1": 384, "ncc": 256}[metric]
     cache = LSHCache(LSHConfig(metric=metric))
     smooth = np.cumsum(rng.normal(0, 2, (12, dim)), 1)
     if metric == "vit1":
@@ -143,6 +164,7 @@ def test_float64_check_is_far_inside_the_slack_of_the_float32_reference(metric):
         rows = np.clip(128 + smooth, 0, 255).round()
         rows[6:] = np.clip(rows[:6] + rng.integers(-3, 4, (6, dim)), 0, 255)  # near-duplicates
         rows = rows / 3 if metric == "ssim" else rows
+        rows = rows - rows.mean(1, keepdims=True) if metric == "ncc" else rows
     probes = [torch.from_numpy(r).float() for r in rows]
     for i, p in enumerate(probes):
         cache.insert(0, p, torch.zeros(1))
@@ -158,7 +180,8 @@ def model():
     return vit_tiny(img_size=32).eval()
 
 
-@pytest.mark.parametrize("metric,threshold", [("cosine", 0.85), ("cosine", 0.97), ("ssim", 0.6), ("vit1", 0.9)])
+@pytest.mark.parametrize("metric,threshold", [("cosine", 0.85), ("cosine", 0.97), ("ssim", 0.6), ("vit1", 0.9),
+                                              ("honest", 0.9), ("honest", 0.5)])
 def test_encoder_results_are_identical_with_the_reference_loop(model, metric, threshold, monkeypatch):
     rng = np.random.default_rng(1)
     scenes = rng.integers(0, 256, (3, 36, 32, 32, 3), dtype=np.uint8)
@@ -171,10 +194,14 @@ def test_encoder_results_are_identical_with_the_reference_loop(model, metric, th
         steps.append((pano, [3 + t, 20, 33 - t]))
 
     def episode() -> tuple[list, object]:
-        probe_bytes = {"cosine": 32 * 32 * 3, "ssim": 32 * 32 * 4, "vit1": model.embed_dim * 4}[metric]
+        probe_bytes = {"cosine": 32 * 32 * 3, "ssim": 32 * 32 * 4, "vit1": model.embed_dim * 4,
+                       "honest": 16 * 16 * 4}[metric]
         budget = 40 * (probe_bytes + model.embed_dim * 4)  # 40 entries: evictions within the episode
-        cfg = AdaptiveConfig(kext=KExtConfig(k=4), lsh=LSHConfig(bits=3, threshold=threshold, metric=metric,
-                                                                 max_bytes=budget))
+        if metric == "honest":  # thumbnail key, multi-probe, ncc
+            lsh_cfg = LSHConfig.preset("honest", bits=4, threshold=threshold, max_bytes=budget)
+        else:
+            lsh_cfg = LSHConfig(bits=3, threshold=threshold, metric=metric, max_bytes=budget)
+        cfg = AdaptiveConfig(kext=KExtConfig(k=4), lsh=lsh_cfg)
         enc = AdaptivePanoramaEncoder(model, cfg)
         enc.reset_episode()
         return [enc.encode(p, nav) for p, nav in steps], enc.cache.stats

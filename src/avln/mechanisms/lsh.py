@@ -1,11 +1,26 @@
 """Temporal locality: reuse embeddings of views already seen in this episode.
 
-Consecutive viewpoints of an episode see much the same scene, so many views repeat. Each view's raw RGB
-vector is hashed with SimHash (the signs of its projections on ``bits`` seeded random hyperplanes);
-a lookup compares the view only with the entries of its bucket and returns the most similar one's
-embedding if the similarity exceeds the threshold (0.85 standard VLN, 0.95 continuous). The cache lives
-for one episode, holds at most ``max_bytes`` (least recently used entries are evicted) and counts
-hits, misses and the multiply-accumulates it spent hashing and comparing.
+Consecutive viewpoints of an episode see much the same scene, and a revisited viewpoint sees exactly the same
+views. Each view is hashed with SimHash (the signs of its projections on ``bits`` seeded random hyperplanes);
+a lookup compares the view only with the entries of its bucket (and, with ``probe_radius``, of the buckets
+whose keys differ in up to that many bits) and returns the most similar one's embedding if the similarity
+exceeds the threshold. The cache lives for one episode, holds at most ``max_bytes`` (least recently used
+entries are evicted) and counts hits, misses and the multiply-accumulates it spent hashing and comparing.
+
+Two designs (:data:`PRESETS`, :meth:`LSHConfig.preset`):
+
+* ``paper``: SimHash over the raw RGB vector (10 bits), verified by the cosine of raw RGB vectors (0.85 in
+  standard VLN, 0.95 in continuous VLN) -- the paper's cache, kept for reproduction. Raw RGB vectors are all
+  positive and dominated by brightness: nearly every pair of views of a house has cosine > 0.85 and lands in a
+  few buckets, so most of its hits serve *another* view.
+* ``honest`` (the harness's default, :data:`DEFAULT_PRESET`): SimHash over a mean-centred, downsampled
+  thumbnail (``key="thumbnail"``: ``thumbnail`` x ``thumbnail`` cells, grey or colour; centring removes
+  brightness, the sign of a projection ignores contrast), multi-probe radius 1 (a near duplicate whose key
+  differs in one bit is still found), verified by normalised cross-correlation (``metric="ncc"``: the cosine
+  of mean-centred thumbnails): a hit means "this view was seen before".
+
+``LSHConfig()`` with no arguments is the paper's mechanism (every field's default is the paper's value);
+``LSHConfig.preset("honest")`` is the new design.
 
 A bucket's check is one float64 matrix product per panorama (:meth:`LSHCache.lookup_many`); candidates
 that this near-exact check cannot separate from the float32 reference loop (ties, near-ties, a best near
@@ -14,8 +29,10 @@ the threshold) are re-decided by the reference's own similarity, so the answers 
 
 from __future__ import annotations
 
+import itertools
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from functools import lru_cache
 from typing import Literal, Sequence, get_args
 
 import numpy as np
@@ -24,7 +41,9 @@ from torch import Tensor
 
 from ..graph import DataError
 
-Metric = Literal["cosine", "ssim", "vit1"]
+Metric = Literal["cosine", "ssim", "vit1", "ncc"]
+#: what the cache hashes (and makes its own probes from): the raw RGB vector, or a downsampled thumbnail
+Key = Literal["rgb", "thumbnail"]
 #: metrics whose probe vectors the encoder computes (the cache cannot make them from pixels)
 MODEL_METRICS = ("vit1",)
 #: bound on |float32 reference similarity - vectorised similarity| (observed: <= 4e-7 on 112x112 views, the
@@ -37,17 +56,57 @@ _CHUNK_ELEMENTS = 2**21
 
 @dataclass(frozen=True)
 class LSHConfig:
+    """The cache's knobs; every default is the paper's (``LSHConfig()`` is the paper's cache). Use
+    :meth:`preset` for a named design (``honest``, the harness's default, or ``paper``)."""
+
     bits: int = 10
     threshold: float = 0.85
     seed: int = 0
     max_bytes: int = 64 * 2**20
-    #: similarity used for the check: cosine of raw RGB vectors, global SSIM of grey images, or cosine of
-    #: first-layer ViT activations (``vit1``: the encoder computes those probes and pays their MACs)
+    #: similarity used for the check: cosine of the key's vectors (raw RGB, or the thumbnail), ``ncc``
+    #: (normalised cross-correlation: cosine of the mean-centred vectors), global SSIM of grey images (the
+    #: full view, or the grey thumbnail), or cosine of first-layer ViT activations (``vit1``: the encoder
+    #: computes those probes and pays their MACs)
     metric: Metric = "cosine"
+    #: what is hashed: ``rgb`` (the raw RGB vector, the paper) or ``thumbnail`` (an area-averaged
+    #: ``thumbnail`` x ``thumbnail`` image, grey or colour, mean-centred before its projections)
+    key: Key = "rgb"
+    thumbnail: int = 16
+    colour: bool = False
+    #: multi-probe: also look in the buckets whose key differs from the view's in up to this many bits
+    probe_radius: int = 0
 
     def __post_init__(self) -> None:
         if self.metric not in get_args(Metric):  # user input (``avln eval --lsh-metric``): refuse it up front
             raise DataError(f"unknown LSH similarity metric {self.metric!r}; choose from {', '.join(get_args(Metric))}")
+        if self.key not in get_args(Key):
+            raise DataError(f"unknown LSH key {self.key!r}; choose from {', '.join(get_args(Key))}")
+        if self.thumbnail < 1:
+            raise DataError(f"LSH thumbnail size must be >= 1, got {self.thumbnail}")
+        if not 0 <= self.probe_radius <= min(self.bits, 3):
+            raise DataError(f"LSH probe radius must be in 0..{min(self.bits, 3)}, got {self.probe_radius}")
+
+    @staticmethod
+    def preset(name: str, **overrides) -> "LSHConfig":
+        """The named design (:data:`PRESETS`) with ``overrides`` (None values: the design's own)."""
+        if name not in PRESETS:
+            raise DataError(f"unknown LSH cache design {name!r}; choose from {', '.join(PRESETS)}")
+        known = {f.name for f in fields(LSHConfig)}
+        bad = set(overrides) - known
+        if bad:
+            raise TypeError(f"unknown LSHConfig fields {sorted(bad)}")
+        return LSHConfig(**{**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}})
+
+
+#: the named cache designs (see the module docstring); thresholds are for standard VLN (continuous VLN
+#: passes its own, :data:`avln.continuous.encoding.CE_LSH_THRESHOLD`)
+PRESETS: dict[str, dict] = {
+    "paper": dict(key="rgb", metric="cosine", bits=10, threshold=0.85, probe_radius=0),
+    "honest": dict(key="thumbnail", thumbnail=16, colour=False, metric="ncc", bits=10, threshold=0.9,
+                   probe_radius=2),
+}
+#: the design the harness (``avln eval``, continuous VLN) uses unless told otherwise
+DEFAULT_PRESET = "honest"
 
 
 @dataclass
@@ -89,6 +148,35 @@ class SimHash:
         proj = vectors.float() @ self.planes(vectors.shape[1])
         weights = 2 ** torch.arange(self.bits, dtype=torch.int64)
         return ((proj > 0).long() * weights).sum(1).tolist()
+
+
+@lru_cache(maxsize=None)
+def flip_masks(bits: int, radius: int) -> tuple[int, ...]:
+    """XOR masks of every key within Hamming distance ``radius`` of a key of ``bits`` bits (0 first)."""
+    return tuple(sum(1 << b for b in combo) for r in range(radius + 1) for combo in itertools.combinations(range(bits), r))
+
+
+def thumbnails(images: np.ndarray, size: int, colour: bool) -> Tensor:
+    """Area-averaged ``size`` x ``size`` thumbnails of uint8 images (N, H, W, 3), flat float32 (N, size*size)
+    in [0, 255], grey (the mean of R, G, B), or (N, size*size*3) in colour (cells, then channels). When
+    ``size`` divides H and W, cells are exact integer sums (fast); otherwise adaptive average pooling."""
+    n, h, w, _ = images.shape
+    x = torch.from_numpy(np.ascontiguousarray(images))
+    if h % size == 0 and w % size == 0:
+        cells = x.view(n, size, h // size, size, w // size, 3).sum((2, 4), dtype=torch.int32)  # (n, s, s, 3)
+        area = (h // size) * (w // size)
+        if not colour:
+            return cells.sum(-1).reshape(n, -1).float() / float(3 * area)
+        return cells.reshape(n, -1).float() / float(area)
+    x = x.permute(0, 3, 1, 2).float()
+    if not colour:
+        x = x.mean(1, keepdim=True)
+    return torch.nn.functional.adaptive_avg_pool2d(x, size).permute(0, 2, 3, 1).reshape(n, -1)
+
+
+def centred(v: Tensor) -> Tensor:
+    """Mean-centred copy of flat vector(s) (last dimension)."""
+    return v - v.mean(-1, keepdim=True)
 
 
 @dataclass
@@ -179,22 +267,39 @@ class LSHCache:
 
     # -- keys -------------------------------------------------------------------------------------
     def keys_for(self, images: np.ndarray) -> tuple[list[int], Tensor]:
-        """Bucket keys and flat float RGB vectors of uint8 images (N, H, W, 3)."""
+        """Bucket keys and the flat float vectors the keys were made from, of uint8 images (N, H, W, 3): raw
+        RGB (``key="rgb"``) or the thumbnails (``key="thumbnail"``, uncentred, in [0, 255]).
+
+        Counted MACs per image: ``rgb``: one per element and bit (the projections); ``thumbnail``: one per
+        pixel and channel (grey and area average), one per thumbnail element (centring) and one per
+        thumbnail element and bit (the projections)."""
         if images.dtype != np.uint8 or images.ndim != 4 or images.shape[-1] != 3:
             raise ValueError(f"LSH cache expects uint8 images (N, H, W, 3), got {images.shape} {images.dtype}")
+        bits = self.config.bits
+        if self.config.key == "thumbnail":
+            thumb = thumbnails(images, self.config.thumbnail, self.config.colour)
+            self.stats.hash_macs += images.size + thumb.numel() * (1 + bits)
+            return self.hasher.keys(centred(thumb)), thumb
         flat = torch.from_numpy(np.ascontiguousarray(images)).reshape(len(images), -1).float()
-        self.stats.hash_macs += flat.numel() * self.config.bits
+        self.stats.hash_macs += flat.numel() * bits
         return self.hasher.keys(flat), flat
 
-    def probe_for(self, flat_rgb: Tensor, image_shape: tuple[int, ...]) -> Tensor:
-        if self.config.metric == "ssim":
-            return flat_rgb.reshape(image_shape).mean(-1).reshape(-1)  # grey
-        if self.config.metric in MODEL_METRICS:
-            raise ValueError(f"LSH metric {self.config.metric!r} needs probe vectors from the model (the encoder "
-                             "makes them)")
-        if self.config.metric != "cosine":
-            raise ValueError(f"unknown LSH similarity metric {self.config.metric!r}")
-        return flat_rgb
+    def probe_for(self, flat: Tensor, image_shape: tuple[int, ...]) -> Tensor:
+        """The vector the check compares, from one row of :meth:`keys_for` (``image_shape``: the view's
+        (H, W, 3)): the row itself (``cosine``), its mean-centred copy (``ncc``: its cosine is the normalised
+        cross-correlation), or its grey image (``ssim``; a grey thumbnail is already grey)."""
+        metric = self.config.metric
+        if metric in MODEL_METRICS:
+            raise ValueError(f"LSH metric {metric!r} needs probe vectors from the model (the encoder makes them)")
+        if metric == "ssim":
+            if self.config.key == "thumbnail":
+                return flat if not self.config.colour else flat.reshape(-1, 3).mean(1)
+            return flat.reshape(image_shape).mean(-1).reshape(-1)  # grey
+        if metric == "ncc":
+            return centred(flat)
+        if metric != "cosine":
+            raise ValueError(f"unknown LSH similarity metric {metric!r}")
+        return flat
 
     def similarity(self, a: Tensor, b: Tensor) -> float:
         self.stats.compare_macs += a.numel() * self._macs_per_element()
@@ -203,8 +308,20 @@ class LSHCache:
     def _macs_per_element(self) -> int:
         return 5 if self.config.metric == "ssim" else 3
 
+    def candidates(self, key: int) -> list[int]:
+        """Entry ids a lookup with ``key`` compares against, in insertion order: its bucket's, and with
+        ``probe_radius`` those of every bucket within that Hamming distance."""
+        if self.config.probe_radius == 0:
+            return self.buckets.get(key, [])
+        found = [self.buckets[key ^ m] for m in flip_masks(self.config.bits, self.config.probe_radius)
+                 if key ^ m in self.buckets]
+        if len(found) <= 1:
+            return found[0] if found else []
+        return sorted(itertools.chain.from_iterable(found))  # ids grow with insertion: sorted = insertion order
+
     def _similarity(self, a: Tensor, b: Tensor) -> float:
-        """The reference similarity (float32), uncounted: what every decision is defined by."""
+        """The reference similarity (float32), uncounted: what every decision is defined by (``ncc``: the
+        cosine of the probes, which :meth:`probe_for` made mean-centred)."""
         a, b = a.float(), b.float()
         if self.config.metric == "ssim":
             return _ssim_global(a, b)
@@ -225,8 +342,9 @@ class LSHCache:
         groups: dict[int, list[int]] = {}
         for j, key in enumerate(keys):
             groups.setdefault(key, []).append(j)
+        cands = {key: self.candidates(key) for key in groups}
         for key, js in groups.items():
-            ids = self.buckets.get(key)
+            ids = cands[key]
             if ids:
                 for j, eid in zip(js, self._choose(ids, [probes[j] for j in js])):
                     chosen[j] = eid
@@ -234,7 +352,7 @@ class LSHCache:
         per_element = self._macs_per_element()
         for key, probe, eid in zip(keys, probes, chosen):
             self.stats.lookups += 1
-            self.stats.compare_macs += probe.numel() * per_element * len(self.buckets.get(key, ()))
+            self.stats.compare_macs += probe.numel() * per_element * len(cands[key])
             self.last_hit_id = eid
             if eid is None:
                 out.append(None)
@@ -319,7 +437,7 @@ class LSHCache:
         self.stats.lookups += 1
         self.last_hit_id = None
         best, best_id = -np.inf, None
-        for eid in self.buckets.get(key, []):
+        for eid in self.candidates(key):
             s = self.similarity(probe, self.entries[eid][1].probe)
             if s > best:
                 best, best_id = s, eid
