@@ -30,8 +30,15 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kext-mode", choices=["index", "angular", "random"], default="index",
                    help="index (the paper), angular (wraps around), random (ablation: as many views as index, at random)")
     p.add_argument("--aggressiveness", type=floats, default=(9e-4,), help="A in T = exp(-A R) (list sweeps)")
-    p.add_argument("--lsh-threshold", type=floats, default=(0.85,), help="cache similarity threshold (list sweeps)")
-    p.add_argument("--lsh-metric", type=strs, default=("cosine",), help="cosine (raw RGB), ssim or vit1 (first-layer ViT activations) (list sweeps)")
+    p.add_argument("--lsh-cache", type=strs, default=("honest",),
+                   help="LSH cache design: honest (default: SimHash of a mean-centred 16x16 grey thumbnail, multi-probe, "
+                        "verified by normalised cross-correlation) or paper (raw-RGB SimHash and cosine, the paper's) "
+                        "(list sweeps: honest,paper)")
+    p.add_argument("--lsh-threshold", type=floats, default=(None,),
+                   help="cache similarity threshold (default: the design's own; list sweeps)")
+    p.add_argument("--lsh-metric", type=strs, default=(None,),
+                   help="cache check: ncc (centred cosine), cosine, ssim or vit1 (first-layer ViT activations) "
+                        "(default: the design's own: honest ncc, paper cosine of raw RGB; list sweeps)")
     p.add_argument("--mue-threshold", type=floats, default=(0.99,), help="plain MuE threshold (list sweeps)")
     p.add_argument("--limit", type=int, default=None, help="first N instructions only")
     p.add_argument("--online", action="store_true", help="run the real encoder for every method (no bank)")
@@ -90,11 +97,11 @@ def build_config(args: argparse.Namespace):
     methods: list[str] = []
     for m in strs(args.methods):
         methods += list(COMBINATIONS) if m == "combinations" else [m]
-    sweeps = {"k": args.k, "aggressiveness": args.aggressiveness, "lsh_threshold": args.lsh_threshold,
-              "lsh_metric": args.lsh_metric, "mue_threshold": args.mue_threshold}
+    sweeps = {"k": args.k, "aggressiveness": args.aggressiveness, "lsh_cache": args.lsh_cache,
+              "lsh_threshold": args.lsh_threshold, "lsh_metric": args.lsh_metric, "mue_threshold": args.mue_threshold}
     params = MethodParams(k=args.k[0], kext_mode=args.kext_mode, aggressiveness=args.aggressiveness[0],
-                          lsh_threshold=args.lsh_threshold[0], lsh_metric=args.lsh_metric[0],
-                          mue_threshold=args.mue_threshold[0])
+                          lsh_cache=args.lsh_cache[0], lsh_threshold=args.lsh_threshold[0],
+                          lsh_metric=args.lsh_metric[0], mue_threshold=args.mue_threshold[0])
     sweeps = {k: v for k, v in sweeps.items() if len(v) > 1}
     return EvalConfig(world_dir=args.world, split=args.split, dataset=args.dataset, methods=tuple(methods),
                       params=params, sweeps=sweeps, limit=args.limit, use_bank=not args.online, timing=args.timing,

@@ -2,7 +2,10 @@
 
 * ``base``: all 36 views (what an agent whose subgoal predictor reads images pays);
 * ``sgm``: only the views holding an SGM subgoal (k-extension with k = 0 around them), others zero;
-* ``sgm+lsh``: the same views, each first looked up in the episode's LSH cache over raw RGB (0.95).
+* ``sgm+lsh``: the same views, each first looked up in the episode's LSH cache (threshold 0.95; the design
+  is ``honest`` by default -- SimHash of a mean-centred grey thumbnail, verified by normalised
+  cross-correlation -- or the paper's raw-RGB cosine with ``lsh_cache="paper"``; see
+  :mod:`avln.mechanisms.lsh`).
 
 In discrete VLN navigable views are never served from the cache (they must be fresh). Here the SGM views
 are the *only* views, so ``sgm+lsh`` sets ``AdaptiveConfig(cache_navigable=True)``. Views that are not
@@ -22,11 +25,13 @@ from torch import Tensor
 from ..encoder import AdaptiveConfig, AdaptivePanoramaEncoder, PanoramaResult
 from ..geometry import NUM_VIEWS
 from ..mechanisms.kext import KExtConfig
-from ..mechanisms.lsh import LSHConfig
+from ..mechanisms.lsh import DEFAULT_PRESET, LSHConfig
 from ..models.resnet import ResNet, resnet
 
 METHODS = ("base", "sgm", "sgm+lsh")
 CE_LSH_THRESHOLD = 0.95
+#: the continuous cache's design (``paper``: the paper's raw-RGB cosine)
+CE_LSH_CACHE = DEFAULT_PRESET
 
 
 @dataclass(frozen=True)
@@ -82,7 +87,8 @@ def r152_view_macs() -> int:
         return resnet("resnet152").macs(480, 640)
 
 
-def make_encoder(method: str, backbone: CNNBackbone, lsh_threshold: float = CE_LSH_THRESHOLD) -> AdaptivePanoramaEncoder:
+def make_encoder(method: str, backbone: CNNBackbone, lsh_threshold: float = CE_LSH_THRESHOLD,
+                 lsh_cache: str = CE_LSH_CACHE) -> AdaptivePanoramaEncoder:
     """The encoder of a method; ``encoder.method`` tells the agent which views to render."""
     if method == "base":
         enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig())
@@ -90,8 +96,8 @@ def make_encoder(method: str, backbone: CNNBackbone, lsh_threshold: float = CE_L
         enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig(kext=KExtConfig(k=0)))
     elif method == "sgm+lsh":
         # the subgoal views are the only views encoded, so every one of them may come from the cache
-        enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig(kext=KExtConfig(k=0), lsh=LSHConfig(threshold=lsh_threshold),
-                                                               cache_navigable=True))
+        lsh = LSHConfig.preset(lsh_cache, threshold=lsh_threshold)
+        enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig(kext=KExtConfig(k=0), lsh=lsh, cache_navigable=True))
     else:
         raise ValueError(f"unknown continuous method {method!r}; choose from {METHODS}")
     enc.method = method  # type: ignore[attr-defined]

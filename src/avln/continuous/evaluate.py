@@ -25,7 +25,7 @@ from ..cli_common import DEFAULT_WORLD
 from ..graph import DataError
 from ..metrics import success_metrics
 from .agent import DEFAULT_AGENT_CHECKPOINT, ContinuousAgent, Trajectory, load_agent
-from .encoding import CE_LSH_THRESHOLD, METHODS, make_encoder, r152_view_macs
+from .encoding import CE_LSH_CACHE, CE_LSH_THRESHOLD, METHODS, make_encoder, r152_view_macs
 from .env import load_episodes, open_env
 
 SUCCESS_DISTANCE = 3.0
@@ -83,7 +83,7 @@ def episode_metrics(env, traj: Trajectory, shortest: float) -> dict[str, float]:
 def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS, split: str = "val_unseen",
                         limit: int | None = None, agent: ContinuousAgent | None = None,
                         lsh_threshold: float = CE_LSH_THRESHOLD, seed: int = 0, progress: bool = True,
-                        per_path: int | None = None) -> dict:
+                        per_path: int | None = None, lsh_cache: str = CE_LSH_CACHE) -> dict:
     """Run every method over the split's episodes; returns {'methods': {name: metrics}, ...}."""
     for m in methods:
         if m not in ALL_METHODS:
@@ -93,12 +93,13 @@ def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS,
     env = open_env(world_dir, agent.config.view_size)
     r152 = r152_view_macs()
     report: dict = {"world": str(world_dir), "split": split, "episodes": len(episodes), "lsh_threshold": lsh_threshold,
+                    "lsh_cache": lsh_cache,
                     "cnn_view_macs": agent.backbone.cost_model().macs_per_view, "r152_view_macs": r152,
                     "sgm_macs_per_decision": agent.sgm_macs(), "methods": {}}
     real_policy = agent.policy
     for method in methods:
         t0 = time.perf_counter()
-        encoder = make_encoder(method if method in METHODS else "sgm", agent.backbone, lsh_threshold)
+        encoder = make_encoder(method if method in METHODS else "sgm", agent.backbone, lsh_threshold, lsh_cache)
         agent.policy = {"random": lambda: _RandomPolicy(real_policy, seed),
                         "oracle": lambda: _OraclePolicy(real_policy, agent, env)}.get(method, lambda: real_policy)()
         rows = []
@@ -146,6 +147,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None, help="continuous agent checkpoint (default: the shipped one)")
     parser.add_argument("--sgm", default=None, help="SGM checkpoint (default: the shipped one)")
     parser.add_argument("--lsh-threshold", type=float, default=CE_LSH_THRESHOLD)
+    parser.add_argument("--lsh-cache", default=CE_LSH_CACHE, help="LSH cache design: honest or paper")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md)")
@@ -158,11 +160,13 @@ def run(args: argparse.Namespace) -> int:
     continuous methods, and the discrete LSH default (0.85) means the continuous 0.95."""
     torch.set_num_threads(getattr(args, "threads", None) or 1)  # the discrete parser's default is None
     thr = getattr(args, "lsh_threshold", CE_LSH_THRESHOLD)
-    if isinstance(thr, (tuple, list)):
-        thr = CE_LSH_THRESHOLD if tuple(thr) == (0.85,) else float(thr[0])
+    if thr is None or isinstance(thr, (tuple, list)):  # the discrete parser: (None,) when not given
+        thr = CE_LSH_THRESHOLD if thr is None or tuple(thr) in ((0.85,), (None,)) else float(thr[0])
+    cache = getattr(args, "lsh_cache", CE_LSH_CACHE)
+    cache = cache[0] if isinstance(cache, (tuple, list)) else cache
     agent = load_agent(getattr(args, "checkpoint", None) or DEFAULT_AGENT_CHECKPOINT, getattr(args, "sgm", None))
     report = evaluate_continuous(args.world, _methods(args.methods), args.split, args.limit, agent, float(thr),
-                                 getattr(args, "seed", 0), per_path=getattr(args, "per_path", None))
+                                 getattr(args, "seed", 0), per_path=getattr(args, "per_path", None), lsh_cache=cache)
     print(markdown(report))
     if getattr(args, "out", None):
         out = Path(args.out)
