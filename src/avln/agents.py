@@ -20,6 +20,7 @@ AgentFactory = Callable[[AgentContext], AgentBundle]
 #: built-in agents by name (module:function, imported only when chosen)
 REGISTRY: dict[str, str] = {
     "reference": "avln.agent.adapter:reference_factory",
+    "duet": "avln.duet.agent:duet_factory",
 }
 
 

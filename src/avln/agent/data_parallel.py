@@ -16,7 +16,7 @@ import torch
 from .features import FeatureBank
 from .model import NavAgent
 from .train_config import AgentTrainConfig, Readout
-from .trainer import train_loop
+from .trainer import Policy, train_loop
 
 
 class GradientSum:
@@ -66,18 +66,20 @@ class GradientSum:
 
 
 def _data_parallel_rank(rank: int, init_file: str, items: Sequence, connectivity_dir: str, bank: FeatureBank,
-                        cfg: AgentTrainConfig, readout: Readout | None) -> None:
+                        cfg: AgentTrainConfig, readout: Readout | None, policy: Policy | None = None) -> None:
     torch.set_num_threads(cfg.threads)
     group = GradientSum(rank, cfg.procs, init_file)
     try:
-        train_loop(items, connectivity_dir, bank, cfg, None, None, readout, group)
+        train_loop(items, connectivity_dir, bank, cfg, None, None, readout, group, policy)
     finally:
         group.close()
 
 
 def train_data_parallel(items: Sequence, connectivity_dir: str | Path, bank: FeatureBank, cfg: AgentTrainConfig,
-                        val, val_features, readout: Readout | None) -> tuple[NavAgent, dict]:
-    """Rank 0 here (it evaluates and returns the agent), ranks 1.. in spawned processes."""
+                        val, val_features, readout: Readout | None, policy: Policy | None = None
+                        ) -> tuple[NavAgent, dict]:
+    """Rank 0 here (it evaluates and returns the agent), ranks 1.. in spawned processes; ``policy``: what
+    is trained (see :class:`.trainer.Policy`; default the reference agent)."""
     import tempfile
 
     import torch.multiprocessing as mp
@@ -89,13 +91,13 @@ def train_data_parallel(items: Sequence, connectivity_dir: str | Path, bank: Fea
     with tempfile.TemporaryDirectory(prefix="avln-dp-") as rendezvous:
         init_file = str(Path(rendezvous) / "init")
         workers = [ctx.Process(target=_data_parallel_rank, daemon=True,
-                               args=(r, init_file, list(items), str(connectivity_dir), bank, cfg, readout))
+                               args=(r, init_file, list(items), str(connectivity_dir), bank, cfg, readout, policy))
                    for r in range(1, cfg.procs)]
         for w in workers:
             w.start()
         group = GradientSum(0, cfg.procs, init_file)
         try:
-            result = train_loop(items, connectivity_dir, bank, cfg, val, val_features, readout, group)
+            result = train_loop(items, connectivity_dir, bank, cfg, val, val_features, readout, group, policy)
         finally:
             group.close()
             for w in workers:

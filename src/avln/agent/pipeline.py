@@ -19,18 +19,19 @@ from .features import FeatureBank
 from .model import LabelReadout, NavAgent
 from .rollouts import evaluate
 from .train_config import AgentTrainConfig, Readout
-from .trainer import train_loop
+from .trainer import Policy, train_loop
 
 
 def train_agent(items: Sequence, connectivity_dir: str | Path, bank: FeatureBank, cfg: AgentTrainConfig,
                 val: dict[str, Sequence] | None = None, val_features=None,
-                readout: Readout | None = None) -> tuple[NavAgent, dict]:
+                readout: Readout | None = None, policy: Policy | None = None) -> tuple[NavAgent, dict]:
     """Teacher forcing, then teacher + student forcing. ``val``: split -> items, evaluated every
     ``eval_every`` iterations with ``val_features`` (defaults to the bank). With ``cfg.procs > 1`` this
-    process is rank 0 of a data-parallel group and spawns the other ranks."""
+    process is rank 0 of a data-parallel group and spawns the other ranks. ``policy``: what is trained
+    (:class:`.trainer.Policy`; default the reference agent)."""
     if cfg.procs > 1:
-        return train_data_parallel(items, connectivity_dir, bank, cfg, val, val_features, readout)
-    return train_loop(items, connectivity_dir, bank, cfg, val, val_features, readout)
+        return train_data_parallel(items, connectivity_dir, bank, cfg, val, val_features, readout, policy)
+    return train_loop(items, connectivity_dir, bank, cfg, val, val_features, readout, policy=policy)
 
 
 def world_viewpoints(world: str | Path) -> list[tuple[str, str]]:

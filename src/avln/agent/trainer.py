@@ -13,9 +13,9 @@ import json
 import math
 import random
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 import torch
@@ -62,13 +62,14 @@ class Trainer:
         return [self.items[i] for i in picked[self.rank::self.world]]
 
     def observe(self, ep: Episode, augment: bool) -> StepInput:
-        key = (ep.obs.scan, ep.obs.viewpoint)
+        return ep.step_input(self.panorama(ep.obs.scan, ep.obs.viewpoint, ep.obs.candidates, augment))
+
+    def panorama(self, scan: str, viewpoint: str, candidates: Sequence, augment: bool) -> np.ndarray:
+        """(36, D) features at a viewpoint: perturbed as avln might deliver them (``augment``), or clean."""
         if augment:
-            nav = [c.view_index for c in ep.obs.candidates]
-            pano = perturb_panorama(self.bank.all_layers(*key), self.bank.layers, nav, self.cfg, self.rng)
-        else:
-            pano = self.bank(*key)
-        return ep.step_input(pano)
+            nav = [c.view_index for c in candidates]
+            return perturb_panorama(self.bank.all_layers(scan, viewpoint), self.bank.layers, nav, self.cfg, self.rng)
+        return self.bank(scan, viewpoint)
 
     def new_episodes(self, items: Sequence) -> list[Episode]:
         eps = []
@@ -172,6 +173,22 @@ def build_agent(items: Sequence, cfg: AgentTrainConfig, img_dim: int, readout: R
     return agent
 
 
+@dataclass(frozen=True)
+class Policy:
+    """What :func:`train_loop` trains (default: the reference agent). Another agent (``avln.duet``) brings
+    its builder ``build(items, cfg, img_dim, readout) -> module`` (with ``tokenizer``, ``encode_ids`` and
+    ``encode_language``), a :class:`Trainer` subclass with its own losses, and its validation
+    ``evaluate(agent, items, connectivity_dir, features) -> metrics``. Module-level objects only, so
+    data-parallel ranks receive it by pickling."""
+
+    build: Callable = build_agent
+    trainer: type = Trainer
+    evaluate: Callable = evaluate
+
+
+REFERENCE = Policy()
+
+
 def lr_at(it: int, total: int, cfg: AgentTrainConfig) -> float:
     if it < cfg.warmup:
         return cfg.lr * (it + 1) / cfg.warmup
@@ -180,16 +197,18 @@ def lr_at(it: int, total: int, cfg: AgentTrainConfig) -> float:
 
 def train_loop(items: Sequence, connectivity_dir: str | Path, bank: FeatureBank, cfg: AgentTrainConfig,
                val: dict[str, Sequence] | None, val_features, readout: Readout | None,
-               group: "GradientSum | None" = None) -> tuple[NavAgent, dict]:
-    """The optimisation loop; with ``group``, this process is one data-parallel rank of it."""
+               group: "GradientSum | None" = None, policy: Policy | None = None) -> tuple[NavAgent, dict]:
+    """The optimisation loop; with ``group``, this process is one data-parallel rank of it. ``policy``:
+    what is trained (default: the reference agent)."""
+    policy = policy or REFERENCE
     rank = group.rank if group else 0
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     img_dim = int(bank.data.shape[-1])
-    agent = build_agent(items, cfg, img_dim, readout)  # the same initial weights on every rank
+    agent = policy.build(items, cfg, img_dim, readout)  # the same initial weights on every rank
     if group:
         torch.manual_seed(cfg.seed + 7919 * (rank + 1))  # ranks drop different units
-    trainer = Trainer(agent, items, connectivity_dir, bank, cfg, rank, group.world if group else 1)
+    trainer = policy.trainer(agent, items, connectivity_dir, bank, cfg, rank, group.world if group else 1)
     params = [p for p in agent.parameters() if p.requires_grad]
     opt = torch.optim.AdamW([{"params": [p for p in params if p.ndim >= 2], "weight_decay": cfg.weight_decay},
                              {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}], lr=cfg.lr)
@@ -229,7 +248,7 @@ def train_loop(items: Sequence, connectivity_dir: str | Path, bank: FeatureBank,
         smooth = lv if smooth is None else 0.98 * smooth + 0.02 * lv
         bar.set_postfix(loss=f"{smooth:.3f}", phase="tf" if it < cfg.teacher_iters else "tf+sf")
         if rank == 0 and val_sets and ((it + 1) % cfg.eval_every == 0 or it + 1 == total):
-            res = {k: evaluate(agent, v, connectivity_dir, val_features or bank) for k, v in val_sets.items()}
+            res = {k: policy.evaluate(agent, v, connectivity_dir, val_features or bank) for k, v in val_sets.items()}
             log.append({"iter": it + 1, "loss": smooth, "wall_s": time.time() - t0,
                         **{f"{k}_sr": r["SR"] for k, r in res.items()}})
             tqdm.write(json.dumps(log[-1]))

@@ -1,4 +1,4 @@
-"""``avln train {vit,agent,all,sgm,ce}``: reproduce the shipped checkpoints."""
+"""``avln train {vit,agent,all,duet,sgm,ce}``: reproduce the shipped checkpoints."""
 
 from __future__ import annotations
 
@@ -33,6 +33,8 @@ SUBCOMMANDS = {
               "avln.agent.pipeline:run"),
     "all": ("vit, then features, then agent: the shipped checkpoint", "avln.agent.cli_args:add_all_arguments",
             "avln.agent.pipeline:run_all"),
+    "duet": ("train the DUET-like agent (avln --agent duet) by the same imitation recipe",
+             "avln.duet.config:add_arguments", "avln.duet.train:run"),
     "sgm": ("train the scan-only subgoal module", "avln.continuous.train_sgm:add_arguments",
             "avln.continuous.train_sgm:run"),
     "ce": ("train the continuous (VLN-CE-style) agent", "avln.continuous.train_agent:add_arguments",

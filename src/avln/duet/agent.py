@@ -1,0 +1,185 @@
+"""The DUET-like agent behind the harness's :class:`avln.interfaces.Agent` protocol, its checkpoint and
+``duet_factory`` (``avln eval --agent duet --checkpoint RUN/duet.pt``).
+
+Each episode keeps a :class:`~avln.duet.map.TopoMap`; at every decision the agent adds what it was shown
+(the panorama the harness encoded where it stands, and the candidates) and picks STOP or a frontier node.
+A frontier node among the current candidates is a :class:`~avln.interfaces.Move` (one edge); any other is a
+:class:`~avln.interfaces.Jump` (the environment walks the shortest path there, one decision, the whole path
+in TL). The agent never targets a visited node, so every panorama the harness encodes is a node's first.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import torch
+
+from ..graph import DataError, MissingDataError
+from ..interfaces import Action, AgentBundle, AgentContext, EpisodeStart, Jump, Move, StepObservation, Stop
+from ..text import Tokenizer
+from .map import TopoMap
+from .model import DuetConfig, DuetOutput, DuetPolicy, DuetStep, collate, make_step
+
+CHECKPOINT_NAME = "duet.pt"
+CARD_NAME = "duet.json"
+FORMAT = "avln-duet-1"
+
+
+@dataclass
+class DuetState:
+    """Per-episode memory: the encoded instruction and the topological map."""
+
+    lang: torch.Tensor  # (1, L, H)
+    lang_pad: torch.Tensor  # (1, L)
+    map: TopoMap
+    stopped: bool = False
+    actions: list[Action] = field(default_factory=list)
+
+
+def node_action(node: str | None, candidates: Sequence) -> Action:
+    """STOP (``None``), a Move when the node is one of the current candidates, else a Jump."""
+    if node is None:
+        return Stop()
+    for i, c in enumerate(candidates):
+        if c.viewpoint == node:
+            return Move(i)
+    return Jump(node)
+
+
+class DuetAgent:
+    """:class:`DuetPolicy` (greedy) as an avln ``Agent``; episodes of a batch decide in one forward pass."""
+
+    def __init__(self, model: DuetPolicy):
+        self.model = model
+
+    def start(self, episodes: Sequence[EpisodeStart]) -> list[DuetState]:
+        m = self.model
+        ids = [m.tokenizer.encode(e.text, m.cfg.max_instr_len) for e in episodes]
+        dev = m.word_embed.weight.device
+        was = m.training
+        m.eval()
+        try:
+            with torch.no_grad():
+                out = []
+                for e, one in zip(episodes, ids):  # one at a time: an episode's encoding never sees another's padding
+                    tok, pad = m.encode_ids([one])
+                    out.append(DuetState(m.encode_language(tok.to(dev), pad.to(dev)), pad.to(dev), TopoMap(e.viewpoint)))
+        finally:
+            m.train(was)
+        return out
+
+    def steps(self, states: Sequence[DuetState], observations: Sequence[StepObservation]) -> list[DuetStep]:
+        """Add each observation to its episode's map; the decisions' inputs."""
+        out = []
+        for s, o in zip(states, observations):
+            s.map.observe(o.viewpoint, o.features, o.candidates, o.step)
+            out.append(make_step(s.map, o.features, o.candidates, o.heading, o.elevation, self.model.cfg.max_steps))
+        return out
+
+    @torch.no_grad()
+    def scores(self, states: Sequence[DuetState], steps: Sequence[DuetStep]) -> DuetOutput:
+        m = self.model
+        was = m.training
+        m.eval()
+        try:
+            length = max(s.lang.shape[1] for s in states)
+            lang = torch.zeros(len(states), length, states[0].lang.shape[2], dtype=states[0].lang.dtype)
+            pad = torch.ones(len(states), length, dtype=torch.bool)
+            for i, s in enumerate(states):
+                lang[i, : s.lang.shape[1]] = s.lang[0]
+                pad[i, : s.lang.shape[1]] = s.lang_pad[0]
+            dev = m.word_embed.weight.device
+            return m(lang.to(dev), pad.to(dev), collate(steps).to(dev))
+        finally:
+            m.train(was)
+
+    def choose(self, states: Sequence[DuetState], steps: Sequence[DuetStep], out: DuetOutput) -> list[str | None]:
+        """Greedy: the best finite fused column; ``None`` = STOP."""
+        picks = out.fused.argmax(-1).tolist()
+        return [None if p == 0 else st.node_ids[p - 1] for st, p in zip(steps, picks)]
+
+    def act(self, states: Sequence[DuetState], observations: Sequence[StepObservation]) -> list[Action]:
+        steps = self.steps(states, observations)
+        nodes = self.choose(states, steps, self.scores(states, steps))
+        actions = []
+        for s, o, node in zip(states, observations, nodes):
+            if node is not None and s.map.nodes[node].visited:
+                raise RuntimeError(f"episode {o.episode_id}: the policy chose visited node {node!r}")
+            if node is not None and o.known_nodes and node not in o.known_nodes:
+                raise RuntimeError(f"episode {o.episode_id}: map node {node!r} is not known to the environment")
+            a = node_action(node, o.candidates)
+            s.stopped = isinstance(a, Stop)
+            s.actions.append(a)
+            actions.append(a)
+        return actions
+
+
+# ------------------------------------------------------------------ checkpoint
+
+
+def default_checkpoint_path() -> Path:
+    return Path(str(resources.files("avln") / "checkpoints" / CHECKPOINT_NAME))
+
+
+@dataclass
+class DuetModels:
+    vit: Any
+    agent: DuetPolicy
+    meta: dict
+
+
+def save_duet(path: str | Path, vit, policy: DuetPolicy, meta: Mapping[str, Any] | None = None,
+              fp16: bool = True) -> Path:
+    """One file: the ViT the features came from, the policy, its config and vocabulary, and ``meta``."""
+    from dataclasses import asdict
+
+    from ..agent.checkpoint import half_state
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({
+        "format": FORMAT,
+        "vit_config": asdict(vit.cfg),
+        "vit": half_state(vit) if fp16 else vit.state_dict(),
+        "duet_config": policy.cfg.to_dict(),
+        "duet": half_state(policy) if fp16 else policy.state_dict(),
+        "tokenizer": policy.tokenizer.state_dict(),
+        "meta": json.loads(json.dumps(dict(meta or {}), default=str)),
+    }, path)
+    return path
+
+
+def load_duet(path: str | Path | None = None, map_location: str | torch.device = "cpu") -> DuetModels:
+    """Load a DUET-like checkpoint (``avln train duet``); both models in eval mode, fp32."""
+    from ..agent.checkpoint import _float_state
+    from ..models.vit import VisionTransformer, ViTConfig
+
+    path = Path(path) if path is not None else default_checkpoint_path()
+    if not path.is_file():
+        raise MissingDataError(f"DUET-like checkpoint not found: {path} (train one with `avln train duet`, then "
+                               "pass it with --checkpoint)")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:
+        raise DataError(f"{path}: not a DUET-like checkpoint ({type(exc).__name__})") from exc
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise DataError(f"{path}: not a DUET-like checkpoint (format {state.get('format') if isinstance(state, dict) else None!r}; "
+                        "a reference checkpoint goes with --agent reference)")
+    vit = VisionTransformer(ViTConfig(**state["vit_config"]))
+    vit.load_state_dict(_float_state(state["vit"]))
+    policy = DuetPolicy(DuetConfig(**state["duet_config"]), Tokenizer.from_state_dict(state["tokenizer"]))
+    policy.load_state_dict(_float_state(state["duet"]))
+    return DuetModels(vit.eval(), policy.eval(), dict(state.get("meta", {})))
+
+
+def duet_factory(ctx: AgentContext) -> AgentBundle:
+    """``--agent duet``: the DUET-like agent of ``ctx.checkpoint`` (default: avln/checkpoints/duet.pt) and
+    the ViT saved with it (the one its training features came from)."""
+    models = load_duet(ctx.checkpoint)
+    meta = {"name": "DUET-like (dual-scale graph transformer)", **models.meta}
+    return AgentBundle(DuetAgent(models.agent), backbone=models.vit, meta=meta)
