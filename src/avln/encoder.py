@@ -26,7 +26,7 @@ from torch import Tensor
 from .compute import Convention, ViTCost, cost_model
 from .geometry import NUM_VIEWS, view_mask
 from .mechanisms.early_exit import ExitConfig, exit_mask, view_thresholds
-from .mechanisms.kext import KExtConfig, kext_keep, view_rank
+from .mechanisms.kext import KExtConfig, view_rank
 from .mechanisms.lsh import MODEL_METRICS, LSHCache, LSHConfig
 from .interfaces import Backbone, EarlyExitBackbone, ProbingBackbone
 from .models.vit import preprocess as default_preprocess
@@ -138,12 +138,11 @@ class AdaptivePanoramaEncoder:
         """(keep mask, navigable mask, thresholds) for a panorama before any pixel is touched."""
         nav = view_mask(navigable)
         cfg = self.config
-        keep = np.ones(NUM_VIEWS, bool) if cfg.kext is None else kext_keep(np.flatnonzero(nav), cfg.kext.k, cfg.kext.mode, cfg.kext.neighbour_rows)
+        keep = np.ones(NUM_VIEWS, bool) if cfg.kext is None else cfg.kext.keep(np.flatnonzero(nav))
         thresholds = np.ones(NUM_VIEWS, np.float32)
         if cfg.exit is not None:
-            mode = cfg.kext.mode if cfg.kext is not None else "index"
-            rows = cfg.kext.neighbour_rows if cfg.kext is not None else False
-            thresholds = view_thresholds(view_rank(np.flatnonzero(nav), mode, rows), cfg.exit)
+            ranks = cfg.kext.rank(np.flatnonzero(nav)) if cfg.kext is not None else view_rank(np.flatnonzero(nav))
+            thresholds = view_thresholds(ranks, cfg.exit)
             if cfg.exit.mode == "rank":
                 thresholds[nav] = 1.0  # navigable views run in full
         return keep, nav, thresholds

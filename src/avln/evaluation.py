@@ -384,10 +384,9 @@ class MaskedFeatureObserver:
 
     def observe(self, ep):
         from .episodes import StepCost
-        from .mechanisms.kext import kext_keep
 
         feats = np.array(self.features(ep.start.scan, ep.viewpoint), dtype=np.float32)
-        keep = kext_keep(np.asarray(navigable_views(ep.candidates)), self.kext.k, self.kext.mode, self.kext.neighbour_rows)
+        keep = self.kext.keep(np.asarray(navigable_views(ep.candidates)))
         feats[~keep] = 0.0
         status = np.where(keep, int(ViewStatus.FULL), int(ViewStatus.MASKED))
         return feats, StepCost(status=status)
