@@ -30,6 +30,12 @@ SHARED = ("world_dir", "split", "dataset", "limit", "checkpoint", "seed", "agent
           "source_options", "max_steps")
 
 
+def _same_features(a, b) -> bool:
+    """Two configs whose feature banks are interchangeable (a viewpoint's features depend on these only)."""
+    fields = ("world_dir", "checkpoint", "agent", "source", "agent_options", "source_options")
+    return all(getattr(a, f) == getattr(b, f) for f in fields)
+
+
 def _key(cfg) -> str:
     d = asdict(cfg)
     return repr([d[f] for f in SHARED])
@@ -55,7 +61,12 @@ def main(argv: list[str] | None = None) -> int:
         key = _key(cfg)
         t0 = time.perf_counter()
         if key not in evaluators:
-            evaluators[key] = Evaluator(replace(cfg, use_bank=True))  # the bank is lazy: free if unused
+            ev = Evaluator(replace(cfg, use_bank=True))  # the bank is lazy: free if unused
+            donor = next((e for e in evaluators.values() if _same_features(e.cfg, cfg)), None)
+            if donor is not None and donor.bank is not None and ev.bank is not None:
+                # same world and agent, another split or task: the same viewpoints have the same features
+                ev.bank, ev._panos = donor.bank, donor._panos
+            evaluators[key] = ev
         ev = copy.copy(evaluators[key])
         ev.cfg = replace(evaluators[key].cfg, methods=cfg.methods, params=cfg.params, sweeps=cfg.sweeps,
                          use_bank=cfg.use_bank, timing=cfg.timing)
