@@ -178,8 +178,9 @@ def test_episode_end_to_end_and_compute(tiny_world, tiny_agent):
     env = open_env(tiny_world, SIZE)
     ep = load_episodes(tiny_world, "val_unseen")[0]
     trajs, requested, encoders = {}, {}, {}
-    for method in ("base", "sgm", "sgm+lsh"):
-        enc = make_encoder(method, tiny_agent.backbone)
+    for method in ("base", "sgm", "sgm+lsh", "sgm+lsh:paper"):
+        name, _, design = method.partition(":")
+        enc = make_encoder(name, tiny_agent.backbone, **({"lsh_cache": design} if design else {}))
         asked = requested[method] = []
         real_encode = enc.encode
 
@@ -200,10 +201,14 @@ def test_episode_end_to_end_and_compute(tiny_world, tiny_agent):
     per_view = tiny_agent.backbone.cost_model().macs_per_view
     assert sgm.macs == sgm.views_encoded * per_view
     assert sgm.views_encoded == sum(len(v) for v in requested["sgm"]) and sgm.views_cached == 0
-    # sgm+lsh: every subgoal view is looked up in the episode's cache, and the hits really happen here
-    stats = encoders["sgm+lsh"].cache.stats
-    assert lsh.views_encoded + lsh.views_cached == sum(len(v) for v in requested["sgm+lsh"]) == stats.lookups
-    assert lsh.views_cached == stats.hits > 0 and lsh.views_encoded > 0
+    # sgm+lsh: every subgoal view is looked up in the episode's cache; with the paper's raw-RGB cosine the
+    # hits really happen on this short episode; the honest default serves true repeats only (none required)
+    for method in ("sgm+lsh", "sgm+lsh:paper"):
+        t, stats = trajs[method], encoders[method].cache.stats
+        assert t.views_encoded + t.views_cached == sum(len(v) for v in requested[method]) == stats.lookups
+        assert t.views_cached == stats.hits and t.views_encoded > 0
+    assert encoders["sgm+lsh:paper"].cache.stats.hits > 0
+    assert encoders["sgm+lsh"].cache.config.metric == "ncc"
     env.reset(ep)
     m = episode_metrics(env, sgm, env.geodesic_to_goal())
     assert set(m) == {"TL", "NE", "OSR", "SR", "SPL"} and m["NE"] >= 0 and 0 <= m["SPL"] <= 1
