@@ -104,7 +104,7 @@ def test_a_view_shifted_by_a_pixel_or_two_is_served_as_itself(houses, shift):
     fill(cache, pano)
     got = [served_index(x) for x in look(cache, shifted)]
     assert all(g in (None, v) for v, g in enumerate(got))  # never another view
-    assert sum(g == v for v, g in enumerate(got)) >= (34 if shift == 1 else 30)
+    assert sum(g == v for v, g in enumerate(got)) >= (35 if shift == 1 else 32)
 
 
 @pytest.mark.parametrize("change", ["plus 20", "times 1.15"])
@@ -177,7 +177,8 @@ def test_presets_and_the_harness_default():
     assert LSHConfig() == LSHConfig.preset("paper")  # the plain config is the paper's cache, unchanged
     paper, hon = LSHConfig.preset("paper"), LSHConfig.preset("honest")
     assert (paper.key, paper.metric, paper.bits, paper.threshold, paper.probe_radius) == ("rgb", "cosine", 10, 0.85, 0)
-    assert (hon.key, hon.metric, hon.probe_radius) == ("thumbnail", "ncc", 2) and DEFAULT_PRESET == "honest"
+    assert (hon.key, hon.thumbnail, hon.colour, hon.metric, hon.probe_radius, hon.threshold) == (
+        "thumbnail", 16, True, "ncc", 2, 0.95) and DEFAULT_PRESET == "honest"
     assert LSHConfig.preset("honest", threshold=0.5, metric=None).threshold == 0.5  # None: the design's own
     assert method_config("kext+lsh", MethodParams()).lsh == hon
     assert method_config("kext+lsh", MethodParams(lsh_cache="paper")).lsh == paper
@@ -229,8 +230,8 @@ def test_hashing_and_verification_macs_are_counted():
     imgs = rng.integers(0, 256, (4, 112, 112, 3), dtype=np.uint8)
     cache = honest()
     keys, flat = cache.keys_for(imgs)
-    s = 16 * 16
-    assert cache.stats.hash_macs == 4 * (112 * 112 * 3 + s * (1 + 10))  # grey + pooling, centring, projections
+    s = 16 * 16 * 3  # colour thumbnail
+    assert cache.stats.hash_macs == 4 * (112 * 112 * 3 + s * (1 + 10))  # pooling, centring, projections
     probes = [cache.probe_for(f, imgs.shape[1:]) for f in flat]
     assert all(p.numel() == s and abs(float(p.mean())) < 1e-3 for p in probes)  # centred
     for k, p in zip(keys, probes):
@@ -247,7 +248,7 @@ def test_byte_budget_and_eviction_over_a_30_step_episode(vit):
     rng = np.random.default_rng(3)
     places = rng.integers(0, 256, (8, 36, 32, 32, 3), dtype=np.uint8)
     route = [0, 1, 2, 1, 3, 4, 5, 4, 6, 7] * 3
-    entry = 16 * 16 * 4 + vit.embed_dim * 4  # float32 thumbnail probe + float32 embedding
+    entry = 16 * 16 * 3 * 4 + vit.embed_dim * 4  # float32 colour thumbnail probe + float32 embedding
     cfg = AdaptiveConfig(kext=KExtConfig(k=2), lsh=LSHConfig.preset("honest", max_bytes=40 * entry))
     enc = AdaptivePanoramaEncoder(vit, cfg)
     cache = enc.new_cache()

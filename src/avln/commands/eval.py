@@ -31,8 +31,8 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
                    help="index (the paper), angular (wraps around), random (ablation: as many views as index, at random)")
     p.add_argument("--aggressiveness", type=floats, default=(9e-4,), help="A in T = exp(-A R) (list sweeps)")
     p.add_argument("--lsh-cache", type=strs, default=("honest",),
-                   help="LSH cache design: honest (default: SimHash of a mean-centred 16x16 grey thumbnail, multi-probe, "
-                        "verified by normalised cross-correlation) or paper (raw-RGB SimHash and cosine, the paper's) "
+                   help="LSH cache design: honest (default: SimHash of a mean-centred 16x16 colour thumbnail, multi-probe, "
+                        "verified by normalised cross-correlation > 0.95) or paper (raw-RGB SimHash and cosine, the paper's) "
                         "(list sweeps: honest,paper)")
     p.add_argument("--lsh-threshold", type=floats, default=(None,),
                    help="cache similarity threshold (default: the design's own; list sweeps)")

@@ -3,7 +3,7 @@
 * ``base``: all 36 views (what an agent whose subgoal predictor reads images pays);
 * ``sgm``: only the views holding an SGM subgoal (k-extension with k = 0 around them), others zero;
 * ``sgm+lsh``: the same views, each first looked up in the episode's LSH cache (threshold 0.95; the design
-  is ``honest`` by default -- SimHash of a mean-centred grey thumbnail, verified by normalised
+  is ``honest`` by default -- SimHash of a mean-centred colour thumbnail, verified by normalised
   cross-correlation -- or the paper's raw-RGB cosine with ``lsh_cache="paper"``; see
   :mod:`avln.mechanisms.lsh`).
 

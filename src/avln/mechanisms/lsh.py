@@ -14,10 +14,13 @@ Two designs (:data:`PRESETS`, :meth:`LSHConfig.preset`):
   positive and dominated by brightness: nearly every pair of views of a house has cosine > 0.85 and lands in a
   few buckets, so most of its hits serve *another* view.
 * ``honest`` (the harness's default, :data:`DEFAULT_PRESET`): SimHash over a mean-centred, downsampled
-  thumbnail (``key="thumbnail"``: ``thumbnail`` x ``thumbnail`` cells, grey or colour; centring removes
-  brightness, the sign of a projection ignores contrast), multi-probe radius 1 (a near duplicate whose key
-  differs in one bit is still found), verified by normalised cross-correlation (``metric="ncc"``: the cosine
-  of mean-centred thumbnails): a hit means "this view was seen before".
+  colour thumbnail (``key="thumbnail"``: 16 x 16 cells x RGB; centring removes brightness, the sign of a
+  projection ignores contrast), multi-probe radius 2 (a near duplicate whose key differs in one or two of
+  the 10 bits is still found; a lookup compares ~8% of the episode's entries), verified by normalised
+  cross-correlation (``metric="ncc"``: the cosine of the mean-centred thumbnails) above 0.95: a hit means
+  "this view was seen before" (a revisit, or a near-identical view). Colour, thumbnail size, metric and
+  threshold were picked from fidelity / hit-rate curves on the train houses (``benchmarks/cache_curves.py``):
+  grey thumbnails confuse walls of different colours with the same light/dark layout.
 
 ``LSHConfig()`` with no arguments is the paper's mechanism (every field's default is the paper's value);
 ``LSHConfig.preset("honest")`` is the new design.
@@ -102,7 +105,7 @@ class LSHConfig:
 #: passes its own, :data:`avln.continuous.encoding.CE_LSH_THRESHOLD`)
 PRESETS: dict[str, dict] = {
     "paper": dict(key="rgb", metric="cosine", bits=10, threshold=0.85, probe_radius=0),
-    "honest": dict(key="thumbnail", thumbnail=16, colour=False, metric="ncc", bits=10, threshold=0.9,
+    "honest": dict(key="thumbnail", thumbnail=16, colour=True, metric="ncc", bits=10, threshold=0.95,
                    probe_radius=2),
 }
 #: the design the harness (``avln eval``, continuous VLN) uses unless told otherwise
