@@ -1,6 +1,6 @@
 """The markdown tables of README.md / benchmarks/README.md, printed from the saved `avln eval` results.
 
-    python benchmarks/tables.py benchmarks/results/eval_k_sweep.json [--style sweep|main|lsh|mue|timed|tasks|robustness]
+    python benchmarks/tables.py benchmarks/results/eval_k_sweep.json [--style sweep|main|lsh|mue|timed|tasks|robustness|cache]
 
 Tables in the READMEs are pasted from this output, each with the command that prints it beside it;
 tests/test_readme_tables.py re-runs those commands and fails when a README table differs from its JSON.
@@ -27,12 +27,12 @@ def _hit(r: dict) -> str:
 
 
 def sweep(rows: list[dict], base: dict | None) -> list[str]:
-    out = ["| method | SR | SPL | GMACs/traj. | B/16-eq. GMACs | MACs reduction | mean exit layer | cache hit | views/step full/exited/cached/masked |",
-           "|---|---|---|---|---|---|---|---|---|"]
+    out = ["| method | SR | SPL | SR - base, paired [95% CI] | GMACs/traj. | B/16-eq. GMACs | MACs reduction | mean exit layer | cache hit | views/step full/exited/cached/masked |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
     ref = base or rows[0]
     for r in rows:
-        out.append(f"| {r['label']} | {r['SR']:.1f} | {r['SPL']:.1f} | {r['GMACs']:.1f} | {r['GMACs_vit_b16_equiv']:.0f} | "
-                   f"{ref['GMACs'] / r['GMACs']:.2f}x | {_exit(r)} | {_hit(r)} | {_views(r)} |")
+        out.append(f"| {r['label']} | {r['SR']:.1f} | {r['SPL']:.1f} | {_paired(r)} | {r['GMACs']:.1f} | "
+                   f"{r['GMACs_vit_b16_equiv']:.0f} | {ref['GMACs'] / r['GMACs']:.2f}x | {_exit(r)} | {_hit(r)} | {_views(r)} |")
     return out
 
 
@@ -54,29 +54,66 @@ def _fidelity(r: dict) -> str:
     return "-" if c.get("fidelity_median") is None else f"{c['fidelity_median']:.2f} / {c['fidelity_p10']:.2f}"
 
 
-def _paired(r: dict) -> str:
-    """The paired SR difference to base in points with its bootstrap 95% interval (``-`` without one)."""
-    d = (r.get("paired_vs_base") or {}).get("SR")
+def _paired(r: dict, key: str = "paired_vs_base") -> str:
+    """The paired SR difference to base (or, with ``key="cache_vs_uncached"``, to the same run without the
+    cache) in points with its bootstrap 95% interval (``-`` without one)."""
+    d = (r.get(key) or {}).get("SR")
     return "-" if not d else f"{d['diff']:+.1f} [{d['ci_low']:+.1f}, {d['ci_high']:+.1f}]"
 
 
+def cache(rows: list[dict], base: dict | None) -> list[str]:
+    """Cached runs judged by what they serve and add: hit rate, fidelity of what hits served, where it came
+    from, and the extra GMACs saving over the same run without the cache with the paired SR cost."""
+    out = ["| method | SR | SR - base, paired | cache hit | fidelity median / p10 | hits >= 0.9 | revisit / adjacent / other | "
+           "GMACs saving vs no cache | SR vs no cache, paired |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        c = r.get("cache")
+        if not c:
+            continue
+        prov = "/".join("-" if c.get(f"share_{k}") is None else f"{c[f'share_{k}']:.2f}"
+                        for k in ("same_view_revisit", "same_direction_adjacent", "other"))
+        ge = c.get("share_fidelity_ge_0.9")
+        added = r.get("cache_vs_uncached") or {}
+        saving = "-" if not added else f"{added['GMACs_saving']:.2f}x vs {added['against']}"
+        out.append(f"| {r['label']} | {r['SR']:.1f} | {_paired(r)} | {c['hit_rate']:.2f} | {_fidelity(r)} | "
+                   f"{'-' if ge is None else f'{ge:.2f}'} | {prov} | {saving} | {_paired(r, 'cache_vs_uncached')} |")
+    return out
+
+
+def _design(r: dict) -> str:
+    """A cached run's design as a column name: the cache preset (if any) and its similarity metric."""
+    p = r["params"]
+    metric = p.get("lsh_metric") or "default"
+    return metric if not p.get("lsh_cache") else f"{p['lsh_cache']} {metric}" if p.get("lsh_metric") else p["lsh_cache"]
+
+
 def lsh(rows: list[dict], base: dict | None) -> list[str]:
-    metrics = sorted({r["params"]["lsh_metric"] for r in rows}, key=["cosine", "ssim", "vit1"].index)
-    out = ["| threshold | " + " | ".join(f"{m}: SR / GMACs / hit rate" for m in metrics) + " |",
-           "|---|" + "---|" * len(metrics)]
-    for t in sorted({r["params"]["lsh_threshold"] for r in rows}):
+    """Threshold x design grid of cached runs: SR, its paired difference to base, GMACs, hit rate and the
+    median fidelity of what the hits served."""
+    rows = [r for r in rows if r.get("cache")]
+    designs = list(dict.fromkeys(_design(r) for r in rows))
+    out = ["| threshold | " + " | ".join(f"{m}: SR (vs base) / GMACs / hit rate / fidelity" for m in designs) + " |",
+           "|---|" + "---|" * len(designs)]
+    for t in sorted({r["params"]["lsh_threshold"] for r in rows}, key=lambda t: (t is None, t or 0.0)):
         cells = []
-        for m in metrics:
-            r = next(x for x in rows if x["params"]["lsh_threshold"] == t and x["params"]["lsh_metric"] == m)
-            cells.append(f"{r['SR']:.1f} / {r['GMACs']:.1f} / {_hit(r)}")
-        out.append(f"| {t:.2f} | " + " | ".join(cells) + " |")
+        for m in designs:
+            r = next((x for x in rows if x["params"]["lsh_threshold"] == t and _design(x) == m), None)
+            d = ((r or {}).get("paired_vs_base") or {}).get("SR")
+            vs = "" if not d else f" ({d['diff']:+.1f} [{d['ci_low']:+.1f}, {d['ci_high']:+.1f}])"
+            fid = (r or {}).get("cache", {}).get("fidelity_median")
+            cells.append("-" if r is None else f"{r['SR']:.1f}{vs} / {r['GMACs']:.1f} / {_hit(r)} / "
+                                                 f"{'-' if fid is None else f'{fid:.2f}'}")
+        out.append(f"| {'default' if t is None else f'{t:.2f}'} | " + " | ".join(cells) + " |")
     return out
 
 
 def mue(rows: list[dict], base: dict | None) -> list[str]:
-    out = ["| MuE threshold (all views) | SR | GMACs/traj. | mean exit layer |", "|---|---|---|---|"]
+    out = ["| MuE threshold (all views) | SR | SR - base, paired [95% CI] | GMACs/traj. | mean exit layer |",
+           "|---|---|---|---|---|"]
     for r in rows:
-        out.append(f"| {r['params']['mue_threshold']} | {r['SR']:.1f} | {r['GMACs']:.1f} | {_exit(r)} |")
+        name = "base (no exit)" if r["method"] == "base" else r["params"]["mue_threshold"]
+        out.append(f"| {name} | {r['SR']:.1f} | {_paired(r)} | {r['GMACs']:.1f} | {_exit(r)} |")
     return out
 
 
@@ -95,8 +132,8 @@ def timed(rows: list[dict], base: dict | None) -> list[str]:
 def tasks(rows: list[dict], base: dict | None, task: str = "") -> list[str]:
     """One results file per task (R2R-Back, R2R-Last): rows are appended under a shared header by main()."""
     ref = base or rows[0]
-    return [f"| {task} | {r['label']} | {r['SR']:.1f} | {r['GMACs']:.1f} | {ref['GMACs'] / r['GMACs']:.2f}x | {_hit(r)} |"
-            for r in rows]
+    return [f"| {task} | {r['label']} | {r['SR']:.1f} | {_paired(r)} | {r['GMACs']:.1f} | {ref['GMACs'] / r['GMACs']:.2f}x | "
+            f"{_hit(r)} | {_fidelity(r)} |" for r in rows]
 
 
 def robustness(rows: list[dict], base: dict | None) -> list[str]:
@@ -114,8 +151,9 @@ def robustness(rows: list[dict], base: dict | None) -> list[str]:
 
 
 STYLES = {"sweep": sweep, "main": main_table, "lsh": lsh, "mue": mue, "timed": timed, "tasks": tasks,
-          "robustness": robustness}
-TASK_HEADER = ["| task | method | SR | GMACs/traj. | MACs reduction | cache hit |", "|---|---|---|---|---|---|"]
+          "robustness": robustness, "cache": cache}
+TASK_HEADER = ["| task | method | SR | SR - base, paired [95% CI] | GMACs/traj. | MACs reduction | cache hit | hit fidelity median / p10 |",
+               "|---|---|---|---|---|---|---|---|"]
 
 
 def parser() -> argparse.ArgumentParser:
