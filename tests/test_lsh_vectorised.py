@@ -126,24 +126,32 @@ def test_a_similarity_equal_to_the_threshold_is_a_miss_as_in_the_loop():
         assert (cache.lookup(0, a) is not None) == hit == (cache._lookup_reference(0, a) is not None)
 
 
-def test_mixed_probe_dtypes_chunks_and_unusual_probes(monkeypatch):
+@pytest.mark.parametrize("radius", [0, 1])
+def test_mixed_probe_dtypes_chunks_and_unusual_probes(monkeypatch, radius):
+    """Unusual probes in the candidates; with multi-probe (radius 1) one masked product for all lookups,
+    where a NaN or zero probe that is not a lookup's candidate must not touch its answer."""
     monkeypatch.setattr(lsh, "_CHUNK_ELEMENTS", 100)  # two rows per chunk at dim 48: several chunks
     rng = np.random.default_rng(5)
     probes = [torch.from_numpy(rng.integers(0, 256, 48).astype(np.float32)) for _ in range(5)]
     probes += [probes[0] + 0.5, (probes[1] + 0.25).double(), torch.zeros(48), torch.full((48,), 1e-8),
                torch.full((48,), float("nan"))]  # float32, float64, zero / tiny norms, NaN
-    cfg = LSHConfig(bits=1, threshold=0.8)
+    cfg = LSHConfig(bits=1 if radius == 0 else 2, threshold=0.8, probe_radius=radius)
+    key = (lambda i: 0) if radius == 0 else (lambda i: i % 4)  # radius 1 of 2 bits: key k misses k ^ 3
     vec, ref = LSHCache(cfg), LSHCache(cfg)
     for i, p in enumerate(probes):
-        vec.insert(0, p, torch.tensor([float(i)]))
-        ref.insert(0, p, torch.tensor([float(i)]))
+        vec.insert(key(i), p, torch.tensor([float(i)]))
+        ref.insert(key(i), p, torch.tensor([float(i)]))
     assert {e.probe.dtype for _, e in vec.entries.values()} == {torch.uint8, torch.float32, torch.float64}
     queries = [p + d for p in probes for d in (0.0, 1.0)] + [torch.zeros(48), torch.ones(1)]  # (1,) broadcasts
-    for q in queries:
-        got, want = vec.lookup(0, q), ref._lookup_reference(0, q)
+    keys = [key(i) for i in range(len(queries))]
+    for q, k in zip(queries, keys):  # one at a time
+        got, want = vec.lookup(k, q), ref._lookup_reference(k, q)
         assert (got is None) == (want is None) and (got is None or torch.equal(got, want))
         assert vec.last_hit_id == ref.last_hit_id
     assert vec.stats == ref.stats and vec.stats.hits > 0
+    got, want = vec.lookup_many(keys, queries), ref._lookup_many_reference(keys, queries)  # all at once
+    assert [g is None for g in got] == [w is None for w in want] and vec.last_hit_ids == ref.last_hit_ids
+    assert vec.stats == ref.stats and list(vec.entries) == list(ref.entries)
     with pytest.raises(RuntimeError):  # a shape the loop cannot compare either
         ref._lookup_reference(0, torch.ones(49))
     with pytest.raises(RuntimeError):

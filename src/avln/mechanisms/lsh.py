@@ -33,6 +33,7 @@ the threshold) are re-decided by the reference's own similarity, so the answers 
 from __future__ import annotations
 
 import itertools
+import math
 from collections import OrderedDict
 from dataclasses import dataclass, field, fields
 from functools import lru_cache
@@ -337,8 +338,10 @@ class LSHCache:
         return self.lookup_many([key], [probe])[0]
 
     def lookup_many(self, keys: Sequence[int], probes: Sequence[Tensor]) -> list[Tensor | None]:
-        """:meth:`lookup` of each (key, probe) in turn, with one matrix product per bucket: lookups do not
-        change any bucket, so answers, statistics, ``last_hit_id(s)`` and LRU order are those of the loop."""
+        """:meth:`lookup` of each (key, probe) in turn, with one matrix product per bucket (multi-probe: one
+        for the whole call, over the union of the lookups' candidates, each lookup masked to its own): lookups
+        do not change any bucket, so answers, statistics, ``last_hit_id(s)`` and LRU order are those of the
+        loop."""
         if len(keys) != len(probes):
             raise ValueError(f"{len(keys)} keys but {len(probes)} probes")
         chosen: list[int | None] = [None] * len(keys)
@@ -346,11 +349,22 @@ class LSHCache:
         for j, key in enumerate(keys):
             groups.setdefault(key, []).append(j)
         cands = {key: self.candidates(key) for key in groups}
-        for key, js in groups.items():
-            ids = cands[key]
-            if ids:
-                for j, eid in zip(js, self._choose(ids, [probes[j] for j in js])):
+        if self.config.probe_radius > 0 and len(groups) > 1:  # candidate sets overlap: one product for all
+            asked = [j for j, key in enumerate(keys) if cands[key]]
+            union = sorted(set().union(*(cands[keys[j]] for j in asked)))
+            if asked:
+                col = {eid: c for c, eid in enumerate(union)}
+                allowed = torch.zeros(len(asked), len(union), dtype=torch.bool)
+                for i, j in enumerate(asked):
+                    allowed[i, [col[e] for e in cands[keys[j]]]] = True
+                for j, eid in zip(asked, self._choose(union, [probes[j] for j in asked], allowed)):
                     chosen[j] = eid
+        else:
+            for key, js in groups.items():
+                ids = cands[key]
+                if ids:
+                    for j, eid in zip(js, self._choose(ids, [probes[j] for j in js])):
+                        chosen[j] = eid
         out: list[Tensor | None] = []
         per_element = self._macs_per_element()
         for key, probe, eid in zip(keys, probes, chosen):
@@ -366,20 +380,25 @@ class LSHCache:
         self.last_hit_ids = chosen
         return out
 
-    def _choose(self, ids: list[int], queries: list[Tensor]) -> list[int | None]:
-        """The entry of bucket ``ids`` the reference loop serves each query (None: a miss).
+    def _choose(self, ids: list[int], queries: list[Tensor], allowed: Tensor | None = None) -> list[int | None]:
+        """The entry of ``ids`` (in insertion order) the reference loop serves each query (None: a miss);
+        ``allowed`` (queries, ids): which of ``ids`` are each query's candidates (default: all).
 
         Similarities in float64 are (nearly) exact where the reference rounds in float32; entries within
         ``_SLACK`` of a query's best, or a best within ``_SLACK`` of the threshold, are re-decided with the
         reference similarity, so ties go to the first in bucket order, as in the loop. Anything unusual
         (shapes, non-finite values, tiny or huge norms: NaN rows) goes to the reference as a whole."""
         sim = self._similarities(ids, queries)
+        if allowed is None:
+            finite = torch.isfinite(sim).all(1).tolist()
+        else:  # what is not a query's candidate can neither be its best nor make it unusual
+            finite = (torch.isfinite(sim) | ~allowed).all(1).tolist()
+            sim = sim.masked_fill(~allowed, -math.inf)
         thr = self.config.threshold
         best, arg = sim.max(1)  # NaN rows: NaN best, so neither sure case below
         near = sim >= best[:, None] - 2 * _SLACK  # the only entries that may be the reference's best
         sure_miss = (best + _SLACK <= thr).tolist()
         sure_hit = ((near.sum(1) == 1) & (best - _SLACK > thr)).tolist()
-        finite = torch.isfinite(sim).all(1).tolist()
         out: list[int | None] = []
         for i, (q_probe, j) in enumerate(zip(queries, arg.tolist())):
             if finite[i] and sure_miss[i]:
@@ -388,7 +407,12 @@ class LSHCache:
                 out.append(ids[j])
             else:
                 self.rechecks += 1
-                cands = ids if not finite[i] else [ids[k] for k in torch.nonzero(near[i]).flatten().tolist()]
+                if finite[i]:
+                    cands = [ids[k] for k in torch.nonzero(near[i]).flatten().tolist()]
+                elif allowed is None:
+                    cands = ids
+                else:
+                    cands = [ids[k] for k in torch.nonzero(allowed[i]).flatten().tolist()]
                 out.append(self._reference_choice(cands, q_probe))
         return out
 
