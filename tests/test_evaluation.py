@@ -155,6 +155,12 @@ def test_report_files(evaluator, tmp_path):
     by = {r["label"]: r for r in report["results"]}
     added = by["all"]["cache_vs_uncached"]
     assert added["against"] == "kext+thresholds" and "cache_vs_uncached" not in by["kext"]
+    from avln.mechanisms.lsh import LSHConfig
+
+    assert by["kext"]["lsh_config"] is None  # the resolved cache design is recorded with each cached run
+    p = by["all"]["params"]
+    assert by["all"]["lsh_config"] == dataclasses.asdict(LSHConfig.preset(
+        p["lsh_cache"], threshold=p["lsh_threshold"], metric=p["lsh_metric"], bits=p["lsh_bits"]))
     assert added["GMACs_saving"] == pytest.approx(by["kext+thresholds"]["GMACs"] / by["all"]["GMACs"])
     assert added["SR"]["diff"] == pytest.approx(by["all"]["SR"] - by["kext+thresholds"]["SR"])
     fake = [{"method": "kext", "label": "a", "params": {"k": 2, "lsh_threshold": 0.8}},

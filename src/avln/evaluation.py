@@ -290,8 +290,10 @@ class Evaluator:
                 summary["wall_ms_per_step"] = timed["wall_ms_per_step"]
                 summary["encoder_ms_per_step"] = timed["encoder_ms_per_step"]
                 summary["online_matches_bank"] = [l.trajectory for l in logs] == [l.trajectory for l in timed_logs]
-            results.append({"method": name, "label": label, "params": asdict(params),
-                            "config": method_config(name, params).name, **summary})
+            adaptive = method_config(name, params)
+            # the resolved cache design, so a report says what ran even after a preset's defaults change
+            results.append({"method": name, "label": label, "params": asdict(params), "config": adaptive.name,
+                            "lsh_config": None if adaptive.lsh is None else asdict(adaptive.lsh), **summary})
             episodes[label] = [episode_row(l) for l in logs]  # rows, JSON-ready
         base = next((r for r in results if r["method"] == "base"), None)
         if base is not None and len(results) > 1:
