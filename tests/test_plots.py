@@ -165,10 +165,16 @@ def test_committed_reports_replot_with_merged_labels_and_frontier(tmp_path):
     results = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
     report = json.loads((results / "eval_paper_methods.json").read_text())
     plot = plot_sr_vs_gmacs(report, tmp_path / "p.png")
-    assert sorted(l.text for l in plot.labels) == ["all = kext+lsh", "base", "kext = kext+thresholds", "mue"]
-    assert plot.frontier == ["kext+lsh", "base"]
+    # session 10: both cache designs; all and kext+lsh coincide per design (no view exits at the paper's A)
+    assert sorted(l.text for l in plot.labels) == [
+        "all[lsh_cache=honest] = kext+lsh[lsh_cache=honest]", "all[lsh_cache=paper] = kext+lsh[lsh_cache=paper]",
+        "base", "kext = kext+thresholds", "mue"]
+    assert plot.frontier == ["kext+lsh[lsh_cache=paper]", "all[lsh_cache=paper]", "kext+lsh[lsh_cache=honest]", "base"]
     base = plot.points[0]
-    assert base.label == "base" and base.ci95 == pytest.approx(Z95 * 100 * math.sqrt(0.4722 * 0.5278 / 252), rel=1e-3)
+    sr = report["results"][0]["SR"] / 100
+    assert base.label == "base" and report["results"][0]["episodes"] == 1092
+    assert base.ci95 == pytest.approx(Z95 * 100 * math.sqrt(sr * (1 - sr) / 1092), rel=1e-3)
+    assert all(p.paired for p in plot.points[1:])  # every method's bar is its paired interval
 
     spec = importlib.util.spec_from_file_location("replot", results.parent / "replot.py")
     replot = importlib.util.module_from_spec(spec)
