@@ -1,6 +1,6 @@
 """Encoder wall time per panorama, methods interleaved panorama by panorama, along ground-truth paths.
 
-    python benchmarks/encoder_timing_paths.py --world worlds/default --limit 40 --repeats 2
+    python benchmarks/encoder_timing_paths.py --world worlds/default --limit 40 --repeats 2 [--lsh-cache honest,paper]
 
 `avln eval --online` runs one method after another, so its per-method wall times carry the machine's
 drift; here every panorama of every path is encoded by each method in turn (order alternating), with the
@@ -22,7 +22,7 @@ from avln.cli_common import DEFAULT_WORLD
 from avln.agent import load_reference
 from avln.agent.data import load_items, open_store
 from avln.encoder import AdaptivePanoramaEncoder
-from avln.evaluation import MethodParams, method_config
+from avln.evaluation import MethodParams, method_config, method_mechanisms
 from avln.graph import load_graph
 
 
@@ -35,6 +35,8 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", default=None)
+    p.add_argument("--lsh-cache", default="honest",
+                   help="comma list of cache designs (honest, paper) for the cached methods; several give NAME[design] rows")
     p.add_argument("--reference-lsh", action="store_true",
                    help="also run each cached method with the slow reference lookup loop, as NAME[ref]")
     args = p.parse_args()
@@ -42,11 +44,19 @@ def main() -> None:
     vit = load_reference().vit
     store = open_store(args.world)
     items = load_items(args.world, args.split)[: args.limit]
-    names = [m.strip() for m in args.methods.split(",") if m.strip()]
-    encoders = {n: AdaptivePanoramaEncoder(vit, method_config(n, MethodParams())) for n in names}
+    designs = [d.strip() for d in args.lsh_cache.split(",") if d.strip()]
+    params: dict[str, tuple[str, MethodParams]] = {}
+    for m in (m.strip() for m in args.methods.split(",") if m.strip()):
+        if "lsh" in method_mechanisms(m):
+            for d in designs:
+                params[m if len(designs) == 1 else f"{m}[{d}]"] = (m, MethodParams(lsh_cache=d))
+        else:
+            params[m] = (m, MethodParams())
+    names = list(params)
+    encoders = {n: AdaptivePanoramaEncoder(vit, method_config(*params[n])) for n in names}
     if args.reference_lsh:  # the same decisions, one entry at a time: the cost of the loop, side by side
         for n in [n for n in names if encoders[n].cache is not None]:
-            enc = AdaptivePanoramaEncoder(vit, method_config(n, MethodParams()))
+            enc = AdaptivePanoramaEncoder(vit, method_config(*params[n]))
             enc.cache.lookup_many = enc.cache._lookup_many_reference
             encoders[f"{n}[ref]"] = enc
             names.append(f"{n}[ref]")
