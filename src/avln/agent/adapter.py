@@ -39,12 +39,7 @@ class ReferenceAgent:
         try:
             steps = [make_step_input(o.features, o.candidates, o.heading, o.elevation, s.hist, s.hist_angle, s.visited)
                      for s, o in zip(states, observations)]
-            length = max(s.lang.shape[1] for s in states)
-            lang = torch.zeros(len(states), length, states[0].lang.shape[2], dtype=states[0].lang.dtype)
-            pad = torch.ones(len(states), length, dtype=torch.bool)
-            for i, s in enumerate(states):
-                lang[i, : s.lang.shape[1]] = s.lang[0]
-                pad[i, : s.lang.shape[1]] = s.lang_pad[0]
+            lang, pad = batch_language(states)
             dev = model.word_embed.weight.device
             batch = collate_steps(steps, range(len(steps)))
             batch = type(batch)(*(getattr(batch, f).to(dev) for f in batch.__dataclass_fields__))
@@ -68,3 +63,15 @@ def reference_factory(ctx: AgentContext) -> AgentBundle:
 
     models = load_reference(ctx.checkpoint)
     return AgentBundle(ReferenceAgent(models.agent.eval()), backbone=models.vit.eval(), meta=models.meta)
+
+
+def batch_language(states: Sequence) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stack episodes' encoded instructions (``state.lang`` (1, L, H), ``state.lang_pad`` (1, L)) into one
+    right-padded batch (N, max L, H) and its padding mask (True = padding)."""
+    length = max(s.lang.shape[1] for s in states)
+    lang = torch.zeros(len(states), length, states[0].lang.shape[2], dtype=states[0].lang.dtype)
+    pad = torch.ones(len(states), length, dtype=torch.bool)
+    for i, s in enumerate(states):
+        lang[i, : s.lang.shape[1]] = s.lang[0]
+        pad[i, : s.lang.shape[1]] = s.lang_pad[0]
+    return lang, pad

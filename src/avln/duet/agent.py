@@ -21,6 +21,7 @@ import torch
 
 from ..graph import DataError, MissingDataError
 from ..interfaces import Action, AgentBundle, AgentContext, EpisodeStart, Jump, Move, StepObservation, Stop
+from ..agent.adapter import batch_language
 from ..text import Tokenizer
 from .map import TopoMap
 from .model import DuetConfig, DuetOutput, DuetPolicy, DuetStep, collate, make_step
@@ -87,12 +88,7 @@ class DuetAgent:
         was = m.training
         m.eval()
         try:
-            length = max(s.lang.shape[1] for s in states)
-            lang = torch.zeros(len(states), length, states[0].lang.shape[2], dtype=states[0].lang.dtype)
-            pad = torch.ones(len(states), length, dtype=torch.bool)
-            for i, s in enumerate(states):
-                lang[i, : s.lang.shape[1]] = s.lang[0]
-                pad[i, : s.lang.shape[1]] = s.lang_pad[0]
+            lang, pad = batch_language(states)
             dev = m.word_embed.weight.device
             return m(lang.to(dev), pad.to(dev), collate(steps).to(dev))
         finally:
