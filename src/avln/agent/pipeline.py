@@ -98,6 +98,25 @@ def with_agent_worlds(vit, world: str | Path, out: Path, cfg: AgentTrainConfig, 
     return FeatureBank.merged(parts), conn, extra
 
 
+def training_data(vit, args: argparse.Namespace, cfg: AgentTrainConfig, out: Path
+                  ) -> tuple[FeatureBank, Path, list, int]:
+    """What every trainer of the recipe trains on: the feature bank (extracted or reused), the connectivity
+    directory, the training items (R2R + generated, plus the agent worlds') and how many are R2R_train."""
+    bank = ensure_features(vit, args.world, out, feature_layers(args))
+    train_items, n_r2r = training_items(args.world, cfg)
+    conn = Path(args.world) / "connectivity"
+    if cfg.agent_worlds:
+        bank, conn, extra = with_agent_worlds(vit, args.world, out, cfg, bank, feature_layers(args))
+        train_items += extra
+    return bank, conn, train_items, n_r2r
+
+
+def validation_items(world: str | Path) -> dict[str, list]:
+    from .data import load_items
+
+    return {s: load_items(world, s) for s in ("val_seen", "val_unseen")}
+
+
 def _load_run_vit(out: Path):
     """The run's ViT (fp16-rounded, eval) and the rest of ``vit.pt`` (its label heads and summary)."""
     from ..models.vit import vit_tiny
@@ -120,7 +139,7 @@ def _readout_of(vit_state: dict, path: Path) -> Readout:
 
 
 def run(args: argparse.Namespace, trained_with: str = "avln train agent") -> int:
-    from .data import load_items, world_sha256
+    from .data import world_sha256
 
     cfg = agent_config_from_args(args)
     torch.set_num_threads(cfg.threads * cfg.procs)  # feature extraction uses every core the agent stage has
@@ -128,15 +147,10 @@ def run(args: argparse.Namespace, trained_with: str = "avln train agent") -> int
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     vit, vit_state = _load_run_vit(out)
-    bank = ensure_features(vit, args.world, out, feature_layers(args))
-    train_items, n_r2r = training_items(args.world, cfg)
-    conn = Path(args.world) / "connectivity"
-    if cfg.agent_worlds:
-        bank, conn, extra = with_agent_worlds(vit, args.world, out, cfg, bank, feature_layers(args))
-        train_items += extra
+    bank, conn, train_items, n_r2r = training_data(vit, args, cfg, out)
     t_feat = time.time() - t0
     torch.set_num_threads(cfg.threads)
-    val = {s: load_items(args.world, s) for s in ("val_seen", "val_unseen")}
+    val = validation_items(args.world)
     readout = _readout_of(vit_state, out / "vit.pt") if cfg.readout != "off" else None
     agent, summary = train_agent(train_items, conn, bank, cfg, val, readout=readout)
     final = {s: evaluate(agent, v, conn, bank, desc=f"eval {s}") for s, v in val.items()}

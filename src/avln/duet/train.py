@@ -180,9 +180,8 @@ def load_vit(path: str | Path | None):
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..agent.cli_args import feature_layers
-    from ..agent.data import load_items, world_sha256
-    from ..agent.pipeline import ensure_features, train_agent, training_items, with_agent_worlds
+    from ..agent.data import world_sha256
+    from ..agent.pipeline import train_agent, training_data, validation_items
     from .model import param_count
 
     cfg = config_from_args(args)
@@ -195,15 +194,10 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     vit, vit_from = load_vit(args.vit)
-    bank = ensure_features(vit, args.world, out, feature_layers(args))
-    train_items, n_r2r = training_items(args.world, cfg)
-    conn = Path(args.world) / "connectivity"
-    if cfg.agent_worlds:
-        bank, conn, extra = with_agent_worlds(vit, args.world, out, cfg, bank, feature_layers(args))
-        train_items += extra
+    bank, conn, train_items, n_r2r = training_data(vit, args, cfg, out)
     t_feat = time.time() - t0
     torch.set_num_threads(cfg.threads)
-    val = {s: load_items(args.world, s) for s in ("val_seen", "val_unseen")}
+    val = validation_items(args.world)
     agent, summary = train_agent(train_items, conn, bank, cfg, val, policy=DUET)
     final = {s: evaluate(agent, v, conn, bank, desc=f"eval {s}") for s, v in val.items()}
     print(json.dumps({s: {k: round(x, 4) for k, x in r.items()} for s, r in final.items()}, indent=1))
