@@ -504,6 +504,17 @@ def test_avln_train_duet_then_eval_with_every_method(tiny_world, tmp_path):
                               checkpoint=str(run / "duet.pt")), progress=False)
     summary, _ = ev.evaluate("base", MethodParams(), online=False)
     assert summary["SR"] == pytest.approx(card["check"]["SR"])
+    # the robustness study runs the same agent through --agent (its clean base is avln eval's base)
+    rob = tmp_path / "rob"
+    assert main(["robustness", "--world", str(world), "--agent", "duet", "--checkpoint", str(run / "duet.pt"),
+                 "--out", str(rob), "--limit", "1", "--max-steps", "2", "--split", "val_unseen", "--no-progress"]) == 0
+    study = json.loads((rob / "robustness.json").read_text())
+    assert study["agent"]["agent_spec"] == "duet" and study["config"]["agent"] == "duet"
+    clean = next(r for r in study["results"] if r["condition"] == "clean" and r["method"] == "base")
+    one, _ = Evaluator(EvalConfig(str(world), split="val_unseen", limit=1, max_steps=2, agent="duet",
+                                  checkpoint=str(run / "duet.pt")), progress=False).evaluate("base", MethodParams(),
+                                                                                             online=False)
+    assert clean["SR"] == pytest.approx(one["SR"]) and clean["GMACs"] == pytest.approx(one["GMACs"])
 
 
 def test_eval_agent_duet_without_a_checkpoint_says_how_to_get_one(tiny_world, capsys, monkeypatch, tmp_path):

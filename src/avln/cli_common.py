@@ -46,16 +46,22 @@ def key_value(text: str) -> tuple[str, str]:
     return key.strip(), value.strip()
 
 
-def add_agent_arguments(p: argparse.ArgumentParser) -> None:
-    """``--agent`` / ``--agent-option`` / ``--source`` / ``--source-option`` / ``--features`` / ``--features-columns``:
-    which agent runs and what feeds it, the same for ``avln eval`` and ``avln calibrate``."""
-    from .sources import SOURCES
-
+def add_agent_choice(p: argparse.ArgumentParser) -> None:
+    """``--agent`` / ``--agent-option``: which agent runs (every command that runs one: eval, calibrate,
+    robustness)."""
     p.add_argument("--agent", default="reference",
                    help="agent: 'reference' (the shipped one), 'duet', or package.module:factory, a callable taking an "
                         "avln.interfaces.AgentContext and returning an AgentBundle (agent + backbone or features)")
     p.add_argument("--agent-option", action="append", type=key_value, default=[], metavar="KEY=VALUE",
                    help="passed to the agent factory as ctx.options (repeatable)")
+
+
+def add_agent_arguments(p: argparse.ArgumentParser) -> None:
+    """:func:`add_agent_choice` plus ``--source`` / ``--source-option`` / ``--features`` / ``--features-columns``:
+    which agent runs and what feeds it, the same for ``avln eval`` and ``avln calibrate``."""
+    from .sources import SOURCES
+
+    add_agent_choice(p)
     p.add_argument("--source", default="world", choices=list(SOURCES),
                    help="where panoramas come from (see avln.sources.open_source); none: no pixels, for "
                         "--features runs on real R2R data without images")

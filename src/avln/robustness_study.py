@@ -56,6 +56,9 @@ class StudyConfig:
     denoise: str | None = None
     checkpoint: str | None = None
     seed: int = 0
+    #: which agent runs (``--agent``: reference, duet, or package.module:factory) and its options
+    agent: str = "reference"
+    agent_options: tuple[tuple[str, str], ...] = ()
     params: MethodParams = field(default_factory=MethodParams)
     corruptions: tuple[str, ...] = tuple(CORRUPTIONS)
     table2_corruptions: tuple[str, ...] = TABLE2_CORRUPTIONS
@@ -242,15 +245,18 @@ def run_study(cfg: StudyConfig, progress: bool = True, log: Log = _stderr,
             f"world {cfg.world_dir} not found: build it with `avln world build --out {cfg.world_dir}`")
     if evaluator is not None:
         ec = evaluator.cfg
-        theirs = (ec.split, ec.dataset, ec.limit, ec.max_steps, ec.seed, evaluator.transform)
-        if theirs != (cfg.split, cfg.dataset, cfg.limit, cfg.max_steps, cfg.seed, None):
-            raise ValueError(f"evaluator (split, dataset, limit, max_steps, seed, transform) = {theirs} does not "
+        theirs = (ec.split, ec.dataset, ec.limit, ec.max_steps, ec.seed, evaluator.transform, ec.agent,
+                  dict(ec.agent_options))
+        if theirs != (cfg.split, cfg.dataset, cfg.limit, cfg.max_steps, cfg.seed, None, cfg.agent,
+                      dict(cfg.agent_options)):
+            raise ValueError(f"evaluator (split, dataset, limit, max_steps, seed, transform, agent, options) = "
+                             f"{theirs} does not "
                              f"match the study config")
     t_start = time.perf_counter()
     proto = evaluator or Evaluator(
         EvalConfig(cfg.world_dir, split=cfg.split, dataset=cfg.dataset, methods=TABLE1_METHODS, params=cfg.params,
                    max_steps=cfg.max_steps, limit=cfg.limit, use_bank=True, checkpoint=cfg.checkpoint,
-                   seed=cfg.seed),
+                   seed=cfg.seed, agent=cfg.agent, agent_options=dict(cfg.agent_options)),
         progress=progress)
     conds = conditions(cfg)
     runs = planned_runs(cfg)

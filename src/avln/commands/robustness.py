@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..cli_common import DEFAULT_WORLD
+from ..cli_common import DEFAULT_WORLD, add_agent_choice
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -19,7 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=int, default=None,
                    help="first N instructions only (corrupted runs use the real encoder: keep this small)")
     p.add_argument("--denoise", default=None, help="also run every condition denoised: median5")
-    p.add_argument("--checkpoint", default=None, help="reference checkpoint (default: the shipped one)")
+    p.add_argument("--checkpoint", default=None, help="agent checkpoint (default: the agent's shipped one)")
+    add_agent_choice(p)
     p.add_argument("--split", default="val_unseen")
     p.add_argument("--seed", type=int, default=0, help="corruption and evaluation seed")
     p.add_argument("--k", type=int, default=None, help="k-extension k (default: the harness default)")
@@ -52,6 +53,7 @@ def study_config(args: argparse.Namespace):
     caches = tuple(c.strip() for c in (args.lsh_cache or DEFAULT_PRESET).split(",") if c.strip())
     return StudyConfig(world_dir=args.world, lsh_caches=caches, severity=args.severity, split=args.split, limit=args.limit,
                        denoise=args.denoise, checkpoint=args.checkpoint, seed=args.seed,
+                       agent=args.agent, agent_options=tuple(sorted(dict(args.agent_option).items())),
                        params=MethodParams(**overrides), max_steps=args.max_steps)
 
 
