@@ -7,7 +7,9 @@ mkdir -p "$OUT"
 DATA=${AVLN_DATA_DIR:-../shared/data}
 
 # real R2R statistics (navigable views, k-extension kept fractions)
-avln stats r2r --split val_unseen --data-dir "$DATA" --json > "$OUT/stats_r2r_val_unseen.json"
+for ds in r2r reverie cvdn; do for split in val_seen val_unseen; do
+  avln stats $ds --split $split --data-dir "$DATA" --json > "$OUT/stats_${ds}_${split}.json"
+done; done
 
 # encoder micro-benchmarks: MACs reduction vs wall speedup, fp32 and bf16
 avln bench encoder --model vit-b16 --k 4 --panoramas 4 --data-dir "$DATA" --out "$OUT/bench_vit_b16_k4.json"

@@ -278,3 +278,72 @@ def test_reverie_error_names_id(tmp_path):
     (root / "reverie" / "REVERIE_val_seen.json").write_text(json.dumps(bad))
     with pytest.raises(DataError, match=r"REVERIE_val_seen\.json: malformed item #0 \(id 5_9\)"):
         load_dataset("reverie", "val_seen", root)
+
+
+# ------------------------------------------------------------------ CVDN (NDH)
+
+needs_cvdn = pytest.mark.skipif(not (DATA / "cvdn").is_dir(), reason=f"no CVDN data at {DATA}")
+
+
+def _ndh_item(**over) -> dict:
+    item = {"scan": "tiny", "game_idx": 7, "inst_idx": 2, "target": "mug",
+            "start_pano": {"pano": "a", "heading": 0.5, "elevation": 0.0},
+            "planner_path": ["a", "b"], "player_path": ["a", "b", "c"], "end_panos": ["c"], "nav_history": ["a"],
+            "dialog_history": [{"nav_idx": 0, "role": "navigator", "message": "Where to?"},
+                               {"nav_idx": 0, "role": "oracle", "message": " Go straight. "}]}
+    item.update(over)
+    return item
+
+
+def _write_ndh(root: Path, items: list) -> Path:
+    (root / "cvdn").mkdir(exist_ok=True)
+    (root / "cvdn" / "NDH_val_seen.json").write_text(json.dumps(items))
+    return root
+
+
+def test_cvdn_item_fields(tmp_path):
+    root = _write_ndh(write_world(tmp_path), [_ndh_item()])
+    (it,) = load_dataset("cvdn", "val_seen", root, validate=True)
+    assert (it.instr_id, it.dataset, it.path, it.goal, it.heading) == ("7_2", "cvdn", ("a", "b"), "b", 0.5)
+    assert it.instruction == "target: mug. navigator: Where to? oracle: Go straight."
+    assert it.extra["player_path"] == ("a", "b", "c") and it.extra["end_panos"] == ("c",)
+    assert it.extra["target"] == "mug" and len(it.extra["dialog_history"]) == 2
+
+
+@pytest.mark.parametrize("over,words", [
+    ({"planner_path": []}, "planner_path"),
+    ({"end_panos": "c"}, "end_panos"),
+    ({"start_pano": "a"}, "start_pano"),
+    ({"planner_path": ["b", "a"]}, "starts at 'b'"),
+    ({"dialog_history": [{"role": "driver", "message": "hi"}]}, "dialog_history"),
+    ({"dialog_history": "hi"}, "dialog_history"),
+    ({"target": 3}, "target"),
+    ({"game_idx": None}, "game_idx"),
+])
+def test_cvdn_malformed_items_name_file_item_and_field(tmp_path, over, words):
+    item = _ndh_item(**over)
+    if over.get("game_idx", 0) is None:
+        del item["game_idx"]
+    root = _write_ndh(write_world(tmp_path), [_ndh_item(), item])
+    with pytest.raises(DataError) as err:
+        load_dataset("cvdn", "val_seen", root)
+    msg = str(err.value)
+    assert "NDH_val_seen.json" in msg and "malformed item #1" in msg and words in msg
+
+
+def test_cvdn_validate_checks_the_player_path_and_the_target_room(tmp_path):
+    for key, value in (("player_path", ["a", "zzz"]), ("end_panos", ["yyy"])):
+        root = _write_ndh(write_world(tmp_path / key), [_ndh_item(**{key: value})])
+        assert len(load_dataset("cvdn", "val_seen", root)) == 1
+        with pytest.raises(DataError, match=f"'{value[-1]}' is not in the graph"):
+            load_dataset("cvdn", "val_seen", root, validate=True)
+
+
+@needs_cvdn
+@pytest.mark.parametrize("split,n", [("val_seen", 382), ("val_unseen", 907)])
+def test_cvdn_real_counts(split, n):
+    items = load_dataset("cvdn", split, DATA, validate=True)
+    assert len(items) == n and len({it.instr_id for it in items}) == n
+    raw = json.loads((DATA / "cvdn" / f"NDH_{split}.json").read_text())
+    assert [it.path for it in items] == [tuple(r["planner_path"]) for r in raw]
+    assert all(it.instruction.startswith(f"target: {r['target']}.") for it, r in zip(items, raw))

@@ -121,3 +121,31 @@ def test_cli_stats_errors(tmp_path, capsys):
     assert "not valid JSON" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["stats", "r4r"])
+
+
+def test_stats_cvdn_by_hand(tmp_path):
+    """NDH has no annotated distances: lengths from the graph, for the planner path and the player path."""
+    root = write_world(tmp_path / "w")
+    (root / "cvdn").mkdir()
+    item = {"scan": "tiny", "game_idx": 1, "inst_idx": 0, "target": "mug", "start_pano": {"pano": "a", "heading": 0.0},
+            "planner_path": ["a", "b"], "player_path": ["a", "b", "c", "b"], "end_panos": ["c"],
+            "dialog_history": [{"role": "navigator", "message": "where?"}, {"role": "oracle", "message": "ahead"}]}
+    (root / "cvdn" / "NDH_val_unseen.json").write_text(json.dumps([item]))
+    stats = dataset_stats("cvdn", "val_unseen", root)
+    assert stats["path_length_m"] == 2.0 and stats["panoramas_per_path"] == 2 and stats["dialog_turns_per_item"] == 2
+    player = stats["player_path"]
+    assert player["path_length_m"] == 6.0 and player["panoramas_per_path"] == 4 and player["unique_panoramas"] == 3
+    # a, b, c, b: navigable views 1, 2, 1, 2
+    assert player["navigable_views_per_panorama"] == pytest.approx(6 / 4)
+
+
+@pytest.mark.skipif(not (DATA / "cvdn").is_dir(), reason=f"no CVDN data at {DATA}")
+def test_cli_stats_cvdn_has_r2rs_keys(capsys):
+    assert main(["stats", "cvdn", "--split", "val_unseen", "--data-dir", str(DATA), "--json"]) == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert main(["stats", "r2r", "--split", "val_unseen", "--data-dir", str(DATA), "--json"]) == 0
+    r2r = json.loads(capsys.readouterr().out)
+    assert set(r2r) <= set(stats) and stats["instructions"] == 907
+    assert set(stats["player_path"]) >= {"path_length_m", "panoramas_per_path", "kept_fraction"}
+    assert stats["player_path"]["panoramas_per_path"] > stats["panoramas_per_path"]  # the navigator wanders
+    _check_sane(stats)

@@ -1,7 +1,7 @@
-"""Instruction datasets: R2R, R2R-Last, R2R-Back and REVERIE, one :class:`NavItem` per instruction.
+"""Instruction datasets: R2R, R2R-Last, R2R-Back, REVERIE and CVDN (NDH), one :class:`NavItem` per instruction.
 
 The loaders read the public annotation files (``DIR/r2r/R2R_<split>.json``,
-``DIR/reverie/REVERIE_<split>.json``) and the embedded world's files, which use the same layout, so every
+``DIR/reverie/REVERIE_<split>.json``, ``DIR/cvdn/NDH_<split>.json``) and the embedded world's files, which use the same layout, so every
 experiment runs the same code on both. ``DIR/connectivity/<scan>_connectivity.json`` must exist for every
 scan an item names.
 
@@ -13,6 +13,13 @@ Derived datasets (following HAMT's definitions):
   counts success only if the agent stops there first and ends within 3 m of the start), ``goal`` is the start.
   HAMT shipped pre-generated files whose exact return sentence we do not have; we keep the original
   instruction and append :data:`RETURN_PHRASE`.
+
+CVDN's NDH task (navigation from dialog history): one item per NDH instance. Its ``path`` is the
+``planner_path`` (the shortest path the oracle saw, a few steps towards the target room), ``goal`` its last
+viewpoint; ``extra`` keeps the ``player_path`` (what the navigator walked), ``end_panos`` (the target room's
+viewpoints: Goal Progress is measured towards the nearest of them), ``target`` (the object the game names),
+``dialog_history`` and ``nav_history``. The instruction text is the target followed by the dialog turns,
+oldest first, each as ``role: message`` (our choice; HAMT/VLN-BERT join the same parts with separator tokens).
 """
 
 from __future__ import annotations
@@ -27,10 +34,13 @@ from typing import Any, Callable
 from .graph import DataError, connectivity_path, load_graph
 
 #: Names accepted by :func:`load_dataset`.
-DATASETS = ("r2r", "r2r_last", "r2r_back", "reverie")
+DATASETS = ("r2r", "r2r_last", "r2r_back", "reverie", "cvdn")
 #: Splits of the public files; the embedded world writes train / val_seen / val_unseen only.
 R2R_SPLITS = ("train", "val_seen", "val_unseen", "test")
 REVERIE_SPLITS = ("val_seen", "val_unseen", "test")
+CVDN_SPLITS = ("train", "val_seen", "val_unseen", "test")
+#: NDH dialog roles, in the order a turn pair comes
+CVDN_ROLES = ("navigator", "oracle")
 #: Appended to every R2R-Back instruction (our choice; see module docstring).
 RETURN_PHRASE = "Then go back to where you started."
 #: Environment variable that overrides the default data directory.
@@ -78,6 +88,8 @@ def annotation_path(name: str, split: str, data_dir: str | Path) -> Path:
     _check_name(name)
     if name == "reverie":
         return Path(data_dir) / "reverie" / f"REVERIE_{split}.json"
+    if name == "cvdn":
+        return Path(data_dir) / "cvdn" / f"NDH_{split}.json"
     return Path(data_dir) / "r2r" / f"R2R_{split}.json"
 
 
@@ -100,7 +112,7 @@ def _read_json_list(path: Path) -> list:
 
 def _item_label(i: int, raw: Any) -> str:
     if isinstance(raw, dict):
-        for key in ("id", "path_id"):
+        for key in ("id", "path_id", "inst_idx"):
             if raw.get(key) is not None:
                 return f"item #{i} ({key} {raw[key]})"
     return f"item #{i}"
@@ -160,9 +172,46 @@ def _parse_reverie(raw: dict, split: str) -> list[NavItem]:
     ]
 
 
-def _viewpoint_list(value: Any) -> tuple[str, ...]:
+def dialog_text(target: str, turns: list[dict]) -> str:
+    """The NDH instruction text: the target, then every dialog turn oldest first as ``role: message``."""
+    parts = [f"target: {target}."] if target else []
+    parts += [f"{t['role']}: {str(t['message']).strip()}" for t in turns]
+    return " ".join(parts)
+
+
+def _parse_cvdn(raw: dict, split: str) -> list[NavItem]:
+    planner = _viewpoint_list(raw["planner_path"], "planner_path")
+    player = _viewpoint_list(raw["player_path"], "player_path") if raw.get("player_path") else ()
+    end_panos = _viewpoint_list(raw["end_panos"], "end_panos")
+    start = raw["start_pano"]
+    if not isinstance(start, dict) or not isinstance(start.get("pano"), str):
+        raise ValueError("'start_pano' must be an object with a 'pano' viewpoint id")
+    if planner[0] != start["pano"]:
+        raise ValueError(f"'planner_path' starts at {planner[0]!r}, not at start_pano {start['pano']!r}")
+    turns = raw["dialog_history"]
+    if not isinstance(turns, list) or not all(
+            isinstance(t, dict) and t.get("role") in CVDN_ROLES and isinstance(t.get("message"), str) for t in turns):
+        raise ValueError(f"'dialog_history' must be a list of {{'role': {'/'.join(CVDN_ROLES)}, 'message': str}}")
+    target = raw["target"]
+    if not isinstance(target, str):
+        raise TypeError(f"'target' must be a string, got {type(target).__name__}")
+    game, inst = int(raw["game_idx"]), int(raw["inst_idx"])
+    extra = {"player_path": player, "end_panos": end_panos, "target": target, "dialog_history": list(turns),
+             "nav_history": tuple(raw.get("nav_history") or ()), "game_idx": game}
+    return [NavItem(instr_id=f"{game}_{inst}", scan=str(raw["scan"]), path_id=f"{game}_{inst}", path=planner,
+                    heading=float(start.get("heading", 0.0)), instruction=dialog_text(target, turns), distance=None,
+                    instr_index=inst, dataset="cvdn", split=split, goal=planner[-1], extra=extra)]
+
+
+def item_viewpoints(item: NavItem) -> tuple[str, ...]:
+    """Every viewpoint an item names (the path; CVDN also the player path and the target room's viewpoints):
+    what ``load_dataset(validate=True)`` checks against the scan's graph."""
+    return item.path + tuple(item.extra.get("player_path", ())) + tuple(item.extra.get("end_panos", ()))
+
+
+def _viewpoint_list(value: Any, key: str = "path") -> tuple[str, ...]:
     if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
-        raise ValueError("'path' must be a non-empty list of viewpoint ids")
+        raise ValueError(f"'{key}' must be a non-empty list of viewpoint ids")
     return tuple(value)
 
 
@@ -209,7 +258,8 @@ def to_back(item: NavItem) -> NavItem:
     )
 
 
-_PARSERS: dict[str, Callable[[dict, str], list[NavItem]]] = {"r2r": _parse_r2r, "reverie": _parse_reverie}
+_PARSERS: dict[str, Callable[[dict, str], list[NavItem]]] = {"r2r": _parse_r2r, "reverie": _parse_reverie,
+                                                              "cvdn": _parse_cvdn}
 _DERIVE: dict[str, Callable[[NavItem], NavItem]] = {"r2r_last": to_last, "r2r_back": to_back}
 
 
@@ -230,7 +280,7 @@ def load_dataset(
     raw_items = _read_json_list(src)
     if name == "r2r_back" and split == "test":
         raise DataError(f"{src}: r2r_back needs ground-truth goals, which split 'test' does not have")
-    parse = _PARSERS["reverie" if name == "reverie" else "r2r"]
+    parse = _PARSERS[name if name in _PARSERS else "r2r"]
     derive = _DERIVE.get(name)
     conn_dir = data_dir / "connectivity"
     known_scans: dict[str, bool] = {}
@@ -250,7 +300,7 @@ def load_dataset(
             raise DataError(f"{src}: {label}: unknown scan {scan!r} (no {connectivity_path(conn_dir, scan)})")
         if validate:
             graph = load_graph(conn_dir, scan)
-            missing = [vp for vp in parsed[0].path if vp not in graph]
+            missing = [vp for it in parsed for vp in item_viewpoints(it) if vp not in graph]
             if missing:
                 raise DataError(f"{src}: {label}: viewpoint {missing[0]!r} is not in the graph of scan {scan!r}")
         if derive is not None:
@@ -262,4 +312,4 @@ def load_dataset(
 def splits_for(name: str) -> tuple[str, ...]:
     """Public splits of a dataset (the embedded world has train / val_seen / val_unseen of R2R)."""
     _check_name(name)
-    return REVERIE_SPLITS if name == "reverie" else R2R_SPLITS
+    return {"reverie": REVERIE_SPLITS, "cvdn": CVDN_SPLITS}.get(name, R2R_SPLITS)

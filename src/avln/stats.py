@@ -77,7 +77,9 @@ def dataset_stats(
     conn_dir = data_dir / "connectivity"
     graphs = {scan: load_graph(conn_dir, scan) for scan in sorted({it.scan for it in paths})}
     visits = [(it.scan, vp) for it in paths for vp in it.path]
-    lengths = [it.distance for it in paths if it.distance is not None]
+    # annotated lengths where the file has them (R2R, REVERIE); graph lengths otherwise (CVDN's NDH has none)
+    lengths = [it.distance if it.distance is not None else graphs[it.scan].path_length(it.path)
+               for it in paths if it.distance is not None or len(it.path) > 1]
     out = {
         "dataset": name,
         "split": split,
@@ -91,6 +93,17 @@ def dataset_stats(
         "unique_panoramas": len(set(visits)),
     }
     out.update(panorama_stats(graphs, visits, ks))
+    if name == "cvdn":  # NDH: the planner path above; what the navigator walked, and the dialog, here
+        players = [it for it in paths if it.extra.get("player_path")]
+        walked = [(it.scan, vp) for it in players for vp in it.extra["player_path"]]
+        out["dialog_turns_per_item"] = float(np.mean([len(it.extra["dialog_history"]) for it in items]))
+        out["player_path"] = {
+            "paths": len(players),
+            "path_length_m": _mean([graphs[it.scan].path_length(it.extra["player_path"]) for it in players]),
+            "panoramas_per_path": _mean([len(it.extra["player_path"]) for it in players]),
+            "unique_panoramas": len(set(walked)),
+            **panorama_stats(graphs, walked, ks),
+        }
     return out
 
 
@@ -111,10 +124,25 @@ def format_stats(stats: dict) -> str:
     for label, value in rows:
         shown = "-" if value is None else (f"{value:.3f}" if isinstance(value, float) else str(value))
         lines.append(f"  {label:<30}{shown:>10}")
-    kept = stats["kept_fraction"]
+    if "dialog_turns_per_item" in stats:
+        lines.append(f"  {'dialog turns per item':<30}{stats['dialog_turns_per_item']:>10.3f}")
+    lines += _kept_lines(stats["kept_fraction"])
+    player = stats.get("player_path")
+    if player:
+        lines.append("  player path (what the navigator walked)")
+        for label, key in (("paths", "paths"), ("path length (m)", "path_length_m"),
+                           ("panoramas per path", "panoramas_per_path"), ("unique panoramas", "unique_panoramas"),
+                           ("navigable views per panorama", "navigable_views_per_panorama")):
+            value = player[key]
+            shown = f"{value:.3f}" if isinstance(value, float) else str(value)
+            lines.append(f"  {label:<30}{shown:>10}")
+        lines += _kept_lines(player["kept_fraction"])
+    return "\n".join(lines)
+
+
+def _kept_lines(kept: dict) -> list[str]:
     ks = list(next(iter(kept.values())).keys())
-    lines.append("  k-extension kept fraction of 36 views")
-    lines.append("  " + f"{'k':<10}" + "".join(f"{k:>8}" for k in ks))
+    lines = ["  k-extension kept fraction of 36 views", "  " + f"{'k':<10}" + "".join(f"{k:>8}" for k in ks)]
     for mode, by_k in kept.items():
         lines.append("  " + f"{mode:<10}" + "".join(f"{by_k[k]:>8.3f}" for k in ks))
-    return "\n".join(lines)
+    return lines
