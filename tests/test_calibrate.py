@@ -108,8 +108,21 @@ def test_search_never_picks_over_budget_and_picks_the_cheapest_it_measured():
         grid = Runs(runs.measure, budget)
         grid_search(grid, K_VALUES, A_VALUES, LSH_VALUES)
         best = grid.cheapest(list(grid.records))
-        assert len(grid.records) == 150 and best == _brute_force(sr, budget)
+        assert len(grid.records) == len(K_VALUES) * len(A_VALUES) * len(LSH_VALUES) and best == _brute_force(sr, budget)
         assert _gmacs(best) <= _gmacs(chosen)
+
+
+def test_the_search_starts_at_k_0_navigable_only():
+    """k = 0 (navigable views only, the NAP-style peer) is in the default space and is chosen where it is
+    within budget: on R2R-style graphs it can be the cheapest setting there is."""
+    assert K_VALUES[0] == 0
+    budget = Budget(BASE_SR, 0.05)
+    def sr(s: Setting) -> float:
+        return BASE_SR - 8 * (s.aggressiveness > 0.01) - 8 * (s.lsh_threshold == 0.8)
+
+    runs = Runs(lambda s: {"SR": sr(s), "GMACs": _gmacs(s)}, budget)
+    end = coordinate_descent(runs, K_VALUES, A_VALUES, LSH_VALUES)
+    assert end is not None and end.k == 0 and end == _brute_force(sr, budget)
 
 
 def test_nothing_within_budget():
@@ -355,7 +368,7 @@ def test_cli_bad_arguments(world, checkpoint, tmp_path, capsys):
     common = ["calibrate", "--world", str(world), "--checkpoint", str(checkpoint)]
     for extra, words in ((["--max-sr-drop", "5"], "fraction"), (["--max-sr-drop", "-0.1"], "fraction"),
                          (["--max-sr-drop", "0.05", "--limit", "0"], "limit"),
-                         (["--max-sr-drop", "0.05", "--k-values", "0,2"], "k values"),
+                         (["--max-sr-drop", "0.05", "--k-values=-1,2"], "k values"),
                          (["--max-sr-drop", "0.05", "--lsh-values", "off,1.5"], "LSH thresholds"),
                          (["--max-sr-drop", "0.05", "--a-values", "-0.01"], "A values")):
         assert main(common + extra) == 2

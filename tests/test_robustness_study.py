@@ -260,7 +260,7 @@ def test_cli_bad_arguments(world, checkpoint, tmp_path, capsys):
 
     common = ["robustness", "--world", str(world), "--out", str(tmp_path / "x"), "--checkpoint", str(checkpoint)]
     for extra, words in ((["--severity", "6"], "severity"), (["--limit", "0"], "limit"),
-                         (["--denoise", "gauss"], "denoiser"), (["--k", "0"], "--k"),
+                         (["--denoise", "gauss"], "denoiser"), (["--k=-1"], "--k"),
                          (["--lsh-threshold", "1.5"], "--lsh-threshold"), (["--lsh-cache", "grey"], "LSH cache")):
         assert main(common + extra) == 2
         assert words in capsys.readouterr().err

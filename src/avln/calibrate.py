@@ -41,7 +41,9 @@ from .evaluation import EvalConfig, Evaluator, MethodParams
 from .graph import DataError, MissingDataError
 from .plots import SRComputePlot, pareto_front, plot_sr_vs_compute
 
-K_VALUES = (1, 2, 3, 4, 5, 6)
+#: k = 0 is navigable-only encoding (the peer that NAP's pre-filter is): the search starts there, since on
+#: R2R-style graphs it can be the cheapest setting within budget
+K_VALUES = (0, 1, 2, 3, 4, 5, 6)
 A_VALUES = (0.0, 0.007, 0.009, 0.015, 0.022)
 LSH_VALUES: tuple[float | None, ...] = (None, 0.8, 0.85, 0.9, 0.95)
 SEARCHES = ("descent", "grid")
@@ -155,8 +157,8 @@ class CalibrationConfig:
             raise DataError(f"limit must be a positive number of instructions, got {self.limit}")
         if self.search not in SEARCHES:
             raise DataError(f"unknown search {self.search!r}; valid: {', '.join(SEARCHES)}")
-        if not self.k_values or any(k < 1 for k in self.k_values):
-            raise DataError(f"k values must be >= 1, got {self.k_values}")
+        if not self.k_values or any(k < 0 for k in self.k_values):
+            raise DataError(f"k values must be >= 0 (0: navigable views only), got {self.k_values}")
         if not self.a_values or any(a < 0 for a in self.a_values):
             raise DataError(f"A values must be >= 0, got {self.a_values}")
         if not self.lsh_values or any(t is not None and not 0 < t <= 1 for t in self.lsh_values):

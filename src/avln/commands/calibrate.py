@@ -12,7 +12,7 @@ import sys
 from ..cli_common import DEFAULT_WORLD, add_agent_arguments, resolve_agent
 #: the search space of :mod:`avln.calibrate` as argparse defaults (parsed by the types below; kept here so
 #: registering the command imports nothing heavy; tests check they match the module's constants)
-DEFAULT_K = "1..6"
+DEFAULT_K = "0..6"
 DEFAULT_A = "0,0.007,0.009,0.015,0.022"
 DEFAULT_LSH = "off,0.8,0.85,0.9,0.95"
 SEARCHES = ("descent", "grid")

@@ -42,8 +42,8 @@ def study_config(args: argparse.Namespace):
 
     overrides = {k: v for k, v in (("k", args.k), ("aggressiveness", args.aggressiveness),
                                    ("lsh_threshold", args.lsh_threshold)) if v is not None}
-    if overrides.get("k", 1) < 1:
-        raise DataError(f"--k must be >= 1, got {args.k}")
+    if overrides.get("k", 0) < 0:
+        raise DataError(f"--k must be >= 0 (0: navigable views only), got {args.k}")
     if not 0.0 <= overrides.get("lsh_threshold", 0.5) <= 1.0:
         raise DataError(f"--lsh-threshold must be in [0, 1], got {args.lsh_threshold}")
     if overrides.get("aggressiveness", 0.0) < 0:
