@@ -23,7 +23,13 @@ CONVENTIONS: tuple[Convention, ...] = ("paper", "full")
 
 @dataclass(frozen=True)
 class ViTCost:
-    """MACs of the pieces of a ViT forward pass (one image)."""
+    """MACs of the pieces of a ViT forward pass (one image).
+
+    ``schedule``: with token merging (:mod:`avln.mechanisms.tome`), the tokens entering each block and then
+    the tokens leaving the last one (``depth + 1`` values); empty: ``tokens`` in every block. The per-block
+    fields below are those of a block on ``tokens`` tokens; :meth:`block_macs` prices block ``i`` on its
+    own token count.
+    """
 
     patch_embed: int
     block_linear: int  # qkv + proj + fc1 + fc2
@@ -34,20 +40,55 @@ class ViTCost:
     depth: int
     tokens: int
     dim: int
+    hidden: int = 0  # MLP width (0: 4 x dim)
+    heads: int = 1
+    schedule: tuple[int, ...] = ()
 
     @classmethod
-    def from_config(cls, cfg) -> "ViTCost":
+    def from_config(cls, cfg, tome_r: int = 0) -> "ViTCost":
+        """Cost of a ViT of config ``cfg`` (``num_tokens``, ``embed_dim``, ``mlp_ratio``, ...); ``tome_r`` > 0:
+        with ``tome_r`` tokens merged per block (:func:`avln.mechanisms.tome.token_schedule`)."""
+        from .mechanisms.tome import token_schedule
+
         t, d, hidden = cfg.num_tokens, cfg.embed_dim, int(cfg.embed_dim * cfg.mlp_ratio)
         patch = cfg.num_patches * d * cfg.in_chans * cfg.patch_size**2
         linear = t * d * 3 * d + t * d * d + 2 * t * d * hidden
+        schedule = token_schedule(t, cfg.depth, tome_r) if tome_r > 0 else ()
         return cls(
             patch_embed=patch, block_linear=linear, block_norm=2 * 2 * t * d, block_attention=2 * t * t * d,
-            final_norm=2 * t * d, head=d * cfg.num_classes, depth=cfg.depth, tokens=t, dim=d,
+            final_norm=2 * t * d, head=d * cfg.num_classes, depth=cfg.depth, tokens=t, dim=d, hidden=hidden,
+            heads=int(getattr(cfg, "num_heads", 1)), schedule=schedule,
         )
 
-    def block(self, convention: Convention) -> int:
+    @property
+    def merging(self) -> bool:
+        return bool(self.schedule)
+
+    def _parts(self, index: int) -> tuple[int, int, int, int]:
+        """(linear, norm, attention, matching) MACs of block ``index`` (0-based) on its own token count.
+        With merging, attention (qkv, q k^T, attn v, proj) and norm1 see the block's input tokens, the MLP and
+        norm2 the merged ones; matching is the similarity product of A and B keys (head-averaged, so
+        D / heads wide) of the ToMe step: part of the block in both conventions (an adaptive overhead)."""
+        if not self.schedule:
+            return self.block_linear, self.block_norm, self.block_attention, 0
+        from .mechanisms.tome import set_sizes
+
+        t, after = self.schedule[index], self.schedule[index + 1]
+        d, hidden = self.dim, self.hidden or 4 * self.dim
+        linear = t * 4 * d * d + after * 2 * d * hidden
+        a, b = set_sizes(t)
+        matching = a * b * (d // self.heads) if after < t else 0
+        return linear, 2 * t * d + 2 * after * d, 2 * t * t * d, matching
+
+    def block_macs(self, index: int, convention: Convention = "paper") -> int:
+        """MACs of block ``index`` (0-based) in a convention."""
         _check(convention)
-        return self.block_linear + self.block_norm + (self.block_attention if convention == "full" else 0)
+        linear, norm, attention, matching = self._parts(index)
+        return linear + norm + matching + (attention if convention == "full" else 0)
+
+    def block(self, convention: Convention) -> int:
+        """MACs of one block on ``tokens`` tokens (the first block, with merging)."""
+        return self.block_macs(0, convention)
 
     def view_macs(self, layers: int, convention: Convention = "paper", with_head: bool = False) -> int:
         """MACs of one view that ran ``layers`` blocks (0 = not encoded at all)."""
@@ -55,7 +96,13 @@ class ViTCost:
             return 0
         if layers > self.depth:
             raise ValueError(f"{layers} layers > depth {self.depth}")
-        return self.patch_embed + layers * self.block(convention) + self.final_norm + (self.head if with_head else 0)
+        if not self.schedule:
+            blocks = layers * self.block(convention)
+            final = self.final_norm
+        else:
+            blocks = sum(self.block_macs(i, convention) for i in range(layers))
+            final = 2 * self.schedule[layers] * self.dim  # the final norm over the tokens left
+        return self.patch_embed + blocks + final + (self.head if with_head else 0)
 
     def full_view_macs(self, convention: Convention = "paper", with_head: bool = False) -> int:
         return self.view_macs(self.depth, convention, with_head)
@@ -65,19 +112,31 @@ class ViTCost:
         return self.patch_embed + self.block("full")
 
     def exit_check_macs(self) -> int:
-        """One MuE cosine similarity over the flattened hidden state (dot product and two norms)."""
-        return 3 * self.tokens * self.dim
+        """One MuE cosine similarity (dot product and two norms): over the flattened hidden state, or with
+        merging over the CLS token only (:mod:`avln.models.tome_patch` says why)."""
+        return 3 * self.dim if self.schedule else 3 * self.tokens * self.dim
 
     def flop_counter_flops(self, layers: int) -> int:
         """What ``torch.utils.flop_counter`` reports for ``layers`` blocks (no norms; 2 FLOPs per MAC)."""
         if layers <= 0:
             return 0
-        return 2 * (self.patch_embed + layers * (self.block_linear + self.block_attention))
+        blocks = 0
+        for i in range(layers):
+            linear, _, attention, matching = self._parts(i)
+            blocks += linear + attention + matching
+        return 2 * (self.patch_embed + blocks)
 
 
 def _check(convention: str) -> None:
     if convention not in CONVENTIONS:
         raise ValueError(f"unknown compute convention {convention!r}; use one of {CONVENTIONS}")
+
+
+def scaled_tome_r(r: int, from_tokens: int, to_tokens: int) -> int:
+    """ToMe's r for a ViT of ``to_tokens`` tokens that merges the same fraction of patches per block as ``r``
+    does at ``from_tokens`` (both counts include CLS): how B/16-equivalent compute prices a merging ViT-Tiny
+    (r = 4 on 49 patches -> r = 16 on 196)."""
+    return int(round(r * (to_tokens - 1) / max(from_tokens - 1, 1))) if r > 0 else 0
 
 
 def cost_model(backbone) -> ViTCost:

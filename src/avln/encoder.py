@@ -28,6 +28,7 @@ from .geometry import NUM_VIEWS, view_mask
 from .mechanisms.early_exit import ExitConfig, exit_mask, view_thresholds
 from .mechanisms.kext import KExtConfig, view_rank
 from .mechanisms.lsh import MODEL_METRICS, LSHCache, LSHConfig
+from .mechanisms.tome import ToMeConfig
 from .interfaces import Backbone, EarlyExitBackbone, ProbingBackbone
 from .models.vit import preprocess as default_preprocess
 
@@ -44,6 +45,10 @@ class AdaptiveConfig:
     kext: KExtConfig | None = None
     exit: ExitConfig | None = None
     lsh: LSHConfig | None = None
+    #: token merging inside the backbone (ToMe; :mod:`avln.models.tome_patch`): the encoder runs a merging
+    #: view of the backbone that shares its weights. Its features are not the unmerged net's, so a feature
+    #: bank (per-layer states of the plain backbone) cannot replay it.
+    tome: ToMeConfig | None = None
     #: run encoded views as one budgeted batch (False: one view at a time, the slow reference)
     batched: bool = True
     #: autocast dtype for the backbone on CPU (``torch.bfloat16``) or None for fp32
@@ -54,7 +59,8 @@ class AdaptiveConfig:
 
     @property
     def name(self) -> str:
-        parts = [n for n, c in (("kext", self.kext), ("exit", self.exit), ("lsh", self.lsh)) if c is not None]
+        parts = [n for n, c in (("kext", self.kext), ("exit", self.exit), ("lsh", self.lsh), ("tome", self.tome))
+                 if c is not None]
         return "+".join(parts) or "base"
 
 
@@ -99,6 +105,13 @@ class AdaptivePanoramaEncoder:
         if not isinstance(backbone, Backbone):
             raise TypeError(f"{type(backbone).__name__} is not a backbone: it needs depth, embed_dim and "
                             "forward_features(x) -> (N, D)")
+        if config.tome is not None and config.tome.r > 0:
+            from .models.tome_patch import with_tome
+
+            if config.lsh is not None and config.lsh.metric in MODEL_METRICS:
+                raise ValueError(f"lsh metric {config.lsh.metric!r} probes the unmerged first block; with token "
+                                 "merging use an image metric (ncc, cosine, ssim)")
+            backbone = with_tome(backbone, config.tome.r)  # ValueError for a backbone that is not a ViT
         self.backbone = backbone.eval()
         self.config = config
         self.preprocess = preprocess or default_preprocess
@@ -163,6 +176,8 @@ class AdaptivePanoramaEncoder:
             from .graph import DataError  # what a panorama source delivered
 
             raise DataError(f"expected a panorama of uint8 images (36, H, W, 3), got {got}")
+        if bank is not None and self.config.tome is not None and self.config.tome.r > 0:
+            raise ValueError("a feature bank holds the unmerged backbone's states: token merging runs online")
         keep, nav, thresholds = self.plan(navigable)
         cache = cache if cache is not None else self.cache
         dim = self.backbone.embed_dim

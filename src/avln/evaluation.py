@@ -3,9 +3,10 @@ in navigation quality and saves in compute.
 
 Data flows one way: dataset item -> environment (graph) -> panorama images (store, optionally corrupted)
 -> adaptive encoder -> agent -> metrics. Methods are named by the mechanisms they switch on:
-``base``, ``mue`` (plain MuE, one threshold), ``kext``, ``thresholds`` (rank-dependent exit), ``lsh``, any
-``+``-combination of them, and ``all`` (= kext+thresholds+lsh). Batch size 1; step limits come from the
-task (15 for R2R, as HAMT).
+``base``, ``mue`` (plain MuE, one threshold), ``kext``, ``thresholds`` (rank-dependent exit), ``lsh``,
+``tome`` (token merging inside the ViT), the two peers ``nav-only`` (k-extension at k = 0) and ``random-k``
+(k-extension's view count, drawn at random), any ``+``-combination of them, and ``all``
+(= kext+thresholds+lsh). Batch size 1; step limits come from the task (15 for R2R, as HAMT).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from .graph import DataError
 from .mechanisms.early_exit import ExitConfig
 from .mechanisms.kext import KExtConfig
 from .mechanisms.lsh import DEFAULT_PRESET, LSHConfig
+from .mechanisms.tome import ToMeConfig
 from .metrics import PERCENT_METRICS, aggregate
 from .models.vit import VIT_B16_CONFIG
 from .tasks import task_for
@@ -37,7 +39,18 @@ from .tasks import task_for
 if TYPE_CHECKING:
     from .plots import SRComputePlot
 
-MECHANISMS = ("kext", "thresholds", "lsh", "mue")
+MECHANISMS = ("kext", "thresholds", "lsh", "mue", "tome", "nav-only", "random-k")
+#: the view selections: which views are encoded at all. At most one per method: ``nav-only`` is
+#: k-extension at k = 0 (only navigable views; the pre-filter of NAP, "Walk and Read Less", 2025) and
+#: ``random-k`` keeps as many views as k-extension at k, at random among the non-navigable ones (the
+#: ``random`` k-extension mode, seeded): exact equivalents of ``kext`` with those settings (tested), as
+#: methods of their own so that reports and sweeps name them
+VIEW_SELECTIONS = ("kext", "nav-only", "random-k")
+#: combinations refused because they would be another method under a new name: nav-only keeps navigable
+#: views only, and the rank exits and the cache never touch a navigable view (they run in full, fresh)
+NO_OP_COMBINATIONS = {"thresholds": "the rank thresholds exit non-navigable views only (navigable views run "
+                                    "in full)",
+                      "lsh": "the cache serves non-navigable views only (navigable views are always fresh)"}
 PAPER_METHODS = ("base", "mue", "kext", "kext+lsh", "kext+thresholds", "all")
 #: every non-empty combination of the three mechanisms, for the ablation table
 COMBINATIONS = ("kext", "thresholds", "lsh", "kext+thresholds", "kext+lsh", "thresholds+lsh", "all")
@@ -57,6 +70,9 @@ class MethodParams:
     lsh_metric: str | None = None
     lsh_bits: int | None = None
     mue_threshold: float = 0.99
+    #: ToMe tokens merged per block (methods with ``tome``); see :class:`avln.mechanisms.tome.ToMeConfig`
+    #: for the default (r = 4 on the reference ViT-Tiny/112's 49 patches = ToMe's r = 16 on ViT-B/16's 196)
+    tome_r: int = ToMeConfig().r
 
 
 def method_mechanisms(name: str) -> set[str]:
@@ -72,12 +88,27 @@ def method_mechanisms(name: str) -> set[str]:
         raise DataError(f"unknown method {name!r}: use base, all or '+'-joined {MECHANISMS}")
     if {"mue", "thresholds"} <= parts:
         raise DataError(f"method {name!r}: 'mue' and 'thresholds' are two exit rules; pick one")
+    selections = sorted(parts & set(VIEW_SELECTIONS))
+    if len(selections) > 1:
+        raise DataError(f"method {name!r}: {' and '.join(selections)} are view selections ('all' includes kext); "
+                        "pick one")
+    if "nav-only" in parts:
+        for mech, why in NO_OP_COMBINATIONS.items():
+            if mech in parts:
+                raise DataError(f"method {name!r} would be nav-only under another name: {why}, and nav-only "
+                                "keeps no other view (use nav-only, nav-only+mue or nav-only+tome)")
     return parts
 
 
 def method_config(name: str, p: MethodParams) -> AdaptiveConfig:
     parts = method_mechanisms(name)
-    kext = KExtConfig(p.k, p.kext_mode) if "kext" in parts else None
+    kext = None
+    if "kext" in parts:
+        kext = KExtConfig(p.k, p.kext_mode)
+    elif "nav-only" in parts:
+        kext = KExtConfig(0, "index")
+    elif "random-k" in parts:
+        kext = KExtConfig(p.k, "random")
     exit_cfg = None
     if "thresholds" in parts:
         exit_cfg = ExitConfig(mode="rank", aggressiveness=p.aggressiveness)
@@ -85,14 +116,15 @@ def method_config(name: str, p: MethodParams) -> AdaptiveConfig:
         exit_cfg = ExitConfig(mode="uniform", threshold=p.mue_threshold)
     lsh = (LSHConfig.preset(p.lsh_cache, bits=p.lsh_bits, threshold=p.lsh_threshold, metric=p.lsh_metric)
            if "lsh" in parts else None)
-    return AdaptiveConfig(kext=kext, exit=exit_cfg, lsh=lsh)
+    tome = ToMeConfig(p.tome_r) if "tome" in parts else None
+    return AdaptiveConfig(kext=kext, exit=exit_cfg, lsh=lsh, tome=tome)
 
 
 def relevant_params(name: str) -> tuple[str, ...]:
     """Which MethodParams fields a method depends on (what a sweep should vary for it)."""
     parts = method_mechanisms(name)
     out = []
-    if "kext" in parts:
+    if parts & {"kext", "random-k"}:
         out.append("k")
     if "thresholds" in parts:
         out.append("aggressiveness")
@@ -100,6 +132,8 @@ def relevant_params(name: str) -> tuple[str, ...]:
         out.append("mue_threshold")
     if "lsh" in parts:
         out += ["lsh_cache", "lsh_threshold", "lsh_metric"]
+    if "tome" in parts:
+        out.append("tome_r")
     return tuple(out)
 
 
@@ -265,14 +299,35 @@ class Evaluator:
         """The adaptive encoder of a method (None when the agent reads precomputed features)."""
         if self.vit is None:
             return None
-        return AdaptivePanoramaEncoder(self.vit, method_config(name, params), self.bundle.preprocess)
+        config = method_config(name, params)
+        try:
+            return AdaptivePanoramaEncoder(self.vit, config, self.bundle.preprocess)
+        except ValueError as exc:
+            if config.tome is None:
+                raise
+            raise DataError(f"method {name!r}: {exc}") from exc  # a backbone token merging cannot run
 
     def observer(self, name: str, params: MethodParams, online: bool):
+        """The method's encoder and observer. Token merging changes the features, so a tome method (r > 0)
+        always runs the real encoder: the bank holds the unmerged backbone's per-layer states. Its
+        B/16-equivalent compute prices ViT-B/16 with r scaled to B/16's patch count
+        (:func:`avln.compute.scaled_tome_r`: the same fraction of tokens merged per block)."""
+        config = method_config(name, params)
+        merging = config.tome is not None and config.tome.r > 0
         encoder = self.encoder(name, params)
         if encoder is None:
-            return None, precomputed_observer(self.bundle.features, method_config(name, params))
-        bank = None if online else self.bank
-        return encoder, EncoderObserver(encoder, self.panorama, bank, self.transform, self.b16)
+            if merging:
+                raise DataError(f"method {name!r} merges tokens inside the backbone; this agent reads "
+                                "precomputed features, so only base and kext apply")
+            return None, precomputed_observer(self.bundle.features, config)
+        bank = None if online or merging else self.bank
+        b16 = self.b16
+        if merging:
+            from .compute import scaled_tome_r
+
+            b16 = ViTCost.from_config(VIT_B16_CONFIG, tome_r=scaled_tome_r(config.tome.r, encoder.cost.tokens,
+                                                                            VIT_B16_CONFIG.num_tokens))
+        return encoder, EncoderObserver(encoder, self.panorama, bank, self.transform, b16)
 
     def evaluate(self, name: str, params: MethodParams, online: bool) -> tuple[dict, list[EpisodeRecord]]:
         torch.manual_seed(self.cfg.seed)

@@ -32,6 +32,8 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
                    help="cache check: ncc (centred cosine), cosine, ssim or vit1 (first-layer ViT activations) "
                         "(default: the design's own: honest ncc, paper cosine of raw RGB; list sweeps)")
     p.add_argument("--mue-threshold", type=floats, default=(0.99,), help="plain MuE threshold (list sweeps)")
+    p.add_argument("--tome-r", type=ints, default=(4,),
+                   help="tokens merged per ViT block by methods with tome (ToMe; default 4; list sweeps: 2,4,8)")
     p.add_argument("--limit", type=int, default=None, help="first N instructions only")
     p.add_argument("--online", action="store_true", help="run the real encoder for every method (no bank)")
     p.add_argument("--timing", action="store_true", help="with the bank: also time each method online")
@@ -90,10 +92,12 @@ def build_config(args: argparse.Namespace):
     for m in strs(args.methods):
         methods += list(COMBINATIONS) if m == "combinations" else [m]
     sweeps = {"k": args.k, "aggressiveness": args.aggressiveness, "lsh_cache": args.lsh_cache,
-              "lsh_threshold": args.lsh_threshold, "lsh_metric": args.lsh_metric, "mue_threshold": args.mue_threshold}
+              "lsh_threshold": args.lsh_threshold, "lsh_metric": args.lsh_metric, "mue_threshold": args.mue_threshold,
+              "tome_r": args.tome_r}
     params = MethodParams(k=args.k[0], kext_mode=args.kext_mode, aggressiveness=args.aggressiveness[0],
                           lsh_cache=args.lsh_cache[0], lsh_threshold=args.lsh_threshold[0],
-                          lsh_metric=args.lsh_metric[0], mue_threshold=args.mue_threshold[0])
+                          lsh_metric=args.lsh_metric[0], mue_threshold=args.mue_threshold[0],
+                          tome_r=args.tome_r[0])
     sweeps = {k: v for k, v in sweeps.items() if len(v) > 1}
     agent, agent_options = resolve_agent(args, [m for m, _ in expand_runs(methods, params, sweeps)])
     return EvalConfig(world_dir=args.world, split=args.split, dataset=args.dataset, methods=tuple(methods),

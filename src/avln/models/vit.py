@@ -140,25 +140,54 @@ class EarlyExitMixin:
         """Final norm applied to the CLS token of a hidden state (N, T, D) -> (N, D)."""
         return self.norm(hidden[:, 0])
 
+    # What flows between blocks is a "state". For the plain ViT it is the (N, T, D) token tensor and these
+    # hooks are the obvious identities; token merging (:mod:`avln.models.tome_patch`) overrides them to carry
+    # each token's size along and to compare CLS tokens when the token count shrinks. The loops below are
+    # written against the hooks once, so exits, budgeted batches and banks behave alike with and without it.
+
+    def _begin(self, h: Tensor):
+        """The state before block 1 from the embedded tokens."""
+        return h
+
+    def _step(self, blk: nn.Module, state):
+        """Run one block on a state."""
+        return blk(state)
+
+    def _tokens(self, state) -> Tensor:
+        """The (N, T, D) token tensor of a state."""
+        return state
+
+    def _rows(self, state, index: Tensor):
+        """The views ``index`` (a boolean mask or indices) of a state: budgeted batches drop exited rows."""
+        return state[index]
+
+    def _exit_similarity(self, new, old) -> Tensor:
+        """MuE's exit measure: cosine of the flattened hidden state after and before a block, (N,)."""
+        return F.cosine_similarity(self._tokens(new).flatten(1), self._tokens(old).flatten(1), dim=1)
+
+    def _pooled(self, state) -> Tensor:
+        """Token mean of a state (N, D): the ``vit1`` cache probe."""
+        return self._tokens(state).mean(1)
+
     def forward_features(self, x: Tensor) -> Tensor:
         """Full-depth features: CLS token after the final norm, (N, D)."""
-        h = self.embed(x)
+        h = self._begin(self.embed(x))
         for blk in self.blocks:
-            h = blk(h)
-        return self.cls_feature(h)
+            h = self._step(blk, h)
+        return self.cls_feature(self._tokens(h))
 
     def forward_layers(self, x: Tensor, with_probe: bool = False) -> tuple[Tensor, ...]:
         """Every exit candidate at once: per-layer CLS features (N, depth, D) and the MuE similarity of
         each block's output to its input (N, depth); with ``with_probe`` also :meth:`first_layer_probe`'s
         vectors (N, D). Used to build feature banks for fast sweeps."""
-        h = self.embed(x)
+        h = self._begin(self.embed(x))
         feats, sims, probe = [], [], None
         for li, blk in enumerate(self.blocks):
-            nh = blk(h)
-            sims.append(F.cosine_similarity(nh.flatten(1), h.flatten(1), dim=1))
-            feats.append(self.cls_feature(nh))
+            nh = self._step(blk, h)
+            sims.append(self._exit_similarity(nh, h))
+            feats.append(self.cls_feature(self._tokens(nh)))
             if li == 0:
-                probe = nh.mean(1)
+                probe = self._pooled(nh)
             h = nh
         out = (torch.stack(feats, 1), torch.stack(sims, 1))
         return (*out, probe) if with_probe else out
@@ -166,13 +195,13 @@ class EarlyExitMixin:
     def first_layer_probe(self, x: Tensor) -> Tensor:
         """Token-mean of the first block's output (N, D): the LSH cache's "first-layer ViT activation"
         similarity compares these (cheap: patch embedding + one block)."""
-        return self.first_layer_states(x)[1].mean(1)
+        return self._pooled(self.first_layer_states(x)[1])
 
     def first_layer_states(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """(embedded tokens, block-1 output) of ``x``: a probe whose view then misses the cache hands
         them to :meth:`forward_early_exit` so that block 1 runs once."""
-        h0 = self.embed(x)
-        return h0, self.blocks[0](h0)
+        h0 = self._begin(self.embed(x))
+        return h0, self._step(self.blocks[0], h0)
 
     def forward_early_exit(self, x: Tensor, thresholds: Tensor, min_layers: int = 1,
                            start: tuple[Tensor, Tensor] | None = None) -> ExitResult:
@@ -191,7 +220,7 @@ class EarlyExitMixin:
         features = x.new_zeros(n, self.embed_dim)
         exit_layer = torch.full((n,), self.depth, dtype=torch.int64)
         block_rows: list[int] = []
-        h = self.embed(x) if start is None else start[0]
+        h = self._begin(self.embed(x)) if start is None else start[0]
         active = torch.arange(n)
         thr = thresholds.clone()
         never = bool((thr >= 1.0).all())
@@ -199,21 +228,21 @@ class EarlyExitMixin:
             if active.numel() == 0:
                 break
             block_rows.append(int(active.numel()))
-            nh = start[1] if li == 1 and start is not None else blk(h)
+            nh = start[1] if li == 1 and start is not None else self._step(blk, h)
             if never or not exit_allowed(li, min_layers, self.depth):
                 h = nh
                 continue
-            sim = F.cosine_similarity(nh.flatten(1), h.flatten(1), dim=1)
+            sim = self._exit_similarity(nh, h)
             done = exit_mask(sim, thr, li, min_layers, self.depth)
             if bool(done.any()):
                 idx = active[done]
-                features[idx] = self.cls_feature(nh[done])
+                features[idx] = self.cls_feature(self._tokens(self._rows(nh, done)))
                 exit_layer[idx] = li
                 keep = ~done
-                nh, active, thr = nh[keep], active[keep], thr[keep]
+                nh, active, thr = self._rows(nh, keep), active[keep], thr[keep]
             h = nh
         if active.numel():
-            features[active] = self.cls_feature(h)
+            features[active] = self.cls_feature(self._tokens(h))
         return ExitResult(features, exit_layer, block_rows)
 
 
