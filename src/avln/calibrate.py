@@ -266,8 +266,10 @@ def _stderr(msg: str) -> None:
 
 
 def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str], None] = _stderr,
-              evaluator: Evaluator | None = None) -> dict:
-    """Measure base, search, and return the report dict (``chosen`` is None when nothing fits)."""
+              evaluator: Evaluator | None = None, group=None) -> dict:
+    """Measure base, search, and return the report dict (``chosen`` is None when nothing fits). ``group``
+    (:mod:`avln.distributed`): every rank runs this together; each run's episodes are sharded and gathered
+    by the Evaluator, so every rank sees every record and takes the same search steps."""
     if not Path(cfg.world_dir).is_dir():
         raise MissingDataError(
             f"world {cfg.world_dir} not found: build it with `avln world build --out {cfg.world_dir}`")
@@ -277,7 +279,7 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
                                            checkpoint=cfg.checkpoint, seed=cfg.seed, agent=cfg.agent,
                                            agent_options=dict(cfg.agent_options), source=cfg.source,
                                            source_options=dict(cfg.source_options)),
-                                progress=progress)
+                                progress=progress, group=group)
     if ev.bank is None and ev.vit is None:  # an agent fed from precomputed features: only k can be searched
         if any(a != 0 for a in cfg.a_values) or any(t is not None for t in cfg.lsh_values):
             raise DataError("this agent reads precomputed features: only k can be calibrated (use --a-values 0 "
@@ -434,10 +436,14 @@ def plot_calibration(report: dict, out_png: str | Path | None = None) -> SRCompu
 
 
 def write_calibration(report: dict, out_json: str | Path) -> dict[str, Path]:
-    """JSON + markdown table + GMACs-vs-SR plot beside it."""
+    """JSON + markdown table + GMACs-vs-SR plot beside it, each written atomically (``avln.atomic``)."""
+    from .atomic import atomic_path, atomic_write_text
+
     out_json = Path(out_json)
     out_json.parent.mkdir(parents=True, exist_ok=True)
-    out_json.write_text(json.dumps(report, indent=2, default=str))
-    md = out_json.with_suffix(".md")
-    md.write_text(markdown(report))
-    return {"json": out_json, "markdown": md, "plot": plot(report, out_json.with_suffix(".png"))}
+    md = atomic_write_text(out_json.with_suffix(".md"), markdown(report))
+    png = out_json.with_suffix(".png")
+    with atomic_path(png) as tmp:
+        plot(report, tmp)
+    atomic_write_text(out_json, json.dumps(report, indent=2, default=str))
+    return {"json": out_json, "markdown": md, "plot": png}

@@ -194,13 +194,17 @@ HIT_PROVENANCE = ("same_view_revisit", "same_direction_adjacent", "other")
 
 
 class Observer(Protocol):
-    """Makes an episode's (36, D) features at its current viewpoint."""
+    """Makes an episode's (36, D) features at its current viewpoint.
+
+    ``end`` may return the episode's cache statistics (a dict of counts, see
+    :meth:`EncoderObserver.end`); they go into the record, so a run's totals can be summed from its records
+    (records of a resumed run or of other ranks included) rather than read off one observer."""
 
     def begin(self, ep: EpisodeState) -> None: ...
 
     def observe(self, ep: EpisodeState) -> tuple[np.ndarray, StepCost]: ...
 
-    def end(self, ep: EpisodeState) -> None: ...
+    def end(self, ep: EpisodeState) -> dict[str, int] | None: ...
 
 
 class FeatureObserver:
@@ -245,10 +249,12 @@ class EncoderObserver:
         self._caches[ep.start.episode_id] = self.encoder.new_cache()
         self._seen[ep.start.episode_id] = {}
 
-    def end(self, ep: EpisodeState) -> None:
+    def end(self, ep: EpisodeState) -> dict[str, int] | None:
+        """Close the episode's cache; returns its statistics (None without a cache)."""
         cache = self._caches.pop(ep.start.episode_id, None)
         self._seen.pop(ep.start.episode_id, None)
         self.encoder.absorb_stats(cache)
+        return None if cache is None else cache_stats(cache.stats)
 
     def observe(self, ep: EpisodeState) -> tuple[np.ndarray, StepCost]:
         from .encoder import ViewStatus
@@ -296,6 +302,25 @@ class EncoderObserver:
         return fidelity, tuple(provenance)
 
 
+#: the LSH cache's per-episode counters an :class:`EpisodeRecord` keeps (``peak_bytes`` is a maximum, the
+#: rest add up over episodes)
+CACHE_COUNTERS = ("lookups", "hits", "inserts", "evictions", "hash_macs", "compare_macs", "peak_bytes")
+
+
+def cache_stats(stats) -> dict[str, int]:
+    """An ``avln.mechanisms.lsh.CacheStats`` as the plain dict a record keeps."""
+    return {name: int(getattr(stats, name)) for name in CACHE_COUNTERS}
+
+
+def total_cache_stats(per_episode: Iterable[dict[str, int]]) -> dict[str, int]:
+    """Episodes' cache counters summed (``peak_bytes``: their maximum), as the encoder's run totals are."""
+    total = {name: 0 for name in CACHE_COUNTERS}
+    for st in per_episode:
+        for name in CACHE_COUNTERS:
+            total[name] = max(total[name], st[name]) if name == "peak_bytes" else total[name] + st[name]
+    return total
+
+
 # ------------------------------------------------------------------ records and the loop
 
 
@@ -328,10 +353,42 @@ class EpisodeRecord:
     #: the served entry was seen (:data:`HIT_PROVENANCE`); empty when not measured
     hit_fidelity: list[float] = field(default_factory=list)
     hit_provenance: list[str] = field(default_factory=list)
+    #: the viewpoint of each observed panorama (one per decision; a Jump's intermediate nodes are walked,
+    #: not observed): which features the episode read
+    viewpoints: list[str] = field(default_factory=list)
+    #: the episode's LSH cache counters (:data:`CACHE_COUNTERS`), None without a cache
+    cache_stats: dict[str, int] | None = None
 
     @property
     def instr_id(self) -> str:  # the R2R name of an episode id
         return self.episode_id
+
+
+def _plain(value):
+    """numpy scalars and tuples as the JSON types they stand for (so a row's JSON reads back equal)."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def record_to_row(record: EpisodeRecord) -> dict:
+    """A record as a JSON-ready dict, every field kept (``view_status`` too): what a resumable run's
+    per-episode log holds; :func:`record_from_row` reads it back equal."""
+    from dataclasses import asdict
+
+    return _plain(asdict(record))
+
+
+def record_from_row(row: dict) -> EpisodeRecord:
+    """The record of a :func:`record_to_row` dict (extra keys, such as a log's ``key``, are ignored)."""
+    from dataclasses import fields
+
+    names = {f.name for f in fields(EpisodeRecord)}
+    return EpisodeRecord(**{k: v for k, v in row.items() if k in names})
 
 
 def _action_str(a: Action) -> str:
@@ -344,11 +401,13 @@ def _action_str(a: Action) -> str:
 
 def run_episodes(items: Sequence, task: Task, env: GraphEnv, agent: Agent, observer: Observer,
                  batch_size: int = 1, seed: int = 0, progress: str | None = None,
-                 leave: bool = True) -> list[EpisodeRecord]:
+                 leave: bool = True,
+                 on_record: Callable[[EpisodeRecord], None] | None = None) -> list[EpisodeRecord]:
     """Run every item's episode; records come back in the order of ``items``.
 
     Per batch, ``torch`` is seeded from the first episode's seed (with batch size 1: every episode from
-    its own), and each :class:`EpisodeStart` carries its own seed for agents that sample."""
+    its own), and each :class:`EpisodeStart` carries its own seed for agents that sample. ``on_record``
+    sees each record as soon as its batch ends (a resumable run writes it to its log there)."""
     records: list[EpisodeRecord] = []
     bar = tqdm(total=len(items), desc=progress, disable=progress is None, unit="ep", leave=leave, dynamic_ncols=True)
     for lo in range(0, len(items), max(1, int(batch_size))):
@@ -359,7 +418,11 @@ def run_episodes(items: Sequence, task: Task, env: GraphEnv, agent: Agent, obser
             starts.append(EpisodeStart(**{**s.__dict__, "seed": episode_seed(seed, s.episode_id)}))
         with torch.random.fork_rng(devices=[]):  # the caller's RNG (e.g. training's) is left as it was
             torch.manual_seed(starts[0].seed)
-            records += _run_batch(chunk, starts, task, env, agent, observer)
+            batch = _run_batch(chunk, starts, task, env, agent, observer)
+        for record in batch:
+            if on_record is not None:
+                on_record(record)
+        records += batch
         bar.update(len(chunk))
     bar.close()
     return records
@@ -385,6 +448,7 @@ def _run_batch(chunk: Sequence, starts: Sequence[EpisodeStart], task: Task, env:
             ep = eps[i]
             feats, cost = observer.observe(ep)
             acc[i].add(cost)
+            acc[i].viewpoints.append(ep.viewpoint)
             observations.append(StepObservation(
                 ep.start.episode_id, ep.start.scan, ep.viewpoint, ep.heading, ep.elevation, ep.decisions,
                 list(ep.candidates), feats, cost.status, tuple(ep.known), env.visible_objects(ep)))
@@ -397,7 +461,7 @@ def _run_batch(chunk: Sequence, starts: Sequence[EpisodeStart], task: Task, env:
             acc[i].agent_seconds += dt
             env.step(eps[i], as_action(a))
     for ep, a in zip(eps, acc):
-        observer.end(ep)
+        a.cache_stats = observer.end(ep)
         records.append(a.record(ep, task))
     return records
 
@@ -415,6 +479,8 @@ class _Accumulator:
     exit_layers: list[int] = field(default_factory=list)
     hit_fidelity: list[float] = field(default_factory=list)
     hit_provenance: list[str] = field(default_factory=list)
+    viewpoints: list[str] = field(default_factory=list)
+    cache_stats: dict[str, int] | None = None
 
     def add(self, c: StepCost) -> None:
         self.macs_paper += c.macs_paper
@@ -440,7 +506,8 @@ class _Accumulator:
             ep.start.episode_id, ep.start.scan, ep.start.seed, list(ep.trajectory), [_action_str(a) for a in ep.actions],
             None if ep.stop is None else ep.stop.object_id, task.metrics(ep.graph, ep.trajectory, ep.item, ep.stop),
             self.macs_paper, self.macs_full, self.flops, self.vitb16, self.panoramas, counts, self.status,
-            self.exit_layers, self.encoder_seconds, self.agent_seconds, self.hit_fidelity, self.hit_provenance)
+            self.exit_layers, self.encoder_seconds, self.agent_seconds, self.hit_fidelity, self.hit_provenance,
+            self.viewpoints, self.cache_stats)
 
 
 def mean_metrics(records: Iterable[EpisodeRecord]) -> dict[str, float]:

@@ -25,7 +25,8 @@ from tqdm import tqdm
 
 from .compute import ViTCost
 from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder, ViewStatus
-from .episodes import EncoderObserver, EpisodeRecord, GraphEnv, ImageTransform, run_episodes
+from .episodes import (EncoderObserver, EpisodeRecord, GraphEnv, ImageTransform, record_from_row, record_to_row,
+                       run_episodes, total_cache_stats)
 from .geometry import navigable_views
 from .graph import DataError
 from .mechanisms.early_exit import ExitConfig
@@ -37,7 +38,9 @@ from .models.vit import VIT_B16_CONFIG
 from .tasks import task_for
 
 if TYPE_CHECKING:
+    from .distributed import Group
     from .plots import SRComputePlot
+    from .resume import EpisodeLog as ResumeLog
 
 MECHANISMS = ("kext", "thresholds", "lsh", "mue", "tome", "nav-only", "random-k")
 #: the view selections: which views are encoded at all. At most one per method: ``nav-only`` is
@@ -203,9 +206,16 @@ def summarise(logs: Sequence[EpisodeRecord], encoder: AdaptivePanoramaEncoder | 
         mean_exit_layer=float(np.mean(sum((l.exit_layers for l in logs), []))) if any(l.exit_layers for l in logs) else None,
     )
     cache = None if encoder is None else encoder.cache
+    if cache is not None:
+        # summed from the records where they carry them (records a resumed run read back, or other ranks
+        # ran, never passed through this encoder), else the encoder's own run totals
+        per_episode = [l.cache_stats for l in logs]
+        stats = (total_cache_stats(per_episode) if all(st is not None for st in per_episode)
+                 else {"lookups": cache.stats.lookups, "hits": cache.stats.hits,
+                       "evictions": cache.stats.evictions, "peak_bytes": cache.stats.peak_bytes})
     out["cache"] = None if cache is None else {
-        "hit_rate": cache.stats.hit_rate, "lookups": cache.stats.lookups, "hits": cache.stats.hits,
-        "evictions": cache.stats.evictions, "peak_bytes": cache.stats.peak_bytes,
+        "hit_rate": stats["hits"] / stats["lookups"] if stats["lookups"] else 0.0, "lookups": stats["lookups"],
+        "hits": stats["hits"], "evictions": stats["evictions"], "peak_bytes": stats["peak_bytes"],
         "max_bytes": cache.config.max_bytes, **hit_fidelity(logs),
     }
     out["wall_ms_per_step"] = (
@@ -236,16 +246,23 @@ def hit_fidelity(logs: Sequence[EpisodeRecord]) -> dict:
 
 class Evaluator:
     """Loads the dataset, the agent (and what feeds it), the panorama source and (optionally) a feature bank
-    once; evaluates many methods through the one episode loop (:func:`avln.episodes.run_episodes`)."""
+    once; evaluates many methods through the one episode loop (:func:`avln.episodes.run_episodes`).
 
-    def __init__(self, cfg: EvalConfig, transform: ImageTransform | None = None, progress: bool = True):
+    ``group`` (:mod:`avln.distributed`): every rank runs its share of each method's episodes
+    (``items[rank::world]``) and gets every rank's records back in the items' order, so summaries, paired
+    statistics and reports are the one-process ones. ``log`` (:class:`avln.resume.EpisodeLog`, opened):
+    episodes are logged as they finish, and the ones it already holds are read, not run."""
+
+    def __init__(self, cfg: EvalConfig, transform: ImageTransform | None = None, progress: bool = True,
+                 group: "Group | None" = None, log: "ResumeLog | None" = None):
         from .agents import load_agent, resolve_factory
         from .datasets import load_dataset
         from .interfaces import AgentContext, EarlyExitBackbone
         from .sources import open_source
 
         resolve_factory(cfg.agent)  # a bad --agent fails before any data is read
-        self.cfg, self.transform, self.progress = cfg, transform, progress
+        self.cfg, self.transform, self.group, self.log = cfg, transform, group, log
+        self.progress = progress and (group is None or group.is_main)
         world = Path(cfg.world_dir)
         self.connectivity = world / "connectivity"
         self.task = task_for(cfg.dataset, cfg.max_steps)
@@ -280,6 +297,7 @@ class Evaluator:
         (panoramas are cached before the transform). The bank holds clean features, so any transform drops it."""
         ev = copy.copy(self)
         ev.transform = transform
+        ev.log = None  # another image condition: the log's records are not its own
         if transform is not None:
             ev.bank = None
         return ev
@@ -329,26 +347,51 @@ class Evaluator:
                                                                             VIT_B16_CONFIG.num_tokens))
         return encoder, EncoderObserver(encoder, self.panorama, bank, self.transform, b16)
 
-    def evaluate(self, name: str, params: MethodParams, online: bool) -> tuple[dict, list[EpisodeRecord]]:
+    def evaluate(self, name: str, params: MethodParams, online: bool,
+                 label: str | None = None) -> tuple[dict, list[EpisodeRecord]]:
+        """One method over every item: its summary and its records in the items' order (``label``: how the
+        log names the run; the default is the method's name)."""
         torch.manual_seed(self.cfg.seed)
         encoder, observer = self.observer(name, params, online)
-        logs = run_episodes(self.items, self.task, self.env, self.agent, observer, batch_size=1, seed=self.cfg.seed,
-                            progress=name if self.progress else None, leave=False)
+        logs = self._records(name, params, online, label or name, observer)
         return summarise(logs, encoder, timed=online), logs
+
+    def _records(self, name: str, params: MethodParams, online: bool, label: str, observer) -> list[EpisodeRecord]:
+        """Every item's record of one method: this rank's share run (less what the log already holds), then
+        every rank's gathered. Records are normalised to their JSON form (:func:`record_to_row`), so a record
+        read back from a log, or sent by another rank, is the one this process would have made."""
+        items = self.items if self.group is None else self.group.shard(self.items)
+        key = run_key(name, params, online)
+        done = {} if self.log is None else self.log.done(key)
+        ids = [self.task.start(it).episode_id for it in items] if done else []
+        todo = [it for it, eid in zip(items, ids) if eid not in done] if done else items
+        on_record = None if self.log is None else (lambda r: self.log.append(key, label, r))
+        fresh = run_episodes(todo, self.task, self.env, self.agent, observer, batch_size=1, seed=self.cfg.seed,
+                             progress=label if self.progress else None, leave=False, on_record=on_record)
+        fresh = [record_from_row(record_to_row(r)) for r in fresh]
+        if done:
+            by_id = {r.episode_id: r for r in fresh}
+            fresh = [done[eid] if eid in done else by_id[eid] for eid in ids]
+        if self.group is None:
+            return fresh
+        return self.group.unshard(self.group.all_gather_object(fresh))
 
     def run(self) -> dict:
         cfg = self.cfg
         runs = expand_runs(cfg.methods, cfg.params, cfg.sweeps)
         results: list[dict] = []
         episodes: dict[str, list[dict]] = {}
+        banked: set[tuple[str, str]] = set()  # viewpoints replayed from the bank (what it encoded for this run)
         bar = tqdm(runs, desc="methods", disable=not self.progress)
         for name, params in bar:
             label = run_label(name, params, cfg.sweeps)
             bar.set_postfix_str(label)
             online = self.bank is None
-            summary, logs = self.evaluate(name, params, online=online)
+            summary, logs = self.evaluate(name, params, online=online, label=label)
+            if not online:
+                banked |= {(l.scan, vp) for l in logs for vp in l.viewpoints}
             if cfg.timing and not online:
-                timed, timed_logs = self.evaluate(name, params, online=True)
+                timed, timed_logs = self.evaluate(name, params, online=True, label=label)
                 summary["wall_ms_per_step"] = timed["wall_ms_per_step"]
                 summary["encoder_ms_per_step"] = timed["encoder_ms_per_step"]
                 summary["online_matches_bank"] = [l.trajectory for l in logs] == [l.trajectory for l in timed_logs]
@@ -379,7 +422,8 @@ class Evaluator:
         return {
             "config": {**asdict(cfg), "params": asdict(cfg.params)},
             "agent": self.meta,
-            "bank": None if self.bank is None else {"entries": len(self.bank)},
+            # counted from the records (not len(self.bank)), so a resumed or sharded run reports the same
+            "bank": None if self.bank is None else {"entries": len(banked)},
             "results": results,
             "episodes": episodes,
         }
@@ -416,9 +460,15 @@ def paired_vs(baseline: str, episodes: dict[str, list[EpisodeRecord]], seed: int
 def episode_row(record: EpisodeRecord) -> dict:
     """One episode of one method, as the report's ``.episodes.jsonl`` keeps it (per-step view statuses are
     summed into ``views``; everything needed to pair methods on the same episodes is kept)."""
-    row = asdict(record)
+    row = record_to_row(record)
     row.pop("view_status")
     return row
+
+
+def run_key(name: str, params: MethodParams, online: bool) -> str:
+    """What a resumable run's log files a method's episodes under: the method, all its parameters, and
+    whether it ran online or from the bank (an ``--timing`` run logs both)."""
+    return json.dumps([name, asdict(params), "online" if online else "bank"], sort_keys=True)
 
 
 def precomputed_observer(features, config: AdaptiveConfig):
@@ -503,21 +553,23 @@ def plot_sr_vs_gmacs(report: dict, out_png: str | Path) -> "SRComputePlot":
 
 
 def write_report(report: dict, out_json: str | Path) -> dict[str, Path]:
-    """JSON + markdown table + SR-vs-GMACs plot beside it."""
+    """JSON + markdown table + SR-vs-GMACs plot beside it, each written atomically (a temporary file, then
+    a rename: a run killed here leaves the old file or the new one, never half of one). The episodes file
+    goes first and the JSON last, so a JSON on disk always has its episodes beside it."""
+    from .atomic import atomic_path, atomic_write_text
+
     out_json = Path(out_json)
     out_json.parent.mkdir(parents=True, exist_ok=True)
     episodes = report.get("episodes")
     report = {k: v for k, v in report.items() if k != "episodes"}
-    out_json.write_text(json.dumps(report, indent=2, default=str))
     paths: dict[str, Path] = {}
     if episodes:
         paths["episodes"] = out_json.with_suffix(".episodes.jsonl")
-        with paths["episodes"].open("w") as f:
-            for label, rows in episodes.items():
-                for row in rows:
-                    f.write(json.dumps({"label": label, **row}, default=str) + "\n")
-    md = out_json.with_suffix(".md")
-    md.write_text(markdown_table(report) + "\n")
+        atomic_write_text(paths["episodes"], "".join(json.dumps({"label": label, **row}, default=str) + "\n"
+                                                     for label, rows in episodes.items() for row in rows))
+    md = atomic_write_text(out_json.with_suffix(".md"), markdown_table(report) + "\n")
     png = out_json.with_suffix(".png")
-    plot_sr_vs_gmacs(report, png)
+    with atomic_path(png) as tmp:
+        plot_sr_vs_gmacs(report, tmp)
+    atomic_write_text(out_json, json.dumps(report, indent=2, default=str))
     return {"json": out_json, "markdown": md, "plot": png, **paths}

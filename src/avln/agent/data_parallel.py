@@ -25,14 +25,15 @@ class GradientSum:
     Gradients travel as one flat buffer per iteration (the agent has ~1M parameters: a few MB), summed in
     a fixed order, so every rank applies the same update and the weights stay identical on all ranks."""
 
-    def __init__(self, rank: int, world: int, init_file: str, timeout_s: float = 1800.0):
-        import datetime
-
+    def __init__(self, rank: int, world: int, init_method: str, timeout_s: float = 1800.0):
         import torch.distributed as dist
 
+        from ..distributed import init_group
+
+        if "://" not in init_method:  # a bare rendezvous file path (the form this class took before)
+            init_method = f"file://{init_method}"
         self.dist, self.rank, self.world = dist, rank, world
-        dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world,
-                                timeout=datetime.timedelta(seconds=timeout_s))
+        self.group = init_group(rank, world, init_method, "gloo", timeout_s)
 
     def sum_counts(self, counts: Sequence[int]) -> list[int]:
         t = torch.tensor(list(counts), dtype=torch.int64)
@@ -62,13 +63,13 @@ class GradientSum:
             raise RuntimeError("data-parallel ranks ended with different weights")
 
     def close(self) -> None:
-        self.dist.destroy_process_group()
+        self.group.close()
 
 
-def _data_parallel_rank(rank: int, init_file: str, items: Sequence, connectivity_dir: str, bank: FeatureBank,
+def _data_parallel_rank(rank: int, init_method: str, items: Sequence, connectivity_dir: str, bank: FeatureBank,
                         cfg: AgentTrainConfig, readout: Readout | None, policy: Policy | None = None) -> None:
     torch.set_num_threads(cfg.threads)
-    group = GradientSum(rank, cfg.procs, init_file)
+    group = GradientSum(rank, cfg.procs, init_method)
     try:
         train_loop(items, connectivity_dir, bank, cfg, None, None, readout, group, policy)
     finally:
@@ -78,31 +79,19 @@ def _data_parallel_rank(rank: int, init_file: str, items: Sequence, connectivity
 def train_data_parallel(items: Sequence, connectivity_dir: str | Path, bank: FeatureBank, cfg: AgentTrainConfig,
                         val, val_features, readout: Readout | None, policy: Policy | None = None
                         ) -> tuple[NavAgent, dict]:
-    """Rank 0 here (it evaluates and returns the agent), ranks 1.. in spawned processes; ``policy``: what
+    """Rank 0 here (it evaluates and returns the agent), ranks 1.. in spawned processes
+    (:func:`avln.distributed.spawned_ranks`, the rendezvous ``avln eval --procs N`` shares); ``policy``: what
     is trained (see :class:`.trainer.Policy`; default the reference agent)."""
-    import tempfile
-
-    import torch.multiprocessing as mp
+    from ..distributed import spawned_ranks
 
     if cfg.batch_size // 2 < cfg.procs:
         raise ValueError(f"batch size {cfg.batch_size} is too small for {cfg.procs} processes: every rank needs "
                          "an episode of each half-batch (batch size >= 2 x procs)")
-    ctx = mp.get_context("spawn")  # fork is unsafe once torch's thread pools exist
-    with tempfile.TemporaryDirectory(prefix="avln-dp-") as rendezvous:
-        init_file = str(Path(rendezvous) / "init")
-        workers = [ctx.Process(target=_data_parallel_rank, daemon=True,
-                               args=(r, init_file, list(items), str(connectivity_dir), bank, cfg, readout, policy))
-                   for r in range(1, cfg.procs)]
-        for w in workers:
-            w.start()
-        group = GradientSum(0, cfg.procs, init_file)
+    with spawned_ranks(cfg.procs, _data_parallel_rank, (list(items), str(connectivity_dir), bank, cfg, readout, policy),
+                       what="a data-parallel training process") as init_method:
+        group = GradientSum(0, cfg.procs, init_method)
         try:
             result = train_loop(items, connectivity_dir, bank, cfg, val, val_features, readout, group, policy)
         finally:
             group.close()
-            for w in workers:
-                w.join(timeout=60)
-    bad = [w.exitcode for w in workers if w.exitcode != 0]
-    if bad:
-        raise RuntimeError(f"a data-parallel training process failed (exit codes {bad})")
     return result

@@ -51,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="allowed SR drop vs base as a fraction: 0.05 = 5 SR points (or 5%% of base with --relative)")
     p.add_argument("--relative", action="store_true", help="the drop is relative to base SR")
     p.add_argument("--split", default="val_seen")
-    p.add_argument("--dataset", default="r2r", choices=["r2r", "r2r_back", "r2r_last"])
+    p.add_argument("--dataset", default="r2r", choices=["r2r", "r2r_back", "r2r_last", "cvdn"])
     p.add_argument("--limit", type=int, default=None, help="first N instructions only")
     p.add_argument("--checkpoint", default=None, help="the agent's checkpoint (default: its shipped one)")
     add_agent_arguments(p)  # --features: only k is searched (pass --a-values 0 --lsh-values off)
@@ -68,10 +68,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                         ">= -budget (interval, default), or when the measured SR is (point, the paper's way)")
     p.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md table, .png plot)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--procs", type=int, default=1,
+                   help="shard each run's episodes over N local processes (as `avln eval --procs`; or use torchrun)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..distributed import launch
+
+    return launch(_calibrate, args, getattr(args, "procs", 1), what="a calibration rank")
+
+
+def _calibrate(args: argparse.Namespace, group) -> int:
+    """One rank's calibration (every rank searches in step; the main rank prints and writes)."""
     from ..calibrate import CalibrationConfig, calibrate, markdown, write_calibration
 
     agent, agent_options = resolve_agent(args, ["kext"])
@@ -81,7 +90,11 @@ def run(args: argparse.Namespace) -> int:
                             lsh_values=args.lsh_values, decide=args.decide, agent=agent,
                             agent_options=agent_options, source=args.source,
                             source_options=dict(args.source_option))
-    report = calibrate(cfg, progress=not args.no_progress)
+    main = group is None or group.is_main
+    report = calibrate(cfg, progress=not args.no_progress and main, group=group,
+                       **({} if main else {"log": lambda msg: None}))
+    if not main:
+        return 0 if report["chosen"] is not None else 1
     print(markdown(report))
     if args.out:
         paths = write_calibration(report, args.out)

@@ -47,7 +47,15 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--continuous", action="store_true", help="continuous VLN: SGM-predicted views (see avln.continuous)")
     p.add_argument("--sgm", default=None, help="--continuous: SGM checkpoint (default: the shipped one)")
     p.add_argument("--per-path", type=int, default=None, help="--continuous: episodes per path (default: all)")
-    p.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md table, .png plot)")
+    p.add_argument("--json", dest="out", default=None,
+                   help="write the report JSON here (+ .md table, .png plot, .episodes.jsonl); episodes are logged to "
+                        "OUT.partial.jsonl as they finish (see --resume)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the killed run of the same --json OUT and settings from its partial log (refused "
+                        "if the settings differ); the report equals an uninterrupted run's")
+    p.add_argument("--procs", type=int, default=1,
+                   help="shard the episodes over N processes on this machine (gloo; the rendezvous of `avln train "
+                        "agent --procs`); under torchrun leave it at 1: the ranks come from torchrun")
 
 
 #: ``avln demo`` evaluates this many val_unseen instructions by default: the first 6 of the 26 held-out
@@ -116,28 +124,84 @@ def run_eval(args: argparse.Namespace) -> int:
         from ..features_io import refuse_eval_options
 
         refuse_eval_options(args)
+    from ..distributed import env_world, launch
+    from ..graph import DataError
+
+    procs = getattr(args, "procs", 1)
     if args.continuous:
+        if procs != 1 or env_world() > 1 or getattr(args, "resume", False):
+            raise DataError("--continuous runs in one process and cannot resume yet: drop --procs / --resume "
+                            "(and torchrun)")
         from ..continuous import evaluate as ce
 
         return ce.run(args)
-    from ..evaluation import Evaluator, markdown_table, write_report
-
     if not Path(args.world).is_dir():
         from ..graph import MissingDataError
 
         raise MissingDataError(f"world {args.world} not found: build it with `avln world build --out {args.world}`")
-    evaluator = Evaluator(build_config(args), transform=image_transform(args))
+    if getattr(args, "resume", False) and not args.out:
+        raise DataError("--resume continues the partial log of a report: give the same --json OUT as the run it "
+                        "continues")
+    if procs > 1:
+        build_config(args)  # bad input fails here, once, before any process starts
+    return launch(_evaluate, args, procs, args.threads, what="an evaluation rank")
+
+
+def run_settings(evaluator, args: argparse.Namespace) -> dict:
+    """Everything a run's episodes depend on, as its partial log's header keeps them: ``--resume`` refuses
+    a log whose settings differ. Beyond the config: the image condition, the agent's metadata, the
+    checkpoint's and the world manifest's SHA-256, and the episode ids (a changed dataset file)."""
+    import hashlib
+    from dataclasses import asdict
+
+    from ..resume import file_sha256
+
+    cfg = evaluator.cfg
+    ids = "\n".join(evaluator.task.start(it).episode_id for it in evaluator.items)
+    return {
+        "command": "avln eval",
+        "config": {**asdict(cfg), "params": asdict(cfg.params)},
+        "image_transform": {"corruption": args.corruption, "severity": args.severity if args.corruption else None,
+                            "denoise": args.denoise},
+        "agent": evaluator.meta,
+        "checkpoint_sha256": file_sha256(cfg.checkpoint),
+        "world_manifest_sha256": file_sha256(Path(cfg.world_dir) / "world.json"),
+        "episodes_sha256": hashlib.sha256(ids.encode()).hexdigest(),
+    }
+
+
+def _evaluate(args: argparse.Namespace, group) -> int:
+    """One rank's ``avln eval`` (the only one without a group): every rank runs its share of the episodes
+    and gets all records back; the main rank prints and writes the report."""
+    from ..evaluation import Evaluator, markdown_table, write_report
+
+    evaluator = Evaluator(build_config(args), transform=image_transform(args), group=group)
     if getattr(args, "features", None):  # every viewpoint the episodes may reach, checked before any runs
         from ..features_io import require_episode_viewpoints
 
         require_episode_viewpoints(evaluator)
-    report = evaluator.run()
+    log = None
+    if args.out:
+        from ..resume import EpisodeLog
+
+        log = EpisodeLog(args.out, run_settings(evaluator, args), resume=getattr(args, "resume", False),
+                         group=group).open()
+        evaluator.log = log
+    try:
+        report = evaluator.run()
+    finally:
+        if log is not None:
+            log.close()
     if args.corruption or args.denoise:
         report["corruption"] = {"name": args.corruption, "severity": args.severity, "denoise": args.denoise}
-    print(markdown_table(report))
+    main = group is None or group.is_main
+    if main:
+        print(markdown_table(report))
     if args.out:
-        paths = write_report(report, args.out)
-        print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
+        if main:
+            paths = write_report(report, args.out)
+            print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
+        log.finish()  # the report is on disk: the partial logs go
     return 0
 
 

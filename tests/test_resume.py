@@ -1,0 +1,203 @@
+"""A killed ``avln eval`` loses nothing: episodes are logged as they finish and ``--resume`` runs only the
+rest, giving the report an uninterrupted run gives; a cut-short or unreadable last line is run again; a
+log written with other settings is refused; reports are written atomically."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import avln.evaluation as evaluation
+from avln.cli import main
+from avln.resume import EpisodeLog, partial_path, read_log
+from tiny_setup import build_tiny_world, untrained_checkpoint
+
+pytest.importorskip("mujoco")
+
+#: per-episode fields that are wall time, not results
+TIMING = ("encoder_seconds", "agent_seconds")
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    return build_tiny_world(tmp_path_factory.mktemp("tiny_world"))
+
+
+@pytest.fixture(scope="module")
+def checkpoint(world, tmp_path_factory):
+    """An agent that walks (so each episode's LSH cache has a history to hit)."""
+    return untrained_checkpoint(world, tmp_path_factory.mktemp("ckpt") / "ref.pt", limit=4,
+                                accept=lambda s: s["panoramas_per_trajectory"] > 2)
+
+
+def eval_args(world, checkpoint, out, *extra) -> list[str]:
+    return ["eval", "--world", str(world), "--checkpoint", str(checkpoint), "--split", "val_seen", "--limit", "8",
+            "--methods", "base,kext+lsh", "--k", "2", "--threads", "1", "--json", str(out), *extra]
+
+
+def episodes(out: Path) -> list[dict]:
+    rows = [json.loads(line) for line in out.with_suffix(".episodes.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def reference(world, checkpoint, tmp_path_factory):
+    """An uninterrupted run: its report and episodes."""
+    out = tmp_path_factory.mktemp("ref") / "eval.json"
+    assert main(eval_args(world, checkpoint, out)) == 0
+    assert not partial_path(out).exists()  # the report is written: the partial log is gone
+    return json.loads(out.read_text()), episodes(out)
+
+
+@pytest.fixture(scope="module")
+def full_log(world, checkpoint, tmp_path_factory):
+    """The partial log of a whole run, kept (as if the run were killed just before writing its report)."""
+    out = tmp_path_factory.mktemp("kept") / "eval.json"
+    mp = pytest.MonkeyPatch()
+    mp.setattr(EpisodeLog, "finish", lambda self: None)
+    try:
+        assert main(eval_args(world, checkpoint, out)) == 0
+    finally:
+        mp.undo()
+    return partial_path(out).read_bytes()
+
+
+def counting_run_episodes(monkeypatch) -> list[int]:
+    """Spy on the harness's episode loop: how many episodes each call runs."""
+    ran: list[int] = []
+    real = evaluation.run_episodes
+
+    def spy(items, *a, **kw):
+        ran.append(len(items))
+        return real(items, *a, **kw)
+
+    monkeypatch.setattr(evaluation, "run_episodes", spy)
+    return ran
+
+
+def test_sigkilled_run_resumes_to_the_uninterrupted_report(world, checkpoint, reference, tmp_path, capsys,
+                                                           monkeypatch):
+    out = tmp_path / "eval.json"
+    log = partial_path(out)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "avln", *eval_args(world, checkpoint, out)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if log.exists() and log.read_bytes().count(b"\n") >= 1 + 6:  # header + 6 episodes
+            break
+        time.sleep(0.01)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not out.exists()
+    kept = read_log(log)
+    assert 6 <= len(kept.rows) < 16  # 2 methods x 8 episodes: killed half-way
+    ran = counting_run_episodes(monkeypatch)
+    capsys.readouterr()
+    assert main(eval_args(world, checkpoint, out, "--resume")) == 0
+    assert f"resuming: {len(kept.rows)} episode records" in capsys.readouterr().err
+    assert sum(ran) == 16 - len(kept.rows)  # only what the log lacked was run
+    report, rows = reference
+    assert json.loads(out.read_text()) == report
+    assert episodes(out) == rows
+    assert not log.exists()
+
+
+@pytest.mark.parametrize("damage", ["cut", "garbage"])
+def test_a_cut_short_or_unreadable_last_line_is_run_again(world, checkpoint, reference, full_log, tmp_path,
+                                                          capsys, monkeypatch, damage):
+    out = tmp_path / "eval.json"
+    lines = full_log.split(b"\n")[:-1]
+    assert len(lines) == 1 + 16
+    kept = lines[:1 + 9]  # header + 9 of 16 episodes, then the 10th damaged
+    last = lines[10][: len(lines[10]) // 2] if damage == "cut" else b'{"key": "x", "episode_id": 3}\n'
+    partial_path(out).write_bytes(b"\n".join(kept) + b"\n" + last)
+    ran = counting_run_episodes(monkeypatch)
+    capsys.readouterr()
+    assert main(eval_args(world, checkpoint, out, "--resume")) == 0
+    err = capsys.readouterr().err
+    assert "resuming: 9 episode records" in err and "1 line(s) cut short or unreadable, run again" in err
+    assert sum(ran) == 16 - 9
+    report, rows = reference
+    assert json.loads(out.read_text()) == report and episodes(out) == rows
+
+
+def test_a_damaged_line_before_the_last_is_refused(world, checkpoint, full_log, tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    lines = full_log.split(b"\n")[:-1]
+    lines[4] = lines[4][:20]
+    partial_path(out).write_bytes(b"\n".join(lines) + b"\n")
+    assert main(eval_args(world, checkpoint, out, "--resume")) == 2
+    assert "line 5 is unreadable but not the last one" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("change, expect", [
+    (["--seed", "1"], "config.seed: 0 in the log, 1 now"),
+    (["--split", "val_unseen"], "config.split: 'val_seen' in the log, 'val_unseen' now"),
+    (["--methods", "base,kext"], "config.methods"),
+    (["--k", "3"], "config.params.k: 2 in the log, 3 now"),
+    (["--limit", "6"], "config.limit: 8 in the log, 6 now"),
+    (["--corruption", "motion_blur"], "image_transform.corruption: None in the log, 'motion_blur' now"),
+])
+def test_resume_with_other_settings_is_refused(world, checkpoint, full_log, tmp_path, capsys, change, expect):
+    out = tmp_path / "eval.json"
+    partial_path(out).write_bytes(full_log)
+    args = eval_args(world, checkpoint, out, "--resume")
+    for flag, value in zip(change[::2], change[1::2]):  # replace the flag's value, or add the flag
+        if flag in args:
+            args[args.index(flag) + 1] = value
+        else:
+            args += [flag, value]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "was written by a run with other settings" in err and expect in err
+    assert "run without --resume to start afresh" in err
+    assert partial_path(out).read_bytes() == full_log  # refused before touching it
+
+
+def test_another_checkpoint_is_refused_and_resume_needs_a_report_path(world, checkpoint, full_log, tmp_path,
+                                                                     capsys):
+    out = tmp_path / "eval.json"
+    partial_path(out).write_bytes(full_log)
+    other = untrained_checkpoint(world, tmp_path / "other.pt")  # another agent (seed 0), another file
+    assert main(eval_args(world, other, out, "--resume")) == 2
+    assert "checkpoint_sha256" in capsys.readouterr().err
+    args = eval_args(world, checkpoint, out, "--resume")
+    i = args.index("--json")
+    assert main(args[:i] + args[i + 2:]) == 2
+    assert "--resume continues the partial log of a report" in capsys.readouterr().err
+
+
+def test_without_resume_a_stale_log_is_replaced(world, checkpoint, reference, tmp_path):
+    out = tmp_path / "eval.json"
+    partial_path(out).write_text("not a log\n")
+    (tmp_path / "eval.partial.rank1.jsonl").write_text("left by a 2-process run\n")
+    assert main(eval_args(world, checkpoint, out)) == 0
+    assert json.loads(out.read_text()) == reference[0]
+    assert not list(tmp_path.glob("*.partial*"))
+
+
+def test_reports_are_written_atomically(reference, tmp_path, monkeypatch):
+    """A report write that fails half-way (here: the plot) leaves the previous files whole and no temporary
+    files behind."""
+    report = {**reference[0], "episodes": {"base": reference[1][:2]}}
+    paths = evaluation.write_report(report, tmp_path / "eval.json")
+    before = {k: p.read_bytes() for k, p in paths.items()}
+
+    def broken(report, out_png):
+        Path(out_png).write_bytes(b"half a png")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(evaluation, "plot_sr_vs_gmacs", broken)
+    changed = {**report, "results": report["results"][:1]}
+    with pytest.raises(OSError):
+        evaluation.write_report(changed, tmp_path / "eval.json")
+    assert {k: p.read_bytes() for k, p in paths.items() if k != "markdown"} == \
+        {k: v for k, v in before.items() if k != "markdown"}  # the JSON and the plot are the old ones
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in paths.values())
