@@ -308,6 +308,7 @@ def test_cvdn_item_fields(tmp_path):
     assert it.instruction == "target: mug. navigator: Where to? oracle: Go straight."
     assert it.extra["player_path"] == ("a", "b", "c") and it.extra["end_panos"] == ("c",)
     assert it.extra["target"] == "mug" and len(it.extra["dialog_history"]) == 2
+    assert it.extra["dialog"] == (("navigator", "Where to?"), ("oracle", "Go straight."))
 
 
 @pytest.mark.parametrize("over,words", [

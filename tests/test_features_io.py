@@ -353,3 +353,41 @@ def test_diff_reports_identity_and_a_perturbation(setup, tmp_path, capsys):
     k = diff_feature_files(path, setup["files"]["kext+thresholds"])
     assert k["zero_in_one_file_views"] > 0 and k["cosine"]["min"] == 0.0
     assert main(["features", "diff", str(path), str(tmp_path / "missing.hdf5")]) == 2
+
+
+def test_eval_cvdn_from_a_feature_file_reports_goal_progress(setup, tmp_path):
+    """`avln eval --dataset cvdn --features F --source none`: CVDN's NDH on graphs, annotations and a feature
+    file alone (as a user runs real NDH), here an NDH file made from the tiny world's paths (target room: the
+    goal and its neighbours); every episode has GP, and GP is the region distance gained."""
+    import shutil
+
+    from avln.datasets import load_dataset
+    from avln.graph import load_graph
+
+    data = tmp_path / "data"
+    shutil.copytree(setup["world"] / "connectivity", data / "connectivity")
+    r2r = load_dataset("r2r", "val_seen", setup["world"])[:3]
+    ndh = []
+    for i, it in enumerate(r2r):
+        g = load_graph(data / "connectivity", it.scan)
+        ndh.append({"scan": it.scan, "game_idx": i, "inst_idx": 0, "target": "lamp",
+                    "start_pano": {"pano": it.path[0], "heading": it.heading}, "planner_path": list(it.path),
+                    "player_path": list(it.path), "end_panos": [it.path[-1], *g.neighbours(it.path[-1])],
+                    "dialog_history": [{"role": "navigator", "message": "where?"},
+                                       {"role": "oracle", "message": it.instruction}]})
+    (data / "cvdn").mkdir()
+    (data / "cvdn" / "NDH_val_seen.json").write_text(json.dumps(ndh))
+    out = tmp_path / "cvdn.json"
+    assert main(["eval", "--world", str(data), "--dataset", "cvdn", "--split", "val_seen", "--checkpoint",
+                 str(setup["ckpt"]), "--methods", "base,kext", "--k", str(K), "--features", str(setup["files"]["base"]),
+                 "--source", "none", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["config"]["dataset"] == "cvdn" and {r["method"] for r in report["results"]} == {"base", "kext"}
+    rows = [json.loads(l) for l in out.with_suffix(".episodes.jsonl").read_text().splitlines()]
+    assert len(rows) == 6
+    for row, it in zip(rows, ndh + ndh):
+        g = load_graph(data / "connectivity", it["scan"])
+        dist = lambda v: min(g.distance(v, e) for e in it["end_panos"])  # noqa: E731
+        assert row["metrics"]["GP"] == pytest.approx(dist(row["trajectory"][0]) - dist(row["trajectory"][-1]))
+    assert all(r["GP"] == pytest.approx(np.mean([x["metrics"]["GP"] for x in rows if x["label"] == r["label"]]))
+               for r in report["results"])

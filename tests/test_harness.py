@@ -169,9 +169,41 @@ def test_stop_with_an_object_choice_scores_grounding():
                                      FeatureObserver(zeros))[0].metrics
 
 
+def test_goal_progress_towards_a_region_on_a_hand_built_graph():
+    """CVDN's NDH: distances to the target room's nearest viewpoint; GP is metres of progress, negative
+    when the agent moves away; the teacher walks to the region's nearest viewpoint and stops inside it."""
+    g, env, task = branch_graph(), GraphEnv(graphs={"hand": branch_graph()}), task_for("cvdn")
+    assert task.goal_region and task.max_steps == 30
+
+    def ndh(instr_id, start, region=("c", "d")):
+        it = item(instr_id, (start, "c"), goal="c")
+        it.extra = {"end_panos": region, "dialog": (("navigator", "where?"), ("oracle", "go ahead")), "target": "mug"}
+        return it
+
+    towards = run_episodes([ndh("t", "a")], task, env, Scripted([move_to("b"), move_to("c"), Stop()]),
+                           FeatureObserver(zeros))[0]
+    away = run_episodes([ndh("w", "b")], task, env, Scripted([move_to("a"), Stop()]), FeatureObserver(zeros))[0]
+    stay = run_episodes([ndh("s", "b")], task, env, Scripted([Stop()]), FeatureObserver(zeros))[0]
+    assert towards.metrics["GP"] == pytest.approx(4.0) and towards.metrics["SR"] == 1.0 and towards.metrics["NE"] == 0.0
+    assert away.metrics["GP"] == pytest.approx(-2.0) and away.metrics["SR"] == 0.0 and away.metrics["NE"] == 4.0
+    assert stay.metrics["GP"] == 0.0 and stay.metrics["SR"] == 1.0  # b is 2 m from c: within 3 m
+    # an oracle pass through the region counts for OSR even when the agent walks out again
+    passed = run_episodes([ndh("p", "a", region=("c",))], task, env,
+                          Scripted([move_to("b"), move_to("c"), move_to("d"), Stop()]), FeatureObserver(zeros))[0]
+    assert passed.metrics["OSR"] == 1.0 and passed.metrics["NE"] == 2.0 and passed.metrics["GP"] == pytest.approx(2.0)
+    # the dialog reaches the agent; the teacher heads for the nearer of c / d and stops inside the region
+    assert task.start(ndh("x", "a")).dialog == (("navigator", "where?"), ("oracle", "go ahead"))
+    cands = g.candidates("b")
+    assert cands[task.teacher_action(g, "b", cands, ndh("x", "a"))].viewpoint == "c"
+    assert task.teacher_action(g, "d", g.candidates("d"), ndh("x", "a")) == -1
+    with pytest.raises(DataError, match="no goal region"):
+        task.metrics(g, ["a"], item("n", "ab"))
+
+
 def test_task_step_limits():
     assert task_for("r2r").max_steps == 15 and task_for("r2r_last").max_steps == 15
-    assert task_for("r2r_back").max_steps == 30
+    assert task_for("r2r_back").max_steps == 30 and task_for("cvdn").max_steps == 30
+    assert task_for("cvdn", 12).goal_region and task_for("reverie", 5).grounding
     with pytest.raises(DataError):
         task_for("nope")
 

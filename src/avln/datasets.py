@@ -197,6 +197,8 @@ def _parse_cvdn(raw: dict, split: str) -> list[NavItem]:
         raise TypeError(f"'target' must be a string, got {type(target).__name__}")
     game, inst = int(raw["game_idx"]), int(raw["inst_idx"])
     extra = {"player_path": player, "end_panos": end_panos, "target": target, "dialog_history": list(turns),
+             # what the harness hands a dialog-reading agent (avln.tasks.Task.start): (speaker, utterance) pairs
+             "dialog": tuple((t["role"], str(t["message"]).strip()) for t in turns),
              "nav_history": tuple(raw.get("nav_history") or ()), "game_idx": game}
     return [NavItem(instr_id=f"{game}_{inst}", scan=str(raw["scan"]), path_id=f"{game}_{inst}", path=planner,
                     heading=float(start.get("heading", 0.0)), instruction=dialog_text(target, turns), distance=None,

@@ -4,6 +4,10 @@ TL trajectory length; NE navigation error (distance from the final viewpoint to 
 (NE <= 3 m); OSR oracle success (some visited viewpoint within 3 m); SPL success weighted by
 shortest / max(TL, shortest); nDTW normalised dynamic time warping against the reference path,
 exp(-DTW / (|reference| * 3 m)); SDTW = SR * nDTW.
+
+Goal-region tasks (CVDN's NDH: the goal is a room, a set of viewpoints) measure every distance to the
+nearest viewpoint of the region, and add GP, goal progress: the geodesic distance to the region at the start
+minus at the end, in metres (negative when the agent moved away), as the NDH evaluation defines it.
 """
 
 from __future__ import annotations
@@ -64,6 +68,27 @@ def episode_metrics(graph: NavGraph, trajectory: Sequence[str], reference: Seque
     out["SR"] = success
     out["SPL"] = success * shortest / max(tl, shortest, 1e-9)
     out.update(nDTW=n, SDTW=success * n)
+    return out
+
+
+def region_distance(graph: NavGraph, viewpoint: str, region: Sequence[str]) -> float:
+    """Geodesic distance from ``viewpoint`` to the nearest viewpoint of ``region`` (inf if none is reachable)."""
+    if not region:
+        raise ValueError("empty goal region")
+    return min(graph.distance(viewpoint, g) for g in region)
+
+
+def region_metrics(graph: NavGraph, trajectory: Sequence[str], reference: Sequence[str], region: Sequence[str],
+                   radius: float = SUCCESS_RADIUS) -> dict[str, float]:
+    """The metrics of :func:`episode_metrics` with the goal a region (distances to its nearest viewpoint),
+    plus ``GP``; nDTW is against ``reference`` (CVDN: the planner path)."""
+    if not trajectory:
+        raise ValueError("empty trajectory")
+    to_goal = [region_distance(graph, v, region) for v in trajectory]
+    shortest = to_goal[0]
+    out = success_metrics(to_goal[-1], min(to_goal), graph.path_length(trajectory), shortest, radius)
+    n = ndtw(graph, trajectory, reference, radius)
+    out.update(nDTW=n, SDTW=out["SR"] * n, GP=float(shortest - to_goal[-1]))
     return out
 
 

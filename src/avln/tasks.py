@@ -7,12 +7,12 @@ split). Metrics are computed once, by :func:`avln.metrics.episode_metrics`, with
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 from .graph import DataError, NavGraph
 from .interfaces import EpisodeStart, Stop
-from .metrics import SUCCESS_RADIUS, episode_metrics
+from .metrics import SUCCESS_RADIUS, episode_metrics, region_distance, region_metrics
 
 STOP_ACTION = -1
 
@@ -26,6 +26,8 @@ class Task:
     success_radius: float = SUCCESS_RADIUS
     #: the agent must name the target object when it stops (REVERIE / SOON remote grounding)
     grounding: bool = False
+    #: the goal is a region, the item's ``extra["end_panos"]`` (CVDN's NDH: the target room); metrics add GP
+    goal_region: bool = False
 
     def start(self, item, seed: int = 0) -> EpisodeStart:
         """What the agent is told: the instruction, dialog or target description of ``item``."""
@@ -38,11 +40,27 @@ class Task:
             target=extra.get("target"), max_steps=self.max_steps, seed=seed)
 
     def goal(self, item) -> str:
+        """The goal viewpoint: the item's goal, or for a goal region one of its viewpoints (the item's goal if
+        it lies in the region, else the first listed; the teacher walks to the region's nearest viewpoint
+        from wherever it is, see :meth:`teacher_action`)."""
+        if self.goal_region:
+            region = self.region(item)
+            goal = getattr(item, "goal", None)
+            return goal if goal in region else region[0]
         goal = getattr(item, "goal", None)
         return goal if goal is not None else item.path[-1]
 
+    def region(self, item) -> tuple[str, ...]:
+        region = tuple((getattr(item, "extra", None) or {}).get("end_panos") or ())
+        if not region:
+            raise DataError(f"task {self.name}: item {item.instr_id} has no goal region (extra['end_panos'])")
+        return region
+
     def metrics(self, graph: NavGraph, trajectory: Sequence[str], item, stop: Stop | None = None) -> dict[str, float]:
-        """The episode's metrics. Grounding tasks add RGS (stopped at the goal and named the target object)."""
+        """The episode's metrics. Grounding tasks add RGS (stopped at the goal and named the target object);
+        goal-region tasks measure distances to the region and add GP."""
+        if self.goal_region:
+            return region_metrics(graph, trajectory, list(item.path), self.region(item), self.success_radius)
         out = episode_metrics(graph, trajectory, list(item.path), self.goal(item), self.success_radius,
                               midstop=getattr(item, "midstop", None))
         if self.grounding:
@@ -52,8 +70,15 @@ class Task:
         return out
 
     def teacher_action(self, graph: NavGraph, viewpoint: str, candidates, item) -> int:
-        """Candidate index of the next hop of the shortest path to the goal, or STOP_ACTION at the goal."""
-        goal = self.goal(item)
+        """Candidate index of the next hop of the shortest path to the goal (a goal region: to its nearest
+        viewpoint from here), or STOP_ACTION at the goal."""
+        if self.goal_region:
+            region = self.region(item)
+            if viewpoint in region:
+                return STOP_ACTION
+            goal = min(region, key=lambda g: graph.distance(viewpoint, g))
+        else:
+            goal = self.goal(item)
         if viewpoint == goal:
             return STOP_ACTION
         nxt = graph.shortest_path(viewpoint, goal)[1]
@@ -70,6 +95,8 @@ TASKS: dict[str, Task] = {
     "r2r_last": Task("r2r_last", 15),
     "r2r_back": Task("r2r_back", 30),
     "reverie": Task("reverie", 15, grounding=True),
+    # CVDN's NDH: navigate towards the target room from the dialog so far; 30 actions, as the paper's HAMT
+    "cvdn": Task("cvdn", 30, goal_region=True),
 }
 
 
@@ -78,4 +105,4 @@ def task_for(dataset: str, max_steps: int | None = None) -> Task:
     if dataset not in TASKS:
         raise DataError(f"unknown task {dataset!r}; choose from {sorted(TASKS)}")
     task = TASKS[dataset]
-    return task if max_steps is None else Task(task.name, int(max_steps), task.success_radius, task.grounding)
+    return task if max_steps is None else replace(task, max_steps=int(max_steps))
