@@ -34,7 +34,7 @@ def test_bad_input_is_a_one_line_error_with_status_2(tmp_path, capsys):
         (["eval", "--world", str(empty), "--corruption", "fog"], ("unknown corruption 'fog'",)),
         (["calibrate", "--world", str(tmp_path / "nope"), "--max-sr-drop", "0.05"], ("avln world build",)),
         (["calibrate", "--world", str(empty), "--max-sr-drop", "5"], ("fraction",)),
-        (["robustness", "--world", str(empty), "--out", str(tmp_path / "o"), "--k", "0"], ("--k",)),
+        (["robustness", "--world", str(empty), "--out", str(tmp_path / "o"), "--k=-1"], ("--k",)),
         (["bench", "encoder", "--model", "vit-tiny", "--weights", str(tmp_path / "missing.pt")], ("weights not found",)),
         (["bench", "encoder", "--model", "vit-tiny", "--weights", str(garbage)], ("not a torch checkpoint",)),
         (["world", "build", "--preset", "tiny", "--houses", "1", "--out", str(tmp_path / "w")], ("at least 2 houses",)),
