@@ -55,6 +55,8 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"run {r!r} has no --json")
         if a.continuous or image_transform(a) is not None:
             ap.error(f"run {r!r}: continuous and corrupted runs are not shared; use avln eval")
+        if getattr(a, "procs", 1) != 1 or getattr(a, "resume", False):
+            ap.error(f"run {r!r}: --procs / --resume are avln eval's (this script runs one process, no partial log)")
     evaluators: dict[str, Evaluator] = {}
     for text, a in zip(args.runs, parsed):
         cfg = build_config(a)

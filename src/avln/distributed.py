@@ -126,11 +126,15 @@ def spawned_ranks(procs: int, target: Callable[..., None], args: tuple = (),
             w.start()
         try:
             yield init_method
-        except BaseException:
+        except BaseException as exc:
             for w in workers:
                 w.join(timeout=5)
                 if w.is_alive():
                     w.terminate()
+            bad = [w.exitcode for w in workers if w.exitcode not in (0, None, -15)]
+            if bad and isinstance(exc, RuntimeError):  # a collective broke because a rank died: say so
+                raise RuntimeError(f"{what} failed (exit codes {bad}; its traceback is above), and rank 0 "
+                                   f"stopped with it: {str(exc)[:200]}") from exc
             raise
         for w in workers:
             w.join(timeout=60)
