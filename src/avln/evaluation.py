@@ -176,6 +176,8 @@ class EvalConfig:
     source: str = "world"  # panorama source (see avln.sources.open_source)
     agent_options: dict[str, str] = field(default_factory=dict)
     source_options: dict[str, str] = field(default_factory=dict)
+    #: CPU runtime of the backbone's blocks (:mod:`avln.backends`; ``avln eval --backend``); eager = PyTorch
+    backend: str = "eager"
 
 
 #: one episode's record (``avln.episodes.EpisodeRecord``); the name the harness used before
@@ -283,6 +285,13 @@ class Evaluator:
                             "source, or feed the agent precomputed features (--features FILE.hdf5)")
         self.agent, self.meta = self.bundle.agent, self.bundle.meta
         self.vit = self.bundle.backbone  # the backbone the adaptive encoder runs (None: precomputed features)
+        if cfg.backend != "eager" and self.vit is not None:  # its blocks on another runtime (--backend)
+            from .backends import BackendUnavailable, apply_backend
+
+            try:
+                self.vit = apply_backend(self.vit, cfg.backend)
+            except (ValueError, BackendUnavailable) as exc:  # unknown name, runtime not installed, foreign ViT
+                raise DataError(f"--backend {cfg.backend}: {exc}") from exc
         self.bank = None
         if cfg.use_bank and transform is None and isinstance(self.vit, EarlyExitBackbone):
             from .bank import FeatureBank

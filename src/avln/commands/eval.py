@@ -44,6 +44,10 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's; 1 is much faster on a machine shared with other jobs)")
+    p.add_argument("--backend", default="eager",
+                   help="CPU runtime of the encoder's blocks (avln.backends): eager (default, PyTorch fp32), int8-dynamic, "
+                        "compile, onnxruntime, onnxruntime-int8, openvino, openvino-int8 (pip install avln[backends]); "
+                        "exits, k-extension and the cache run unchanged on top. Measured: benchmarks/README.md, CPU backends")
     p.add_argument("--continuous", action="store_true", help="continuous VLN: SGM-predicted views (see avln.continuous)")
     p.add_argument("--sgm", default=None, help="--continuous: SGM checkpoint (default: the shipped one)")
     p.add_argument("--per-path", type=int, default=None, help="--continuous: episodes per path (default: all)")
@@ -112,7 +116,7 @@ def build_config(args: argparse.Namespace):
                       params=params, sweeps=sweeps, limit=args.limit, use_bank=not args.online, timing=args.timing,
                       checkpoint=args.checkpoint, seed=args.seed, agent=agent, source=args.source,
                       agent_options=agent_options, source_options=dict(args.source_option),
-                      max_steps=args.max_steps)
+                      max_steps=args.max_steps, backend=getattr(args, "backend", "eager"))
 
 
 def run_eval(args: argparse.Namespace) -> int:
