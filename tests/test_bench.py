@@ -93,3 +93,26 @@ def test_bench_cli_json_with_real_navigable_sets(capsys):
     kept = np.mean([kext_keep(s, 2).sum() for s in real])
     assert out["macs_reduction"]["kext(k=2)"] == pytest.approx(36 / kept)
     assert out["macs_reduction"]["kext(k=2)"] > 1.0
+
+
+def test_bench_tome_variants_price_the_shrinking_token_count():
+    """``tome_r``: each r adds tome(r) (all 36 views, merged) and kext(k)+tome(r); their GMACs follow the
+    token schedule by hand (50 tokens, 4 merged per block until 3 are left: attention on a block's input
+    tokens, MLP on its merged ones, the A x B key similarity of each merge, the final norm on what is left)."""
+    res = run_bench(BenchConfig(model="vit-tiny", k=1, panoramas=1, warmup=0, repeats=1, bf16=False, seed=1,
+                                tome_r=(4,)), progress=False)
+    by_name = {m.name: m for m in res.methods}
+    assert set(by_name) == {"base", "kext(k=1)", "kext(k=1)+thresholds", "tome(r=4)", "kext(k=1)+tome(r=4)"}
+    schedule = [50 - 4 * i for i in range(12)] + [3]
+    assert schedule[-2] == 6
+    patches = (IMG // PATCH) ** 2
+    view = patches * WIDTH * 3 * PATCH * PATCH + 2 * schedule[-1] * WIDTH
+    for t, after in zip(schedule, schedule[1:]):
+        a, b = (t - 1 + 1) // 2, (t - 1) // 2
+        view += t * 4 * WIDTH * WIDTH + after * 2 * WIDTH * MLP + 2 * (t + after) * WIDTH + a * b * (WIDTH // 3)
+    tome, both = by_name["tome(r=4)"], by_name["kext(k=1)+tome(r=4)"]
+    assert tome.views_encoded_per_panorama == 36
+    assert tome.gmacs_per_panorama == pytest.approx(36 * view / 1e9, rel=1e-12)
+    assert both.gmacs_per_panorama == pytest.approx(both.views_encoded_per_panorama * view / 1e9, rel=1e-12)
+    assert by_name["base"].gmacs_per_panorama == pytest.approx(36 * vit_tiny_view_macs() / 1e9, rel=1e-12)
+    assert 1.8 < tome.macs_reduction < 2.0

@@ -17,11 +17,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .compute import ViTCost
 from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder
 from .graph import DataError, MissingDataError
 from .mechanisms.early_exit import ExitConfig
 from .mechanisms.kext import KExtConfig
+from .mechanisms.tome import ToMeConfig
 from .models.vit import create_model
 
 
@@ -39,6 +39,8 @@ class BenchConfig:
     bf16: bool = True
     threads: int | None = None
     weights: str | None = None  # optional state dict (timm layout) for realistic exit behaviour
+    #: ToMe r values: each adds ``tome(r=R)`` (all 36 views, merged) and ``kext(k=K)+tome(r=R)``
+    tome_r: tuple[int, ...] = ()
 
 
 @dataclass
@@ -120,11 +122,15 @@ def load_weights(model: torch.nn.Module, path: str) -> None:
 
 
 def _methods(cfg: BenchConfig) -> dict[str, AdaptiveConfig]:
-    return {
+    out = {
         "base": AdaptiveConfig(),
         f"kext(k={cfg.k})": AdaptiveConfig(kext=KExtConfig(cfg.k)),
         f"kext(k={cfg.k})+thresholds": AdaptiveConfig(kext=KExtConfig(cfg.k), exit=ExitConfig(aggressiveness=cfg.aggressiveness)),
     }
+    for r in cfg.tome_r:
+        out[f"tome(r={r})"] = AdaptiveConfig(tome=ToMeConfig(r))
+        out[f"kext(k={cfg.k})+tome(r={r})"] = AdaptiveConfig(kext=KExtConfig(cfg.k), tome=ToMeConfig(r))
+    return out
 
 
 def run_bench(cfg: BenchConfig, progress: bool = True) -> BenchResult:
@@ -135,7 +141,6 @@ def run_bench(cfg: BenchConfig, progress: bool = True) -> BenchResult:
     if cfg.weights:
         load_weights(model, cfg.weights)
     model.eval()
-    cost = ViTCost.from_config(model.cfg)
     size = model.cfg.img_size
     rng = np.random.default_rng(cfg.seed)
     navsets = sample_navigable_sets(cfg.panoramas, cfg.seed, cfg.data_dir, cfg.split)
@@ -164,8 +169,9 @@ def run_bench(cfg: BenchConfig, progress: bool = True) -> BenchResult:
                 if rep < cfg.warmup:
                     continue
                 times[i].append(res.seconds)
-                macs[i].append(res.macs(cost, "paper"))
-                flops[i].append(sum(cost.flop_counter_flops(int(l)) for l in res.layers))
+                # each encoder's own cost model: a merging one prices its shrinking token count
+                macs[i].append(res.macs(enc.cost, "paper"))
+                flops[i].append(sum(enc.cost.flop_counter_flops(int(l)) for l in res.layers))
                 encoded[i].append(int((res.layers > 0).sum()))
     bar.close()
     out = BenchResult(asdict(cfg), float(np.mean([len(n) for n in navsets])))

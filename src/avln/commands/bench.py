@@ -7,6 +7,7 @@ import json
 import os
 from pathlib import Path
 
+from ..cli_common import ints
 from ..models.vit import MODELS
 
 
@@ -22,7 +23,7 @@ def default_data_dir() -> str | None:
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("bench", help="micro-benchmarks")
     bsub = parser.add_subparsers(dest="bench_command", required=True)
-    enc = bsub.add_parser("encoder", help="base vs k-extension vs k-extension+thresholds on one encoder")
+    enc = bsub.add_parser("encoder", help="base vs k-extension vs k-extension+thresholds (and ToMe with --tome-r) on one encoder")
     enc.add_argument("--model", choices=sorted(MODELS), default="vit-b16")
     enc.add_argument("--k", type=int, default=4)
     enc.add_argument("--aggressiveness", type=float, default=9e-4)
@@ -34,6 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     enc.add_argument("--no-bf16", action="store_true", help="skip the bf16 autocast variants")
     enc.add_argument("--threads", type=int, default=None)
     enc.add_argument("--weights", default=None, help="state dict (timm layout) to load into the encoder")
+    enc.add_argument("--tome-r", type=ints, default=(),
+                     help="ToMe r values (e.g. 4 or 8,16): add tome(r) and kext(k)+tome(r) (token merging inside the ViT)")
     enc.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     enc.add_argument("--out", default=None, help="also write the JSON here")
     enc.set_defaults(func=run_encoder)
@@ -44,7 +47,7 @@ def run_encoder(args: argparse.Namespace) -> int:
 
     cfg = BenchConfig(model=args.model, k=args.k, aggressiveness=args.aggressiveness, panoramas=args.panoramas,
                       warmup=args.warmup, repeats=args.repeats, seed=args.seed, data_dir=args.data_dir, bf16=not args.no_bf16,
-                      threads=args.threads, weights=args.weights)
+                      threads=args.threads, weights=args.weights, tome_r=tuple(args.tome_r))
     result = run_bench(cfg, progress=not args.json)
     text = result.to_json()
     if args.out:
