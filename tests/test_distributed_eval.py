@@ -58,12 +58,15 @@ def one_process(world, checkpoint, tmp_path_factory):
 
 
 @pytest.mark.parametrize("world_size", [1, 2, 3])
-def test_shards_cover_the_items_once_and_unshard_restores_their_order(world_size):
+def test_shards_are_contiguous_blocks_and_unshard_restores_the_order(world_size):
     for n in range(8):
         items = list(range(n))
         parts = [Group(r, world_size).shard(items) for r in range(world_size)]
-        assert sorted(sum(parts, [])) == items
+        assert sum(parts, []) == items  # consecutive blocks, rank by rank (a house's episodes stay together)
+        assert max(map(len, parts)) - min(map(len, parts)) <= 1
         assert Group(0, world_size).unshard(parts) == items
+    with pytest.raises(ValueError, match="not the blocks"):
+        Group(0, 2).unshard([[1], [2, 3, 4]])
 
 
 def test_two_processes_give_the_one_process_report(world, checkpoint, one_process, tmp_path):

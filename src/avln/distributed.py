@@ -50,14 +50,25 @@ class Group:
     def is_main(self) -> bool:
         return self.rank == 0
 
+    def bounds(self, n: int, rank: int | None = None) -> tuple[int, int]:
+        """``[lo, hi)``: the contiguous block of ``n`` items rank ``rank`` (default: this one) takes."""
+        r = self.rank if rank is None else rank
+        return r * n // self.world, (r + 1) * n // self.world
+
     def shard(self, items: Sequence) -> list:
-        """This rank's share of ``items`` in a fixed order: every ``world``-th one from ``rank``."""
-        return list(items[self.rank:: self.world])
+        """This rank's share of ``items``: a contiguous block, in the items' order (ranks 0, 1, ... take
+        consecutive blocks of equal size, +-1). Contiguous rather than every ``world``-th item because
+        datasets list a house's episodes together, and every rank keeps its own lazy feature bank: blocks
+        give each rank mostly its own houses, so few viewpoints are encoded on two ranks."""
+        lo, hi = self.bounds(len(items))
+        return list(items[lo:hi])
 
     def unshard(self, parts: Sequence[Sequence]) -> list:
         """Undo :meth:`shard`: ``parts[r]`` is rank r's share; returns the items in their original order."""
         n = sum(len(p) for p in parts)
-        return [parts[i % self.world][i // self.world] for i in range(n)]
+        if [len(p) for p in parts] != [hi - lo for lo, hi in (self.bounds(n, r) for r in range(self.world))]:
+            raise ValueError(f"shards of sizes {[len(p) for p in parts]} are not the blocks of {n} items")
+        return [x for p in parts for x in p]
 
     def all_gather_object(self, obj: Any) -> list:
         import torch.distributed as dist

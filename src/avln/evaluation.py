@@ -250,9 +250,9 @@ class Evaluator:
     """Loads the dataset, the agent (and what feeds it), the panorama source and (optionally) a feature bank
     once; evaluates many methods through the one episode loop (:func:`avln.episodes.run_episodes`).
 
-    ``group`` (:mod:`avln.distributed`): every rank runs its share of each method's episodes
-    (``items[rank::world]``) and gets every rank's records back in the items' order, so summaries, paired
-    statistics and reports are the one-process ones. ``log`` (:class:`avln.resume.EpisodeLog`, opened):
+    ``group`` (:mod:`avln.distributed`): every rank runs its share of each method's episodes (a
+    contiguous block of the items, :meth:`avln.distributed.Group.shard`) and gets every rank's records
+    back in the items' order, so summaries, paired statistics and reports are the one-process ones. ``log`` (:class:`avln.resume.EpisodeLog`, opened):
     episodes are logged as they finish, and the ones it already holds are read, not run."""
 
     def __init__(self, cfg: EvalConfig, transform: ImageTransform | None = None, progress: bool = True,
