@@ -29,7 +29,8 @@ $PY -m pip install -q torch==2.13.0
 # avln.models.timm_compat.import_timm() makes it importable anyway (see its docstring).
 $PY -m pip install -q --no-deps torchvision==0.28.0 timm==1.0.29
 $PY -m pip install -q "pillow>=5.3,!=8.3.*" "pyyaml>=5.1" "huggingface_hub>=0.24,<2" "safetensors>=0.4.3"
-$PY -m pip install -q -e ".[test,robust,sgm]"
+# backends: onnxruntime + onnx for `avln eval --backend onnxruntime-int8` (pure CPU wheels; no torch requirement)
+$PY -m pip install -q -e ".[test,robust,sgm,backends]"
 # Nothing above may have swapped the CPU torch for another build.
 $PY -c 'import sys, torch; v = torch.__version__; sys.exit(0 if v == "2.13.0+cpu" else f"torch changed to {v}")'
 echo "avln set up: $($PY -c 'import avln, torch; print("avln", avln.__version__, "torch", torch.__version__)')"

@@ -192,3 +192,16 @@ def test_no_double_conversion(vit):
     with pytest.raises(ValueError, match="already runs on backend 'int8-dynamic'"):
         apply_backend(model, "int8-dynamic")
     assert backends.backend_name(model) == "int8-dynamic" and backends.backend_name(vit) == "eager"
+
+
+def test_eval_backend_flag_reaches_the_config():
+    """``avln eval --backend`` lands in EvalConfig.backend (the Evaluator applies it to the agent's backbone);
+    eager by default."""
+    import argparse
+
+    from avln.commands.eval import add_eval_arguments, build_config
+
+    p = argparse.ArgumentParser()
+    add_eval_arguments(p)
+    assert build_config(p.parse_args(["--world", "w", "--backend", "onnxruntime-int8"])).backend == "onnxruntime-int8"
+    assert build_config(p.parse_args(["--world", "w"])).backend == "eager"

@@ -48,9 +48,10 @@ from torch import Tensor, nn
 BACKENDS = ("eager", "int8-dynamic", "compile", "onnxruntime", "onnxruntime-int8", "openvino", "openvino-int8")
 DEFAULT_BACKEND = "eager"
 
-#: the pip package each optional backend needs
+#: the pip packages each optional backend needs, and the avln extra that installs them (none pulls torch)
 PIP_PACKAGE = {"onnxruntime": "onnxruntime onnx", "onnxruntime-int8": "onnxruntime onnx",
                "openvino": "openvino", "openvino-int8": "openvino nncf"}
+EXTRA = {"onnxruntime": "backends", "onnxruntime-int8": "backends", "openvino": "openvino", "openvino-int8": "openvino"}
 
 
 class BackendUnavailable(RuntimeError):
@@ -67,8 +68,9 @@ _FLAGS = {"avx2": "avx2", "fma": "fma", "avx512f": "avx512f", "avx512_vnni": "av
 def cpu_features(cpuinfo: str | None = None) -> dict[str, Any]:
     """What this CPU offers the encoder: ISA flags from ``/proc/cpuinfo``, torch's dispatch level, and whether
     bf16 has hardware support (AMX-BF16 or AVX512-BF16). Without it, bf16 autocast is emulated and runs
-    several times *slower* than fp32 (measured 6x on an AVX2 EPYC), so nothing here ever picks bf16 or a
-    backend by default; :func:`recommended_backend` only reports. ``cpuinfo``: the file's text (tests)."""
+    several times *slower* than fp32 (measured 6x on an AVX2 EPYC); without VNNI/AMX int8 GEMMs fall back
+    to AVX2 (still measured 1.4-1.5x faster than fp32 here for ONNX Runtime). This only reports: nothing
+    here picks bf16 or a backend by default (the default stays ``eager``). ``cpuinfo``: the file's text (tests)."""
     text = cpuinfo
     if text is None:
         try:
@@ -123,7 +125,7 @@ def _require(name: str) -> None:
     missing = [m for m in mods if importlib.util.find_spec(m) is None]
     if missing:
         raise BackendUnavailable(f"backend {name!r} needs {', '.join(missing)}: `pip install {PIP_PACKAGE[name]}` "
-                                 "(or `pip install avln[backends]`); it does not need another torch")
+                                 f"(or `pip install avln[{EXTRA[name]}]`); it does not need another torch")
 
 
 # ------------------------------------------------------------------ the block wrapper
