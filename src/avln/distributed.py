@@ -24,8 +24,11 @@ from typing import Any, Callable, Iterator, Sequence
 
 import torch
 
-#: how long a rank waits for the others at a collective (an evaluation shard can take a while)
-DEFAULT_TIMEOUT_S = 1800.0
+#: how long a rank waits for the others at a collective: ranks meet once per method, after their shares
+#: of its episodes, and one share of a long online run can finish hours after another. A rank that dies
+#: is noticed at once (its connection closes), so the wait only bounds a rank that hangs.
+#: ``AVLN_DIST_TIMEOUT_S`` overrides it.
+DEFAULT_TIMEOUT_S = float(os.environ.get("AVLN_DIST_TIMEOUT_S", 24 * 3600))
 
 
 def default_backend(local_world: int = 1) -> str:
