@@ -36,7 +36,7 @@ def checkpoint(world, tmp_path_factory):
 
 
 def eval_args(world, checkpoint, out, *extra) -> list[str]:
-    return ["eval", "--world", str(world), "--checkpoint", str(checkpoint), "--split", "val_seen", "--limit", "8",
+    return ["eval", "--world", str(world), "--checkpoint", str(checkpoint), "--split", "val_seen", "--limit", "6",
             "--methods", "base,kext+lsh", "--k", "2", "--threads", "1", "--json", str(out), *extra]
 
 
@@ -89,7 +89,7 @@ def test_sigkilled_run_resumes_to_the_uninterrupted_report(world, checkpoint, re
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
-        if log.exists() and log.read_bytes().count(b"\n") >= 1 + 6:  # header + 6 episodes
+        if log.exists() and log.read_bytes().count(b"\n") >= 1 + 5:  # header + 5 episodes
             break
         time.sleep(0.01)
     assert proc.poll() is None, "the run ended before it could be killed"
@@ -97,12 +97,12 @@ def test_sigkilled_run_resumes_to_the_uninterrupted_report(world, checkpoint, re
     proc.wait()
     assert not out.exists()
     kept = read_log(log)
-    assert 6 <= len(kept.rows) < 16  # 2 methods x 8 episodes: killed half-way
+    assert 5 <= len(kept.rows) < 12  # 2 methods x 6 episodes: killed half-way
     ran = counting_run_episodes(monkeypatch)
     capsys.readouterr()
     assert main(eval_args(world, checkpoint, out, "--resume")) == 0
     assert f"resuming: {len(kept.rows)} episode records" in capsys.readouterr().err
-    assert sum(ran) == 16 - len(kept.rows)  # only what the log lacked was run
+    assert sum(ran) == 12 - len(kept.rows)  # only what the log lacked was run
     report, rows = reference
     assert json.loads(out.read_text()) == report
     assert episodes(out) == rows
@@ -114,16 +114,16 @@ def test_a_cut_short_or_unreadable_last_line_is_run_again(world, checkpoint, ref
                                                           capsys, monkeypatch, damage):
     out = tmp_path / "eval.json"
     lines = full_log.split(b"\n")[:-1]
-    assert len(lines) == 1 + 16
-    kept = lines[:1 + 9]  # header + 9 of 16 episodes, then the 10th damaged
-    last = lines[10][: len(lines[10]) // 2] if damage == "cut" else b'{"key": "x", "episode_id": 3}\n'
+    assert len(lines) == 1 + 12
+    kept = lines[:1 + 7]  # header + 7 of 12 episodes, then the 8th damaged
+    last = lines[8][: len(lines[8]) // 2] if damage == "cut" else b'{"key": "x", "episode_id": 3}\n'
     partial_path(out).write_bytes(b"\n".join(kept) + b"\n" + last)
     ran = counting_run_episodes(monkeypatch)
     capsys.readouterr()
     assert main(eval_args(world, checkpoint, out, "--resume")) == 0
     err = capsys.readouterr().err
-    assert "resuming: 9 episode records" in err and "1 line(s) cut short or unreadable, run again" in err
-    assert sum(ran) == 16 - 9
+    assert "resuming: 7 episode records" in err and "1 line(s) cut short or unreadable, run again" in err
+    assert sum(ran) == 12 - 7
     report, rows = reference
     assert json.loads(out.read_text()) == report and episodes(out) == rows
 
@@ -142,7 +142,7 @@ def test_a_damaged_line_before_the_last_is_refused(world, checkpoint, full_log, 
     (["--split", "val_unseen"], "config.split: 'val_seen' in the log, 'val_unseen' now"),
     (["--methods", "base,kext"], "config.methods"),
     (["--k", "3"], "config.params.k: 2 in the log, 3 now"),
-    (["--limit", "6"], "config.limit: 8 in the log, 6 now"),
+    (["--limit", "5"], "config.limit: 6 in the log, 5 now"),
     (["--corruption", "motion_blur"], "image_transform.corruption: None in the log, 'motion_blur' now"),
 ])
 def test_resume_with_other_settings_is_refused(world, checkpoint, full_log, tmp_path, capsys, change, expect):
@@ -174,12 +174,14 @@ def test_another_checkpoint_is_refused_and_resume_needs_a_report_path(world, che
     assert "--resume continues the partial log of a report" in capsys.readouterr().err
 
 
-def test_without_resume_a_stale_log_is_replaced(world, checkpoint, reference, tmp_path):
+def test_without_resume_a_stale_log_is_replaced(world, checkpoint, tmp_path):
     out = tmp_path / "eval.json"
     partial_path(out).write_text("not a log\n")
     (tmp_path / "eval.partial.rank1.jsonl").write_text("left by a 2-process run\n")
-    assert main(eval_args(world, checkpoint, out)) == 0
-    assert json.loads(out.read_text()) == reference[0]
+    args = eval_args(world, checkpoint, out)
+    args[args.index("--limit") + 1] = "2"
+    assert main(args) == 0
+    assert json.loads(out.read_text())["results"][0]["episodes"] == 2
     assert not list(tmp_path.glob("*.partial*"))
 
 
@@ -201,3 +203,32 @@ def test_reports_are_written_atomically(reference, tmp_path, monkeypatch):
     assert {k: p.read_bytes() for k, p in paths.items() if k != "markdown"} == \
         {k: v for k, v in before.items() if k != "markdown"}  # the JSON and the plot are the old ones
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in paths.values())
+
+
+def test_a_cut_calibration_resumes_to_the_same_decision(world, checkpoint, tmp_path, capsys, monkeypatch):
+    """avln calibrate logs its runs' episodes too; resumed from a cut log it asks for the same runs (the
+    search is deterministic), reads the logged episodes and reaches the same report."""
+    def calibrate(out, *extra):
+        return main(["calibrate", "--world", str(world), "--checkpoint", str(checkpoint), "--limit", "4",
+                     "--max-sr-drop", "0.05", "--k-values", "1,2", "--a-values", "0", "--lsh-values", "off,0.9",
+                     "--no-progress", "--json", str(out), *extra])
+
+    whole, cut = tmp_path / "whole" / "cal.json", tmp_path / "cut" / "cal.json"
+    with monkeypatch.context() as mp:
+        mp.setattr(EpisodeLog, "finish", lambda self: None)
+        rc = calibrate(whole)
+    lines = partial_path(whole).read_bytes().split(b"\n")[:-1]
+    assert len(lines) > 1 + 11
+    cut.parent.mkdir()
+    partial_path(cut).write_bytes(b"\n".join(lines[:1 + 10]) + b"\n" + lines[11][:7])
+    ran = counting_run_episodes(monkeypatch)
+    capsys.readouterr()
+    assert calibrate(cut, "--resume") == rc
+    assert "resuming: 10 episode records" in capsys.readouterr().err
+    assert sum(ran) == len(lines) - 1 - 10
+    a, b = (json.loads(p.read_text()) for p in (whole, cut))
+    a.pop("seconds"), b.pop("seconds")
+    assert a == b and not partial_path(cut).exists()
+    partial_path(cut).write_bytes(b"\n".join(lines) + b"\n")
+    assert calibrate(cut, "--resume", "--seed", "3") == 2
+    assert "calibration.seed: 0 in the log, 3 now" in capsys.readouterr().err

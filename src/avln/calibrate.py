@@ -266,10 +266,13 @@ def _stderr(msg: str) -> None:
 
 
 def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str], None] = _stderr,
-              evaluator: Evaluator | None = None, group=None) -> dict:
+              evaluator: Evaluator | None = None, group=None,
+              episode_log: Callable[[Evaluator], object] | None = None) -> dict:
     """Measure base, search, and return the report dict (``chosen`` is None when nothing fits). ``group``
     (:mod:`avln.distributed`): every rank runs this together; each run's episodes are sharded and gathered
-    by the Evaluator, so every rank sees every record and takes the same search steps."""
+    by the Evaluator, so every rank sees every record and takes the same search steps. ``episode_log(ev)``:
+    the opened :class:`avln.resume.EpisodeLog` the evaluator logs to (and resumes from: the search is
+    deterministic, so a resumed calibration asks for the same runs and reads the ones already logged)."""
     if not Path(cfg.world_dir).is_dir():
         raise MissingDataError(
             f"world {cfg.world_dir} not found: build it with `avln world build --out {cfg.world_dir}`")
@@ -287,6 +290,8 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
     elif ev.bank is None:
         raise ValueError("calibration replays exits from the feature bank; pass an Evaluator with use_bank=True "
                          "and no image transform")
+    if episode_log is not None:
+        ev.log = episode_log(ev)
     n_grid = len(cfg.k_values) * len(cfg.a_values) * len(cfg.lsh_values)
     log(f"calibrate: {len(ev.items)} instructions of {cfg.dataset}/{cfg.split}, {cfg.search} search "
         f"(full grid: {n_grid} settings), {'bank' if ev.bank is not None else 'feature-file'} mode")

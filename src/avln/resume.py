@@ -58,6 +58,23 @@ def file_sha256(path: str | Path | None) -> str | None:
     return h.hexdigest()
 
 
+def evaluator_settings(evaluator) -> dict:
+    """What an :class:`avln.evaluation.Evaluator`'s episodes depend on, for a log's header: its config, the
+    agent's metadata, the SHA-256 of the checkpoint, of the world's manifest and of the episode ids (a
+    changed dataset file). Commands add their own (the image condition, a calibration's search)."""
+    from dataclasses import asdict
+
+    cfg = evaluator.cfg
+    ids = "\n".join(evaluator.task.start(it).episode_id for it in evaluator.items)
+    return {
+        "config": {**asdict(cfg), "params": asdict(cfg.params)},
+        "agent": evaluator.meta,
+        "checkpoint_sha256": file_sha256(cfg.checkpoint),
+        "world_manifest_sha256": file_sha256(Path(cfg.world_dir) / "world.json"),
+        "episodes_sha256": hashlib.sha256(ids.encode()).hexdigest(),
+    }
+
+
 def partial_path(out_json: str | Path, rank: int = 0, world: int = 1) -> Path:
     """Where rank ``rank`` of ``world`` logs the episodes of the report ``out_json``."""
     suffix = ".partial.jsonl" if world <= 1 else f".partial.rank{rank}.jsonl"

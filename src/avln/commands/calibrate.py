@@ -68,6 +68,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         ">= -budget (interval, default), or when the measured SR is (point, the paper's way)")
     p.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md table, .png plot)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the killed calibration of the same --json OUT and settings from its per-episode log "
+                        "(OUT.partial.jsonl, as avln eval --resume)")
     p.add_argument("--procs", type=int, default=1,
                    help="shard each run's episodes over N local processes (as `avln eval --procs`; or use torchrun)")
     p.set_defaults(func=run)
@@ -75,7 +78,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..distributed import launch
+    from ..graph import DataError
 
+    if getattr(args, "resume", False) and not args.out:
+        raise DataError("--resume continues the partial log of a report: give the same --json OUT as the run it "
+                        "continues")
     return launch(_calibrate, args, getattr(args, "procs", 1), what="a calibration rank")
 
 
@@ -91,16 +98,32 @@ def _calibrate(args: argparse.Namespace, group) -> int:
                             agent_options=agent_options, source=args.source,
                             source_options=dict(args.source_option))
     main = group is None or group.is_main
-    report = calibrate(cfg, progress=not args.no_progress and main, group=group,
-                       **({} if main else {"log": lambda msg: None}))
-    if not main:
-        return 0 if report["chosen"] is not None else 1
-    print(markdown(report))
-    if args.out:
-        paths = write_calibration(report, args.out)
-        print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
-    if report["chosen"] is None:
-        print("avln: no setting within the SR budget; base is the only option", file=sys.stderr)
-        return 1
-    print(report["chosen"]["eval_command"])
-    return 0
+    logs: list = []
+
+    def open_log(ev):  # every episode of every run logged as it finishes (see avln.resume)
+        from dataclasses import asdict
+
+        from ..resume import EpisodeLog, evaluator_settings
+
+        settings = {"command": "avln calibrate", "calibration": asdict(cfg), **evaluator_settings(ev)}
+        logs.append(EpisodeLog(args.out, settings, resume=getattr(args, "resume", False), group=group).open())
+        return logs[-1]
+
+    try:
+        report = calibrate(cfg, progress=not args.no_progress and main, group=group,
+                           episode_log=open_log if args.out else None, **({} if main else {"log": lambda msg: None}))
+    finally:
+        for log in logs:
+            log.close()
+    if main:
+        print(markdown(report))
+        if args.out:
+            paths = write_calibration(report, args.out)
+            print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
+        if report["chosen"] is None:
+            print("avln: no setting within the SR budget; base is the only option", file=sys.stderr)
+        else:
+            print(report["chosen"]["eval_command"])
+    for log in logs:
+        log.finish()  # the report is on disk: the partial logs go
+    return 1 if report["chosen"] is None else 0

@@ -153,24 +153,14 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def run_settings(evaluator, args: argparse.Namespace) -> dict:
     """Everything a run's episodes depend on, as its partial log's header keeps them: ``--resume`` refuses
-    a log whose settings differ. Beyond the config: the image condition, the agent's metadata, the
-    checkpoint's and the world manifest's SHA-256, and the episode ids (a changed dataset file)."""
-    import hashlib
-    from dataclasses import asdict
+    a log whose settings differ (:func:`avln.resume.evaluator_settings`, plus the image condition)."""
+    from ..resume import evaluator_settings
 
-    from ..resume import file_sha256
-
-    cfg = evaluator.cfg
-    ids = "\n".join(evaluator.task.start(it).episode_id for it in evaluator.items)
     return {
         "command": "avln eval",
-        "config": {**asdict(cfg), "params": asdict(cfg.params)},
         "image_transform": {"corruption": args.corruption, "severity": args.severity if args.corruption else None,
                             "denoise": args.denoise},
-        "agent": evaluator.meta,
-        "checkpoint_sha256": file_sha256(cfg.checkpoint),
-        "world_manifest_sha256": file_sha256(Path(cfg.world_dir) / "world.json"),
-        "episodes_sha256": hashlib.sha256(ids.encode()).hexdigest(),
+        **evaluator_settings(evaluator),
     }
 
 
