@@ -100,7 +100,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="write OUT.json and OUT.md")
+    ap.add_argument("--compare", nargs=2, metavar=("EAGER_JSON", "BACKEND_JSON"), default=None,
+                    help="instead of timing: pair two `avln eval --json` reports of the same episodes (eager and "
+                         "--backend X) episode by episode: SR of each method on both, paired SR difference, ms/step ratio")
     args = ap.parse_args(argv)
+    if args.compare:
+        return compare_evals(*args.compare, out=args.out, argv=argv)
 
     torch.set_num_threads(args.threads)
     try:  # no pool of compile worker processes next to a single-thread measurement
@@ -192,6 +197,63 @@ def main(argv: list[str] | None = None) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
         out.with_suffix(".md").write_text(f"`{report['command']}`\n\n{table}\n")
+    return 0
+
+
+def compare_evals(eager_json: str, backend_json: str, out: str | None, argv: list[str] | None) -> int:
+    """SR per method on eager and on a backend, their paired difference on the same episodes (bootstrap
+    interval, McNemar), and the wall ms/step ratio; plus ``all`` on the backend against eager ``base``."""
+    from avln.paired import mcnemar, paired_difference
+
+    def load(path: str) -> tuple[dict, dict[str, dict[str, dict]]]:
+        report = json.loads(Path(path).read_text())
+        eps: dict[str, dict[str, dict]] = {}
+        for line in Path(path).with_suffix(".episodes.jsonl").read_text().splitlines():
+            rec = json.loads(line)
+            eps.setdefault(rec["label"], {})[rec["episode_id"]] = rec
+        return report, eps
+
+    (rep_a, eps_a), (rep_b, eps_b) = load(eager_json), load(backend_json)
+    rows_a = {r["method"]: r for r in rep_a["results"]}
+    rows_b = {r["method"]: r for r in rep_b["results"]}
+    lines = []
+    for m in rows_a:
+        if m not in rows_b:
+            continue
+        ids = sorted(set(eps_a[m]) & set(eps_b[m]))
+        sa = np.array([eps_a[m][e]["metrics"]["SR"] for e in ids])
+        sb = np.array([eps_b[m][e]["metrics"]["SR"] for e in ids])
+        same_path = float(np.mean([eps_a[m][e]["trajectory"] == eps_b[m][e]["trajectory"] for e in ids]))
+        d = paired_difference(100 * sa, 100 * sb)
+        lines.append({"method": m, "episodes": len(ids), "SR_eager": 100 * sa.mean(), "SR_backend": 100 * sb.mean(),
+                      "SR_diff": d["diff"], "SR_diff_ci": [d["ci_low"], d["ci_high"]], "mcnemar_p": mcnemar(sa, sb)["p_exact"],
+                      "same_trajectory_share": same_path,
+                      "ms_per_step_eager": rows_a[m]["wall_ms_per_step"], "ms_per_step_backend": rows_b[m]["wall_ms_per_step"],
+                      "encoder_ms_per_step_eager": rows_a[m]["encoder_ms_per_step"],
+                      "encoder_ms_per_step_backend": rows_b[m]["encoder_ms_per_step"]})
+    for r in lines:
+        r["wall_speedup"] = r["ms_per_step_eager"] / r["ms_per_step_backend"]
+        r["encoder_speedup"] = r["encoder_ms_per_step_eager"] / r["encoder_ms_per_step_backend"]
+    head = {"eager": eager_json, "backend": backend_json, "rows": lines,
+            "command": "python benchmarks/backends.py " + " ".join(argv if argv is not None else sys.argv[1:])}
+    if "base" in rows_a and "all" in rows_b:
+        head["all_on_backend_over_eager_base_wall"] = rows_a["base"]["wall_ms_per_step"] / rows_b["all"]["wall_ms_per_step"]
+        head["all_on_backend_over_eager_base_encoder"] = rows_a["base"]["encoder_ms_per_step"] / rows_b["all"]["encoder_ms_per_step"]
+    md = ["| method | episodes | SR eager | SR backend | paired SR diff [95% CI] (McNemar p) | same trajectory | "
+          "ms/step eager | ms/step backend | wall speed-up | encoder speed-up |", "|" + "---|" * 10]
+    for r in lines:
+        md.append(f"| {r['method']} | {r['episodes']} | {r['SR_eager']:.1f} | {r['SR_backend']:.1f} | {r['SR_diff']:+.1f} "
+                  f"[{r['SR_diff_ci'][0]:+.1f}, {r['SR_diff_ci'][1]:+.1f}] (p {r['mcnemar_p']:.2g}) | "
+                  f"{100 * r['same_trajectory_share']:.0f}% | {r['ms_per_step_eager']:.0f} | {r['ms_per_step_backend']:.0f} | "
+                  f"{r['wall_speedup']:.2f}x | {r['encoder_speedup']:.2f}x |")
+    if "all_on_backend_over_eager_base_wall" in head:
+        md.append(f"\n`all` on the backend over eager `base`: {head['all_on_backend_over_eager_base_wall']:.2f}x wall "
+                  f"(encoder alone {head['all_on_backend_over_eager_base_encoder']:.2f}x)")
+    table = "\n".join(md)
+    print(table)
+    if out:
+        Path(out).with_suffix(".json").write_text(json.dumps(head, indent=2) + "\n")
+        Path(out).with_suffix(".md").write_text(f"`{head['command']}`\n\n{table}\n")
     return 0
 
 
