@@ -17,7 +17,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterable, Sequence
+from typing import TYPE_CHECKING, Callable, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -264,6 +264,8 @@ class Evaluator:
 
         resolve_factory(cfg.agent)  # a bad --agent fails before any data is read
         self.cfg, self.transform, self.group, self.log = cfg, transform, group, log
+        #: what this evaluator's log rows are filed under beside the method (see :func:`run_key`)
+        self.log_scope: str | None = None
         self.progress = progress and (group is None or group.is_main)
         world = Path(cfg.world_dir)
         self.connectivity = world / "connectivity"
@@ -306,7 +308,7 @@ class Evaluator:
         (panoramas are cached before the transform). The bank holds clean features, so any transform drops it."""
         ev = copy.copy(self)
         ev.transform = transform
-        ev.log = None  # another image condition: the log's records are not its own
+        ev.log, ev.log_scope = None, None  # another image condition: the log's records are not its own
         if transform is not None:
             ev.bank = None
         return ev
@@ -360,30 +362,56 @@ class Evaluator:
                  label: str | None = None) -> tuple[dict, list[EpisodeRecord]]:
         """One method over every item: its summary and its records in the items' order (``label``: how the
         log names the run; the default is the method's name)."""
+        summary, records, _ = self.evaluate_episodes(name, params, online, label)
+        return summary, records
+
+    def evaluate_episodes(self, name: str, params: MethodParams, online: bool, label: str | None = None,
+                          extra: "Callable[[EpisodeRecord], dict] | None" = None
+                          ) -> tuple[dict, list[EpisodeRecord], list[dict]]:
+        """:meth:`evaluate`, plus what ``extra(record)`` measured right after each episode ended (called once
+        per episode run here, in order; JSON-ready dicts). The measurements travel with the records: logged
+        beside them (read back on ``--resume``) and gathered from every rank, so a caller that reports
+        something the record does not hold (the robustness study's pixel shift) reports the one-process
+        figure. Without ``extra`` the list holds empty dicts."""
         torch.manual_seed(self.cfg.seed)
         encoder, observer = self.observer(name, params, online)
-        logs = self._records(name, params, online, label or name, observer)
-        return summarise(logs, encoder, timed=online), logs
+        logs, extras = self._records(name, params, online, label or name, observer, extra)
+        return summarise(logs, encoder, timed=online), logs, extras
 
-    def _records(self, name: str, params: MethodParams, online: bool, label: str, observer) -> list[EpisodeRecord]:
-        """Every item's record of one method: this rank's share run (less what the log already holds), then
-        every rank's gathered. Records are normalised to their JSON form (:func:`record_to_row`), so a record
-        read back from a log, or sent by another rank, is the one this process would have made."""
+    def _records(self, name: str, params: MethodParams, online: bool, label: str, observer,
+                 extra: "Callable[[EpisodeRecord], dict] | None" = None) -> tuple[list[EpisodeRecord], list[dict]]:
+        """Every item's record of one method (and its ``extra``): this rank's share run (less what the log
+        already holds), then every rank's gathered. Records are normalised to their JSON form
+        (:func:`record_to_row`), so a record read back from a log, or sent by another rank, is the one this
+        process would have made."""
         items = self.items if self.group is None else self.group.shard(self.items)
-        key = run_key(name, params, online)
+        key = run_key(name, params, online, self.log_scope)
         done = {} if self.log is None else self.log.done(key)
+        done_extra = {} if not done else self.log.done_extras(key)
         ids = [self.task.start(it).episode_id for it in items] if done else []
         todo = [it for it, eid in zip(items, ids) if eid not in done] if done else items
-        on_record = None if self.log is None else (lambda r: self.log.append(key, label, r))
+        fresh_extra: list[dict] = []
+
+        def on_record(record: EpisodeRecord) -> None:  # right after the episode: extra sees only its own
+            measured = {} if extra is None else extra(record)
+            fresh_extra.append(measured)
+            if self.log is not None:
+                self.log.append(key, label, record, measured if extra is not None else None)
+
+        hooked = self.log is not None or extra is not None
         fresh = run_episodes(todo, self.task, self.env, self.agent, observer, batch_size=1, seed=self.cfg.seed,
-                             progress=label if self.progress else None, leave=False, on_record=on_record)
+                             progress=label if self.progress else None, leave=False,
+                             on_record=on_record if hooked else None)
         fresh = [record_from_row(record_to_row(r)) for r in fresh]
+        if not hooked:
+            fresh_extra = [{} for _ in fresh]
+        pairs = list(zip(fresh, fresh_extra))
         if done:
-            by_id = {r.episode_id: r for r in fresh}
-            fresh = [done[eid] if eid in done else by_id[eid] for eid in ids]
-        if self.group is None:
-            return fresh
-        return self.group.unshard(self.group.all_gather_object(fresh))
+            by_id = {r.episode_id: (r, x) for r, x in pairs}
+            pairs = [(done[eid], done_extra.get(eid, {})) if eid in done else by_id[eid] for eid in ids]
+        if self.group is not None:
+            pairs = self.group.unshard(self.group.all_gather_object(pairs))
+        return [r for r, _ in pairs], [x for _, x in pairs]
 
     def run(self) -> dict:
         cfg = self.cfg
@@ -474,10 +502,13 @@ def episode_row(record: EpisodeRecord) -> dict:
     return row
 
 
-def run_key(name: str, params: MethodParams, online: bool) -> str:
+def run_key(name: str, params: MethodParams, online: bool, scope: str | None = None) -> str:
     """What a resumable run's log files a method's episodes under: the method, all its parameters, and
-    whether it ran online or from the bank (an ``--timing`` run logs both)."""
-    return json.dumps([name, asdict(params), "online" if online else "bank"], sort_keys=True)
+    whether it ran online or from the bank (an ``--timing`` run logs both); ``scope`` (an
+    :attr:`Evaluator.log_scope`) tells apart runs of one command that differ otherwise (the robustness
+    study's image conditions: the same method under another corruption is another run)."""
+    parts = [name, asdict(params), "online" if online else "bank"]
+    return json.dumps(parts if scope is None else [scope, *parts], sort_keys=True)
 
 
 def precomputed_observer(features, config: AdaptiveConfig):

@@ -29,7 +29,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -37,6 +37,7 @@ from .geometry import CAMERA_VFOV, NUM_VIEWS
 from .graph import DataError, MissingDataError
 
 if TYPE_CHECKING:
+    from .distributed import Group
     from .interfaces import AgentBundle, AgentContext
 
 Key = tuple[str, str]
@@ -338,17 +339,34 @@ def backbone_from_weights(path: str | Path, num_heads: int | None = None):
         raise DataError(f"{path}: not timm ViT weights avln can load: {' '.join(str(exc).split())[:300]}") from exc
 
 
+#: viewpoints each rank of a distributed export encodes between two gathers at rank 0 (bounds the memory a
+#: gather holds: 32 x 36 x 768 float32 = 3.5 MB per rank for ViT-B/16); ``AVLN_EXPORT_CHUNK`` overrides it
+EXPORT_CHUNK = 32
+
+
+def export_chunk() -> int:
+    return max(1, int(os.environ.get("AVLN_EXPORT_CHUNK", EXPORT_CHUNK)))
+
+
 def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np.ndarray],
                     connectivity: str | Path, keys: Sequence[Key], method: str, params=None,
                     preprocess: Callable | None = None, preprocessing: Preprocessing | None = None,
-                    provenance: Mapping[str, Any] | None = None, progress: bool = True) -> ExportSummary:
+                    provenance: Mapping[str, Any] | None = None, progress: bool = True,
+                    group: "Group | None" = None) -> ExportSummary | None:
     """Encode every (scan, viewpoint) of ``keys`` with ``method`` and write a HAMT/DUET-layout file.
 
     The features are what ``avln eval`` hands an agent at that viewpoint: the same encoder
     (:class:`~avln.encoder.AdaptivePanoramaEncoder` with :func:`~avln.evaluation.method_config`) behind the
     same observer (:class:`~avln.episodes.EncoderObserver`, whose compute accounting fills the sidecar),
     on the navigable views of the same graphs (:class:`~avln.episodes.GraphEnv`). The file is written
-    next to ``out`` and renamed at the end, so a half-written export never looks finished.
+    next to ``out`` and renamed at the end, so a half-written export never looks finished; the sidecar
+    is written atomically too.
+
+    ``group`` (:mod:`avln.distributed`, ``avln features export --procs N`` / torchrun): each rank encodes a
+    contiguous block of ``keys`` and sends its features to rank 0 every :func:`export_chunk` viewpoints
+    (a collective, so no shared file system is needed across nodes); rank 0 alone writes the file and the
+    sidecar, with the one-process contents (a viewpoint's features depend on that viewpoint alone), and
+    returns the summary; the other ranks return None.
     """
     import h5py
     import torch
@@ -405,38 +423,69 @@ def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np
     for k, v in (provenance or {}).items():
         attrs[k] = v if isinstance(v, (str, int, float)) else json.dumps(v)
     dim = int(backbone.embed_dim)
+    h, w = (preprocessing.input_size if preprocessing is not None else (0, 0))
+
+    def encode(scan: str, vp: str, name: str) -> tuple[str, np.ndarray, dict]:
+        ep = env.reset(None, EpisodeStart(f"export:{name}", scan, vp, 0.0))
+        observer.begin(ep)
+        feats, cost = observer.observe(ep)
+        observer.end(ep)
+        feats = np.asarray(feats, dtype=np.float32)
+        if feats.shape != (NUM_VIEWS, dim):
+            raise ValueError(f"the encoder returned {feats.shape} for {name}, expected ({NUM_VIEWS}, {dim})")
+        counts = np.bincount(np.asarray(cost.status), minlength=4)
+        return name, feats, {
+            "scan": scan, "viewpoint": vp, "GMACs": cost.macs_paper / 1e9, "GMACs_full": cost.macs_full / 1e9,
+            "GMACs_vit_b16_equiv": cost.vitb16_macs_paper / 1e9,
+            "views": {"full": int(counts[0]), "exited": int(counts[1]), "masked": int(counts[3])},
+            "exit_layers": list(cost.exit_layers),
+        }
+
+    def encoded() -> Iterator[list[tuple[str, np.ndarray, dict]]]:
+        """Batches of encoded viewpoints, on the main rank (the others encode their share, send, and get [])."""
+        todo = list(zip(keys, names))
+        if group is None:
+            for (scan, vp), name in todo:
+                yield [encode(scan, vp, name)]
+            return
+        mine, chunk = group.shard(todo), export_chunk()
+        rounds = max(math.ceil((hi - lo) / chunk) for lo, hi in (group.bounds(len(todo), r)
+                                                                          for r in range(group.world)))
+        for i in range(rounds):
+            batch = [encode(scan, vp, name) for (scan, vp), name in mine[i * chunk:(i + 1) * chunk]]
+            parts = group.all_gather_object(batch)
+            yield [x for part in parts for x in part] if group.is_main else []
+
+    main = group is None or group.is_main
     try:
-        with h5py.File(tmp, "w") as f:
-            for (scan, vp), name in zip(tqdm(keys, desc=f"features ({method})", unit="vp", disable=not progress,
-                                             dynamic_ncols=True), names):
-                ep = env.reset(None, EpisodeStart(f"export:{name}", scan, vp, 0.0))
-                observer.begin(ep)
-                feats, cost = observer.observe(ep)
-                observer.end(ep)
-                feats = np.asarray(feats, dtype=np.float32)
-                if feats.shape != (NUM_VIEWS, dim):
-                    raise ValueError(f"the encoder returned {feats.shape} for {name}, expected ({NUM_VIEWS}, {dim})")
-                ds = f.create_dataset(name, data=feats)
-                h, w = (preprocessing.input_size if preprocessing is not None else (0, 0))
-                # HAMT's precompute writes these per-viewpoint attributes too; scanId / viewpointId also undo
-                # the key's ambiguity when ids contain underscores
-                ds.attrs.update(scanId=scan, viewpointId=vp, image_w=w, image_h=h,
-                                vfov=round(math.degrees(CAMERA_VFOV)))
-                counts = np.bincount(np.asarray(cost.status), minlength=4)
-                per_vp[name] = {
-                    "scan": scan, "viewpoint": vp, "GMACs": cost.macs_paper / 1e9, "GMACs_full": cost.macs_full / 1e9,
-                    "GMACs_vit_b16_equiv": cost.vitb16_macs_paper / 1e9,
-                    "views": {"full": int(counts[0]), "exited": int(counts[1]), "masked": int(counts[3])},
-                    "exit_layers": list(cost.exit_layers),
-                }
+        f = h5py.File(tmp, "w") if main else None
+        try:
+            bar = tqdm(total=len(keys), desc=f"features ({method})", unit="vp", disable=not (progress and main),
+                       dynamic_ncols=True)
+            for batch in encoded():
+                for name, feats, entry in batch:
+                    ds = f.create_dataset(name, data=feats)
+                    # HAMT's precompute writes these per-viewpoint attributes too; scanId / viewpointId also
+                    # undo the key's ambiguity when ids contain underscores
+                    ds.attrs.update(scanId=entry["scan"], viewpointId=entry["viewpoint"], image_w=w, image_h=h,
+                                    vfov=round(math.degrees(CAMERA_VFOV)))
+                    per_vp[name] = entry
+                bar.update(len(batch))
+            bar.close()
+            if not main:
+                return None
             f.attrs["viewpoints"] = len(keys)
             f.attrs["feature_dim"] = dim
             for k, v in attrs.items():  # plain str: h5py cannot store str subclasses (torch's TorchVersion)
                 f.attrs[k] = str(v) if isinstance(v, str) else v
+        finally:
+            if f is not None:
+                f.close()
         os.replace(tmp, out)
     finally:
-        if tmp.exists():
+        if main and tmp.exists():
             tmp.unlink()
+    per_vp = {name: per_vp[name] for name in names}  # the keys' order, however the ranks sent them
     rows = list(per_vp.values())
     totals = {
         "viewpoints": len(rows),
@@ -450,7 +499,9 @@ def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np
            "note": "compute of the adaptive encoder at each viewpoint (GMACs: thop's convention, avln.compute); a "
                    "HAMT/DUET run over the file reads these features without computing them",
            "viewpoints": per_vp}
-    sidecar.write_text(json.dumps(doc, indent=1))
+    from .atomic import atomic_write_text
+
+    atomic_write_text(sidecar, json.dumps(doc, indent=1))
     return ExportSummary(out, sidecar, len(rows), dim, attrs, totals)
 
 

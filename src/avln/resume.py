@@ -1,4 +1,5 @@
-"""The per-episode log that makes a long run resumable (``avln eval --json OUT.json [--resume]``).
+"""The per-episode log that makes a long run resumable (``avln eval --json OUT.json [--resume]``, and
+``avln calibrate`` / ``avln robustness``, which log every episode of their runs the same way).
 
 While a run goes, every finished episode of every method is appended, one JSON line each, to
 ``OUT.partial.jsonl`` beside the report (rank R of a distributed run: ``OUT.partial.rank<R>.jsonl``, one
@@ -36,6 +37,8 @@ if TYPE_CHECKING:
 #: the header's marker and format version
 HEADER_KEY = "avln_episode_log"
 FORMAT = 1
+#: a row's key for what a command measured per episode beside the record (ignored by record_from_row)
+EXTRA_KEY = "extra"
 
 
 def normalise(settings: dict) -> dict:
@@ -223,9 +226,19 @@ class EpisodeLog:
         """Episode id -> record of the episodes earlier runs finished under ``key``."""
         return {eid: record_from_row(row) for eid, row in self._done.get(key, {}).items()}
 
-    def append(self, key: str, label: str, record: EpisodeRecord) -> None:
-        """Log one finished episode (one unbuffered write: a kill leaves a whole line or a cut-short one)."""
-        self._write(json.dumps({"key": key, "label": label, **record_to_row(record)}))
+    def done_extras(self, key: str) -> dict[str, dict]:
+        """Episode id -> the ``extra`` measurements logged with each episode :meth:`done` returns ({} where
+        none were): what a command measures per episode outside the record (the robustness study's pixel
+        shift under a corruption), so a resumed run can report it without re-running the episode."""
+        return {eid: dict(row.get(EXTRA_KEY) or {}) for eid, row in self._done.get(key, {}).items()}
+
+    def append(self, key: str, label: str, record: EpisodeRecord, extra: dict | None = None) -> None:
+        """Log one finished episode (one unbuffered write: a kill leaves a whole line or a cut-short one);
+        ``extra``: JSON-ready measurements kept beside the record (see :meth:`done_extras`)."""
+        row = {"key": key, "label": label, **record_to_row(record)}
+        if extra is not None:
+            row[EXTRA_KEY] = extra
+        self._write(json.dumps(row))
 
     def _write(self, line: str) -> None:
         data = (line + "\n").encode()

@@ -22,7 +22,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 from tqdm import tqdm
@@ -36,6 +36,10 @@ TABLE1_METHODS = ("base", "all")
 #: the corruptions of the per-mechanism table (paper: the two that cost the mechanisms most)
 TABLE2_CORRUPTIONS = ("low_lighting", "motion_blur")
 TABLE2_METHODS = ("base",) + COMBINATIONS
+
+if TYPE_CHECKING:
+    from .distributed import Group
+    from .resume import EpisodeLog as ResumeLog
 
 Log = Callable[[str], None]
 
@@ -145,6 +149,14 @@ class MeasuredTransform:
         self.shift_sum += float(np.abs(out.astype(np.int16) - images.astype(np.int16)).mean())
         return out
 
+    def take(self) -> dict:
+        """What was measured since the last call (or reset), as JSON-ready per-episode figures, and reset:
+        called right after each episode, so a study can sum episodes in their order whichever rank ran
+        them or whether a resumed run read them from its log (:func:`pooled`)."""
+        out = {"shift_sum": self.shift_sum, "panoramas": self.panoramas, "transform_seconds": self.seconds}
+        self.reset()
+        return out
+
     @property
     def pixel_shift(self) -> float:
         return self.shift_sum / self.panoramas if self.panoramas else 0.0
@@ -152,6 +164,17 @@ class MeasuredTransform:
     @property
     def ms_per_panorama(self) -> float:
         return 1000.0 * self.seconds / self.panoramas if self.panoramas else 0.0
+
+
+def pooled(extras: list[dict]) -> MeasuredTransform:
+    """A :class:`MeasuredTransform` holding the sum of per-episode :meth:`MeasuredTransform.take` figures, in
+    the episodes' order: the same sum however the episodes were split over ranks or runs."""
+    out = MeasuredTransform(None)
+    for x in extras:
+        out.shift_sum += float(x.get("shift_sum", 0.0))
+        out.panoramas += int(x.get("panoramas", 0))
+        out.seconds += float(x.get("transform_seconds", 0.0))
+    return out
 
 
 def conditions(cfg: StudyConfig) -> list[Condition]:
@@ -235,10 +258,16 @@ def _row(cond: Condition, method: str, summary: dict, measured: MeasuredTransfor
 
 
 def run_study(cfg: StudyConfig, progress: bool = True, log: Log = _stderr,
-              evaluator: Evaluator | None = None) -> dict:
+              evaluator: Evaluator | None = None, group: "Group | None" = None,
+              episode_log: "Callable[[Evaluator], ResumeLog] | None" = None) -> dict:
     """Run every planned (condition, method) and return the report dict (see :func:`markdown`).
 
     ``evaluator`` may pass an already-loaded clean Evaluator for the same world/split/limit/checkpoint.
+    ``group`` (:mod:`avln.distributed`): every rank runs its share of each run's episodes and all get the
+    whole report (only the caller's main rank should write it). ``episode_log``: called once with the clean
+    Evaluator, returns the opened :class:`avln.resume.EpisodeLog` every episode of every (condition,
+    method) is logged to, with what the condition's transform measured on it; the episodes it already
+    holds are read, not run (``avln robustness --resume``).
     """
     if not Path(cfg.world_dir).is_dir():
         raise MissingDataError(
@@ -257,7 +286,10 @@ def run_study(cfg: StudyConfig, progress: bool = True, log: Log = _stderr,
         EvalConfig(cfg.world_dir, split=cfg.split, dataset=cfg.dataset, methods=TABLE1_METHODS, params=cfg.params,
                    max_steps=cfg.max_steps, limit=cfg.limit, use_bank=True, checkpoint=cfg.checkpoint,
                    seed=cfg.seed, agent=cfg.agent, agent_options=dict(cfg.agent_options)),
-        progress=progress)
+        progress=progress, group=group)
+    if group is not None and proto.group is None:
+        proto.group = group
+    episode_log_ = None if episode_log is None else episode_log(proto)
     conds = conditions(cfg)
     runs = planned_runs(cfg)
     n_online = sum(not c.pristine for c, _ in runs)
@@ -267,7 +299,10 @@ def run_study(cfg: StudyConfig, progress: bool = True, log: Log = _stderr,
     evaluators: dict[str, tuple[Evaluator, MeasuredTransform]] = {}
     for cond in conds:
         measured = MeasuredTransform(cond.transform())
-        evaluators[cond.label] = (derived_evaluator(proto, None if cond.pristine else measured), measured)
+        ev = derived_evaluator(proto, None if cond.pristine else measured)
+        # every condition files its episodes under its own label in the one log
+        ev.log, ev.log_scope = episode_log_, cond.label
+        evaluators[cond.label] = (ev, measured)
 
     results: list[dict] = []
     estimate_s: float | None = None
@@ -280,8 +315,9 @@ def run_study(cfg: StudyConfig, progress: bool = True, log: Log = _stderr,
         measured.reset()
         t0 = time.perf_counter()
         name, params = label_params(cfg, method)
-        summary, _ = ev.evaluate(name, params, online=not cond.pristine)
-        results.append(_row(cond, method, summary, measured, time.perf_counter() - t0))
+        summary, _, extras = ev.evaluate_episodes(name, params, online=not cond.pristine, label=f"{cond.label}/{method}",
+                                                  extra=lambda record: measured.take())
+        results.append(_row(cond, method, summary, pooled(extras), time.perf_counter() - t0))
     bar.close()
     _add_relative_metrics(results)
     log(f"robustness study done in {(time.perf_counter() - t_start) / 60:.1f} min")
@@ -296,6 +332,17 @@ def run_study(cfg: StudyConfig, progress: bool = True, log: Log = _stderr,
         "estimate_seconds": estimate_s,
         "seconds": time.perf_counter() - t_start,
     }
+
+
+def study_settings(cfg: StudyConfig, evaluator: Evaluator) -> dict:
+    """Everything a study's episodes depend on, as its log's header keeps them (``--resume`` refuses a log
+    whose settings differ, naming what): the study's config (conditions, severity, denoiser, parameters,
+    cache designs, seed ...) and what :func:`avln.resume.evaluator_settings` adds (agent metadata, the
+    SHA-256 of the checkpoint, of the world's manifest and of the episode ids)."""
+    from .resume import evaluator_settings
+
+    return {"command": "avln robustness", "study": {**asdict(cfg), "params": asdict(cfg.params)},
+            **evaluator_settings(evaluator)}
 
 
 def _estimate(cfg: StudyConfig, proto: Evaluator, runs: list[tuple[Condition, str]], done: list[dict],
@@ -379,16 +426,23 @@ def figure_panorama(cfg: StudyConfig) -> tuple[np.ndarray, str]:
 
 
 def write_study(report: dict, cfg: StudyConfig, out_dir: str | Path) -> dict[str, Path]:
-    """robustness.json, robustness.md and corruptions.png (+ corruptions_<denoiser>.png) in ``out_dir``."""
+    """robustness.json, robustness.md and corruptions.png (+ corruptions_<denoiser>.png) in ``out_dir``, each
+    written atomically (a temporary file, then a rename: a study killed here leaves the old file or the new
+    one, never half of one); the JSON last, so a JSON on disk always has its tables and figures beside it."""
+    from .atomic import atomic_path, atomic_write_text
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     panorama, where = figure_panorama(cfg)
     report = {**report, "figure_panorama": where}
     paths = {"json": out / "robustness.json", "markdown": out / "robustness.md"}
-    paths["json"].write_text(json.dumps(report, indent=2, default=str))
-    paths["markdown"].write_text(markdown(report))
-    paths["figure"] = corruption_figure(panorama, cfg.severity, out / "corruptions.png", seed=cfg.seed)
+    atomic_write_text(paths["markdown"], markdown(report))
+    with atomic_path(out / "corruptions.png") as tmp:
+        corruption_figure(panorama, cfg.severity, tmp, seed=cfg.seed)
+    paths["figure"] = out / "corruptions.png"
     if cfg.denoise:
-        paths["figure_denoised"] = corruption_figure(panorama, cfg.severity, out / f"corruptions_{cfg.denoise}.png",
-                                                     seed=cfg.seed, denoise_method=cfg.denoise)
+        paths["figure_denoised"] = out / f"corruptions_{cfg.denoise}.png"
+        with atomic_path(paths["figure_denoised"]) as tmp:
+            corruption_figure(panorama, cfg.severity, tmp, seed=cfg.seed, denoise_method=cfg.denoise)
+    atomic_write_text(paths["json"], json.dumps(report, indent=2, default=str))
     return paths

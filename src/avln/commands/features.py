@@ -48,6 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--limit", type=int, default=None, help="first N viewpoints only (a quick trial)")
     e.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     e.add_argument("--no-progress", action="store_true")
+    e.add_argument("--procs", type=int, default=1,
+                   help="shard the viewpoints over N processes on this machine (as `avln eval --procs`; under "
+                        "torchrun leave it at 1); rank 0 writes the file, with the one-process contents")
     e.add_argument("--out", required=True, help="the HDF5 file to write (compute goes to OUT.json)")
     e.set_defaults(func=run_export)
 
@@ -92,26 +95,44 @@ def input_side(backbone) -> int | None:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    import functools
-
-    import numpy as np
     import torch
 
+    from ..distributed import launch
     from ..evaluation import MethodParams, method_config
-    from ..features_io import Preprocessing, backbone_from_weights, export_features, refuse_cache, scan_viewpoints
-    from ..graph import DataError, MissingDataError
-    from ..models.vit import IMAGENET_MEAN, IMAGENET_STD, preprocess as default_preprocess
-    from ..sources import ResizedPanoramas, open_source
+    from ..features_io import refuse_cache
+    from ..graph import MissingDataError
 
     if args.threads:
         torch.set_num_threads(args.threads)
     world = Path(args.world)
     if not world.is_dir():
         raise MissingDataError(f"world {world} not found: build it with `avln world build --out {world}`")
-    refuse_cache(args.method)  # before any model or panorama is loaded
-    params = MethodParams(k=args.k, kext_mode=args.kext_mode, aggressiveness=args.aggressiveness,
-                          mue_threshold=args.mue_threshold)
-    method_config(args.method, params)  # bad names / values are refused here too
+    refuse_cache(args.method)  # before any model or panorama is loaded (or any process started)
+    method_config(args.method, _export_params(args))  # bad names / values are refused here too
+    return launch(_export, args, getattr(args, "procs", 1), args.threads, what="a feature-export rank")
+
+
+def _export_params(args: argparse.Namespace):
+    from ..evaluation import MethodParams
+
+    return MethodParams(k=args.k, kext_mode=args.kext_mode, aggressiveness=args.aggressiveness,
+                        mue_threshold=args.mue_threshold)
+
+
+def _export(args: argparse.Namespace, group) -> int:
+    """One rank's export: every rank loads the source and the backbone and encodes its block of the
+    viewpoints; rank 0 writes the file and prints (:func:`avln.features_io.export_features`)."""
+    import functools
+
+    import numpy as np
+
+    from ..features_io import Preprocessing, backbone_from_weights, export_features, scan_viewpoints
+    from ..graph import DataError
+    from ..models.vit import IMAGENET_MEAN, IMAGENET_STD, preprocess as default_preprocess
+    from ..sources import ResizedPanoramas, open_source
+
+    world = Path(args.world)
+    params = _export_params(args)
     keys = scan_viewpoints(world / "connectivity", scan_list(world, args.split, args.scans))
     if args.limit is not None:
         keys = keys[: max(0, args.limit)]
@@ -152,7 +173,9 @@ def run_export(args: argparse.Namespace) -> int:
     prep = Preprocessing(view_size, input_size, resize, None if custom else mean, None if custom else std,
                          getattr(preprocess, "__qualname__", type(preprocess).__name__) if custom else None)
     summary = export_features(args.out, backbone, panorama, world / "connectivity", keys, args.method, params,
-                              preprocess, prep, provenance, progress=not args.no_progress)
+                              preprocess, prep, provenance, progress=not args.no_progress, group=group)
+    if summary is None:  # not the main rank: rank 0 wrote the file
+        return 0
     t = summary.totals
     views = t["views_per_viewpoint"]
     print(f"wrote {summary.path} ({summary.viewpoints} viewpoints, (36, {summary.dim}) float32, method {args.method}) "
