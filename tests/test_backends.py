@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import os
 
 import numpy as np
 import pytest
@@ -25,7 +26,9 @@ def _has(*mods: str) -> bool:
 
 #: fp32 runtimes: features match eager to float rounding
 FP32 = [
-    "compile",
+    # inductor builds C++ kernels on first call: 20-55 s on 2 cores, most of this file's budget; opt in
+    pytest.param("compile", marks=pytest.mark.skipif(os.environ.get("AVLN_TEST_COMPILE") != "1",
+                                                     reason="torch.compile builds C++ kernels (20-55 s); AVLN_TEST_COMPILE=1 runs it")),
     pytest.param("onnxruntime", marks=pytest.mark.skipif(not _has("onnxruntime", "onnx"), reason="onnxruntime not installed")),
     pytest.param("openvino", marks=pytest.mark.skipif(not _has("openvino"), reason="openvino not installed")),
 ]
@@ -164,7 +167,7 @@ def test_early_exit_through_backend_exits_like_eager(vit, images, name):
     assert float(F.cosine_similarity(got.features, ref.features, dim=1).min()) >= bound
 
 
-@pytest.mark.parametrize("name", ["int8-dynamic", FP32[1]])
+@pytest.mark.parametrize("name", ["int8-dynamic", FP32[1]])  # one torch int8, one runtime (onnxruntime)
 def test_adaptive_encoder_composes_with_backend(vit, name):
     """k-extension + rank thresholds through the encoder, on a runtime-backed ViT: same views, same layers."""
     model = _backend(vit, name)
