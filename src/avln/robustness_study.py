@@ -11,6 +11,11 @@ the LSH cache must see the corrupted pixels for its hit rate to mean anything. T
 replays exits from the bank (exact, tested in ``tests/test_evaluation.py``). The corruption of a
 panorama is keyed by (instruction, step), so every method of a condition sees identical images.
 
+Runs shard their episodes over a process group and read episodes a killed study logged, as ``avln eval``
+does (:meth:`avln.evaluation.Evaluator.evaluate_episodes`): each condition files its runs under its own
+label in the one log, and what a condition's transform measured is kept per episode beside the record,
+so a study on N ranks, or resumed, reports what one uninterrupted process reports.
+
 Everything here returns plain dicts; ``avln robustness`` only parses arguments and writes files.
 """
 
@@ -289,7 +294,7 @@ def run_study(cfg: StudyConfig, progress: bool = True, log: Log = _stderr,
         progress=progress, group=group)
     if group is not None and proto.group is None:
         proto.group = group
-    episode_log_ = None if episode_log is None else episode_log(proto)
+    study_log = None if episode_log is None else episode_log(proto)
     conds = conditions(cfg)
     runs = planned_runs(cfg)
     n_online = sum(not c.pristine for c, _ in runs)
@@ -301,7 +306,7 @@ def run_study(cfg: StudyConfig, progress: bool = True, log: Log = _stderr,
         measured = MeasuredTransform(cond.transform())
         ev = derived_evaluator(proto, None if cond.pristine else measured)
         # every condition files its episodes under its own label in the one log
-        ev.log, ev.log_scope = episode_log_, cond.label
+        ev.log, ev.log_scope = study_log, cond.label
         evaluators[cond.label] = (ev, measured)
 
     results: list[dict] = []

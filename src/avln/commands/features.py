@@ -11,8 +11,12 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..cli_common import add_world_argument, floats, key_value, strs
+
+if TYPE_CHECKING:
+    from ..distributed import Group
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -98,7 +102,7 @@ def run_export(args: argparse.Namespace) -> int:
     import torch
 
     from ..distributed import launch
-    from ..evaluation import MethodParams, method_config
+    from ..evaluation import method_config
     from ..features_io import refuse_cache
     from ..graph import MissingDataError
 
@@ -119,7 +123,7 @@ def _export_params(args: argparse.Namespace):
                         mue_threshold=args.mue_threshold)
 
 
-def _export(args: argparse.Namespace, group) -> int:
+def _export(args: argparse.Namespace, group: "Group | None") -> int:
     """One rank's export: every rank loads the source and the backbone and encodes its block of the
     viewpoints; rank 0 writes the file and prints (:func:`avln.features_io.export_features`)."""
     import functools

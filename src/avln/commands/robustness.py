@@ -9,8 +9,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
 from ..cli_common import DEFAULT_WORLD, add_agent_choice
+
+if TYPE_CHECKING:
+    from ..distributed import Group
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -91,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
                   what="a robustness rank")
 
 
-def _study(args: argparse.Namespace, group) -> int:
+def _study(args: argparse.Namespace, group: "Group | None") -> int:
     """One rank's study: every rank runs its share of each run's episodes and gets the whole report; the
     main rank prints and writes it. Every episode is logged to ``OUT/robustness.partial.jsonl`` (rank R of
     several: ``.partial.rank<R>.jsonl``) as it ends, removed once the report is on disk."""
