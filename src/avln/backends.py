@@ -24,7 +24,11 @@ Backends (:data:`BACKENDS`; ``eager`` is the default and returns the model itsel
   activations) on each block's real inputs from calibration images.
 
 Which one is fastest depends on the CPU (AVX2 / AVX-512 / AMX; :func:`cpu_features` reports it) and the
-batch shapes; ``benchmarks/backends.py`` measures them side by side. Each runtime uses
+batch shapes; ``benchmarks/backends.py`` measures them side by side. On an AVX2 EPYC (no VNNI/AMX, one
+thread) only int8 was faster than eager fp32: ``onnxruntime-int8`` 1.41-1.48x on the shipped ViT-Tiny/112
+(feature cosine 0.9999 mean, 0.998 worst view) and 1.80x on a ViT-B/16 (0.9990 worst); the fp32 runtimes
+match eager's features to 1e-6 and its speed (benchmarks/README.md, "CPU backends"). So ``eager`` stays
+the default. Each runtime uses
 ``torch.get_num_threads()`` threads (at the time of :func:`apply_backend`), so ``--threads 1`` means one
 thread everywhere. Token merging (ToMe) needs the eager blocks (it rewrites the block's computation) and
 does not compose with a runtime backend.
