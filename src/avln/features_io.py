@@ -345,7 +345,15 @@ EXPORT_CHUNK = 32
 
 
 def export_chunk() -> int:
-    return max(1, int(os.environ.get("AVLN_EXPORT_CHUNK", EXPORT_CHUNK)))
+    """Viewpoints per rank between two gathers of a distributed export (``AVLN_EXPORT_CHUNK``, >= 1)."""
+    text = os.environ.get("AVLN_EXPORT_CHUNK", str(EXPORT_CHUNK))
+    try:
+        value = int(text)
+    except ValueError:
+        raise DataError(f"AVLN_EXPORT_CHUNK must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise DataError(f"AVLN_EXPORT_CHUNK must be a positive integer, got {text!r}")
+    return value
 
 
 def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np.ndarray],

@@ -101,9 +101,9 @@ def input_side(backbone) -> int | None:
 def run_export(args: argparse.Namespace) -> int:
     import torch
 
-    from ..distributed import launch
+    from ..distributed import env_world, launch
     from ..evaluation import method_config
-    from ..features_io import refuse_cache
+    from ..features_io import export_chunk, refuse_cache
     from ..graph import MissingDataError
 
     if args.threads:
@@ -113,6 +113,8 @@ def run_export(args: argparse.Namespace) -> int:
         raise MissingDataError(f"world {world} not found: build it with `avln world build --out {world}`")
     refuse_cache(args.method)  # before any model or panorama is loaded (or any process started)
     method_config(args.method, _export_params(args))  # bad names / values are refused here too
+    if getattr(args, "procs", 1) > 1 or env_world() > 1:
+        export_chunk()  # a bad AVLN_EXPORT_CHUNK too
     return launch(_export, args, getattr(args, "procs", 1), args.threads, what="a feature-export rank")
 
 
