@@ -34,6 +34,7 @@ from avln.calibrate import (
     plot_calibration,
     write_calibration,
 )
+from avln.graph import DataError
 from avln.plots import Z95
 from avln.evaluation import EvalConfig, Evaluator, MethodParams
 from tiny_setup import build_tiny_world, untrained_checkpoint
@@ -123,6 +124,30 @@ def test_the_search_starts_at_k_0_navigable_only():
     runs = Runs(lambda s: {"SR": sr(s), "GMACs": _gmacs(s)}, budget)
     end = coordinate_descent(runs, K_VALUES, A_VALUES, LSH_VALUES)
     assert end is not None and end.k == 0 and end == _brute_force(sr, budget)
+
+
+def test_tome_r_is_an_axis_of_the_search():
+    """``--tome-values``: settings with merging name the tome method and its flag, the descent walks the
+    axis last and picks merging where it is within budget; a space without it is searched as before."""
+    s = Setting(1, 0.015, None, 4)
+    assert s.method == "kext+thresholds+tome" and s.label == "k=1,A=0.015,lsh=off,r=4"
+    assert s.params().tome_r == 4 and s.eval_flags()[-2:] == ["--tome-r", "4"]
+    assert Setting(2).label == "k=2,A=0,lsh=off" and "--tome-r" not in Setting(2).eval_flags()
+
+    def gmacs(s: Setting) -> float:
+        return _gmacs(s) / (1 + 0.25 * s.tome_r)
+
+    def sr(s: Setting) -> float:
+        return _separable_sr(s) - 10 * (s.tome_r > 4)
+
+    budget = Budget(BASE_SR, 0.05)
+    runs = Runs(lambda s: {"SR": sr(s), "GMACs": gmacs(s)}, budget)
+    end = coordinate_descent(runs, K_VALUES, A_VALUES, LSH_VALUES, tome_values=(0, 2, 4, 8))
+    grid = [Setting(k, a, t, r) for k, a, t, r in itertools.product(K_VALUES, A_VALUES, LSH_VALUES, (0, 2, 4, 8))]
+    best = min((s for s in grid if budget.within(sr(s))), key=gmacs)
+    assert end == best and end.tome_r == 4
+    with pytest.raises(DataError, match="ToMe r"):
+        CalibrationConfig("w", tome_values=(-1,))
 
 
 def test_nothing_within_budget():
@@ -335,6 +360,22 @@ def test_cli_end_to_end_and_reproducible_with_avln_eval(world, checkpoint, tmp_p
     base, chosen = json.loads(ev_out.read_text())["results"]
     assert (base["SR"], base["GMACs"]) == (report["base"]["SR"], report["base"]["GMACs"])
     assert (chosen["method"], chosen["SR"], chosen["GMACs"]) == (ch["method"], ch["SR"], ch["GMACs"])
+
+
+def test_cli_searches_tome_r_with_the_real_encoder(world, checkpoint, tmp_path):
+    """``--tome-values 0,2``: the merging setting is measured online (its features are not the bank's),
+    priced by its token schedule, and its eval command carries ``--tome-r``."""
+    from avln.cli import main
+
+    out = tmp_path / "cal_tome.json"
+    assert main(["calibrate", "--world", str(world), "--checkpoint", str(checkpoint), "--limit", str(LIMIT),
+                 "--max-sr-drop", "1.0", "--k-values", "2", "--a-values", "0", "--lsh-values", "off",
+                 "--tome-values", "0,2", "--json", str(out), "--no-progress"]) == 0
+    report = json.loads(out.read_text())
+    recs = {r["label"]: r for r in report["records"]}
+    plain, merged = recs["k=2,A=0,lsh=off"], recs["k=2,A=0,lsh=off,r=2"]
+    assert merged["method"] == "kext+tome" and merged["tome_r"] == 2 and merged["GMACs"] < plain["GMACs"]
+    assert report["chosen"]["label"] == merged["label"] and "--tome-r 2" in report["chosen"]["eval_command"]
 
 
 def test_calibrate_any_agent_and_reproduce_with_avln_eval(world, tmp_path, monkeypatch, capsys):

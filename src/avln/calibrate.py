@@ -61,6 +61,9 @@ class Setting:
     k: int
     aggressiveness: float = 0.0
     lsh_threshold: float | None = None
+    #: tokens merged per ViT block (``tome``; 0 = off). Merged features are not in the bank, so a setting
+    #: with merging runs the real encoder
+    tome_r: int = 0
 
     @property
     def method(self) -> str:
@@ -69,18 +72,21 @@ class Setting:
             parts.append("thresholds")
         if self.lsh_threshold is not None:
             parts.append("lsh")
+        if self.tome_r > 0:
+            parts.append("tome")
         return "+".join(parts)
 
     @property
     def label(self) -> str:
         lsh = "off" if self.lsh_threshold is None else f"{self.lsh_threshold:g}"
-        return f"k={self.k},A={self.aggressiveness:g},lsh={lsh}"
+        return f"k={self.k},A={self.aggressiveness:g},lsh={lsh}" + (f",r={self.tome_r}" if self.tome_r else "")
 
     def params(self, base: MethodParams | None = None) -> MethodParams:
         """Harness parameters: ``base`` (default ``MethodParams()``) with this setting's knobs."""
         base = base or MethodParams()
         return replace(base, k=self.k, aggressiveness=self.aggressiveness,
-                       lsh_threshold=base.lsh_threshold if self.lsh_threshold is None else self.lsh_threshold)
+                       lsh_threshold=base.lsh_threshold if self.lsh_threshold is None else self.lsh_threshold,
+                       **({"tome_r": self.tome_r} if self.tome_r else {}))
 
     def eval_flags(self) -> list[str]:
         """The mechanism flags of ``avln eval`` for this setting (method plus its parameters)."""
@@ -89,6 +95,8 @@ class Setting:
             flags += ["--aggressiveness", repr(float(self.aggressiveness))]
         if self.lsh_threshold is not None:
             flags += ["--lsh-threshold", repr(float(self.lsh_threshold))]
+        if self.tome_r:
+            flags += ["--tome-r", str(self.tome_r)]
         return flags
 
 
@@ -140,6 +148,8 @@ class CalibrationConfig:
     k_values: tuple[int, ...] = K_VALUES
     a_values: tuple[float, ...] = A_VALUES
     lsh_values: tuple[float | None, ...] = LSH_VALUES
+    #: ToMe r candidates (0 = no merging, the default and only value unless asked)
+    tome_values: tuple[int, ...] = (0,)
     max_rounds: int = 3
     params: MethodParams = field(default_factory=MethodParams)
     decide: str = "interval"
@@ -161,6 +171,8 @@ class CalibrationConfig:
             raise DataError(f"k values must be >= 0 (0: navigable views only), got {self.k_values}")
         if not self.a_values or any(a < 0 for a in self.a_values):
             raise DataError(f"A values must be >= 0, got {self.a_values}")
+        if not self.tome_values or any(r < 0 for r in self.tome_values):
+            raise DataError(f"ToMe r values must be >= 0 (0: no merging), got {self.tome_values}")
         if not self.lsh_values or any(t is not None and not 0 < t <= 1 for t in self.lsh_values):
             raise DataError(f"LSH thresholds must be in (0, 1] or off, got {self.lsh_values}")
         if self.max_rounds < 1:
@@ -206,11 +218,13 @@ class Runs:
 
 
 def coordinate_descent(runs: Runs, k_values: Sequence[int], a_values: Sequence[float],
-                       lsh_values: Sequence[float | None], max_rounds: int = 3) -> Setting | None:
-    """Descend axis by axis (k, then A, then LSH) to the cheapest within-budget value; see module doc."""
+                       lsh_values: Sequence[float | None], max_rounds: int = 3,
+                       tome_values: Sequence[int] = (0,)) -> Setting | None:
+    """Descend axis by axis (k, then A, then LSH, then ToMe r) to the cheapest within-budget value; see
+    module doc. Every axis starts at its mechanism off (the most faithful value)."""
     current = Setting(max(k_values), 0.0 if 0.0 in a_values else min(a_values),
-                      None if None in lsh_values else max(lsh_values))
-    axes = (("k", k_values), ("aggressiveness", a_values), ("lsh_threshold", lsh_values))
+                      None if None in lsh_values else max(lsh_values), min(tome_values))
+    axes = (("k", k_values), ("aggressiveness", a_values), ("lsh_threshold", lsh_values), ("tome_r", tome_values))
     for rnd in range(1, max_rounds + 1):
         moved = False
         for name, values in axes:
@@ -228,9 +242,9 @@ def coordinate_descent(runs: Runs, k_values: Sequence[int], a_values: Sequence[f
 
 
 def grid_search(runs: Runs, k_values: Sequence[int], a_values: Sequence[float],
-                lsh_values: Sequence[float | None]) -> None:
-    for k, a, t in itertools.product(k_values, a_values, lsh_values):
-        runs(Setting(k, a, t), "grid")
+                lsh_values: Sequence[float | None], tome_values: Sequence[int] = (0,)) -> None:
+    for k, a, t, r in itertools.product(k_values, a_values, lsh_values, tome_values):
+        runs(Setting(k, a, t, r), "grid")
 
 
 def pareto(records: Sequence[dict]) -> list[dict]:
@@ -284,15 +298,16 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
                                            source_options=dict(cfg.source_options)),
                                 progress=progress, group=group)
     if ev.bank is None and ev.vit is None:  # an agent fed from precomputed features: only k can be searched
-        if any(a != 0 for a in cfg.a_values) or any(t is not None for t in cfg.lsh_values):
+        if any(a != 0 for a in cfg.a_values) or any(t is not None for t in cfg.lsh_values) or any(cfg.tome_values):
             raise DataError("this agent reads precomputed features: only k can be calibrated (use --a-values 0 "
-                            "--lsh-values off); exits need per-layer states and the cache needs pixels")
+                            "--lsh-values off --tome-values 0); exits need per-layer states, the cache and "
+                            "token merging need pixels")
     elif ev.bank is None:
         raise ValueError("calibration replays exits from the feature bank; pass an Evaluator with use_bank=True "
                          "and no image transform")
     if episode_log is not None:
         ev.log = episode_log(ev)
-    n_grid = len(cfg.k_values) * len(cfg.a_values) * len(cfg.lsh_values)
+    n_grid = len(cfg.k_values) * len(cfg.a_values) * len(cfg.lsh_values) * len(cfg.tome_values)
     log(f"calibrate: {len(ev.items)} instructions of {cfg.dataset}/{cfg.split}, {cfg.search} search "
         f"(full grid: {n_grid} settings), {'bank' if ev.bank is not None else 'feature-file'} mode")
     bar = tqdm(desc="calibrate", unit="run", disable=not progress)
@@ -308,10 +323,11 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
 
     runs = Runs(measure, budget, cfg.decide)
     if cfg.search == "grid":
-        grid_search(runs, cfg.k_values, cfg.a_values, cfg.lsh_values)
+        grid_search(runs, cfg.k_values, cfg.a_values, cfg.lsh_values, cfg.tome_values)
         endpoint = None
     else:
-        endpoint = coordinate_descent(runs, cfg.k_values, cfg.a_values, cfg.lsh_values, cfg.max_rounds)
+        endpoint = coordinate_descent(runs, cfg.k_values, cfg.a_values, cfg.lsh_values, cfg.max_rounds,
+                                      cfg.tome_values)
     bar.close()
     chosen = runs.cheapest(list(runs.records))
     front = {id(r) for r in pareto(list(runs.records.values()))}
@@ -320,6 +336,7 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
         s: Setting = r["setting"]
         records.append({
             "label": s.label, "k": s.k, "aggressiveness": s.aggressiveness, "lsh_threshold": s.lsh_threshold,
+            "tome_r": s.tome_r,
             "method": s.method, "step": r["step"], "SR": r["SR"], "SPL": r["summary"]["SPL"], "GMACs": r["GMACs"],
             "GMACs_reduction": base["GMACs"] / r["GMACs"] if r["GMACs"] else math.inf,
             "SR_drop": budget.drop(r["SR"]), "paired_SR": (r["summary"].get("paired_vs_base") or {}).get("SR"),

@@ -63,6 +63,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"A candidates; 0 = no early exit (default {DEFAULT_A})")
     p.add_argument("--lsh-values", type=_list(float, allow_off=True), default=DEFAULT_LSH,
                    help=f"LSH threshold candidates; off = no cache (default {DEFAULT_LSH})")
+    p.add_argument("--tome-values", type=_list(int), default=(0,),
+                   help="ToMe r candidates (tokens merged per ViT block; 0 = none, the default): settings with merging "
+                        "run the real encoder, so each costs a full online run")
     p.add_argument("--decide", choices=DECISIONS, default="interval",
                    help="within budget when the lower bound of the paired 95%% interval of (SR - base SR) is "
                         ">= -budget (interval, default), or when the measured SR is (point, the paper's way)")
@@ -94,7 +97,8 @@ def _calibrate(args: argparse.Namespace, group) -> int:
     cfg = CalibrationConfig(world_dir=args.world, max_sr_drop=args.max_sr_drop, relative=args.relative,
                             split=args.split, dataset=args.dataset, limit=args.limit, checkpoint=args.checkpoint,
                             seed=args.seed, search=args.search, k_values=args.k_values, a_values=args.a_values,
-                            lsh_values=args.lsh_values, decide=args.decide, agent=agent,
+                            lsh_values=args.lsh_values, tome_values=getattr(args, "tome_values", (0,)), decide=args.decide,
+                            agent=agent,
                             agent_options=agent_options, source=args.source,
                             source_options=dict(args.source_option))
     main = group is None or group.is_main
