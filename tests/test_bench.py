@@ -116,3 +116,22 @@ def test_bench_tome_variants_price_the_shrinking_token_count():
     assert both.gmacs_per_panorama == pytest.approx(both.views_encoded_per_panorama * view / 1e9, rel=1e-12)
     assert by_name["base"].gmacs_per_panorama == pytest.approx(36 * vit_tiny_view_macs() / 1e9, rel=1e-12)
     assert 1.8 < tome.macs_reduction < 2.0
+
+
+def test_bf16_runs_only_where_the_cpu_has_it(monkeypatch):
+    """bf16 autocast is emulated (and measured 6x slower) without AMX-BF16 / AVX512-BF16: by default the bench
+    runs it only where the CPU has the hardware, and reports what it found and why."""
+    import avln.backends as backends
+    from avln.bench import BenchConfig, run_bench
+
+    real = backends.cpu_features
+    for hardware in (False, True):
+        monkeypatch.setattr(backends, "cpu_features", lambda hw=hardware: {**real(), "bf16_hardware": hw})
+        res = run_bench(BenchConfig(model="vit-tiny", k=1, panoramas=1, warmup=0, repeats=1, seed=1), progress=False)
+        assert {m.autocast for m in res.methods} == ({"fp32", "bf16"} if hardware else {"fp32"})
+        assert res.config["bf16_run"] is hardware and res.config["cpu"]["bf16_hardware"] is hardware
+        assert ("auto: no bf16 hardware" in res.config["bf16_reason"]) is not hardware
+        assert "bf16 variants" in res.table()
+    forced = run_bench(BenchConfig(model="vit-tiny", k=1, panoramas=1, warmup=0, repeats=1, seed=1, bf16=False),
+                       progress=False)
+    assert {m.autocast for m in forced.methods} == {"fp32"} and forced.config["bf16_reason"] == "asked"

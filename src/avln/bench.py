@@ -36,7 +36,9 @@ class BenchConfig:
     seed: int = 0
     data_dir: str | None = None  # real connectivity graphs for navigable-view sets
     split: str = "val_unseen"
-    bf16: bool = True
+    #: bf16 autocast variants: True / False, or None (the default) for "only where the CPU has bf16 hardware"
+    #: (AMX-BF16 / AVX512-BF16; emulated bf16 ran 6x slower than fp32 on an AVX2 EPYC, so it is not tried there)
+    bf16: bool | None = None
     threads: int | None = None
     weights: str | None = None  # optional state dict (timm layout) for realistic exit behaviour
     #: ToMe r values: each adds ``tome(r=R)`` (all 36 views, merged) and ``kext(k=K)+tome(r=R)``
@@ -77,6 +79,12 @@ class BenchResult:
                 f"{m.views_encoded_per_panorama:.1f} | {m.seconds_per_panorama:.3f} | {m.panorama_views_per_s:.1f} | "
                 f"{m.macs_reduction:.2f}x | {m.wall_speedup:.2f}x | {m.speedup_over_reduction:.2f} |"
             )
+        cpu = self.config.get("cpu") or {}
+        if cpu:
+            rows.append("")
+            rows.append(f"CPU: {cpu.get('model')}; torch {cpu.get('torch_cpu_capability')}, bf16 hardware "
+                        f"{'yes' if cpu.get('bf16_hardware') else 'no'}; bf16 variants "
+                        f"{'run' if self.config.get('bf16_run') else 'skipped'} ({self.config.get('bf16_reason')})")
         return "\n".join(rows)
 
 
@@ -149,10 +157,14 @@ def run_bench(cfg: BenchConfig, progress: bool = True) -> BenchResult:
     for _ in navsets:
         low = rng.integers(0, 256, (36, size // 16, size // 16, 3)).astype(np.uint8)
         panos.append(np.repeat(np.repeat(low, 16, 1), 16, 2))
+    from .backends import cpu_features
+
+    cpu = cpu_features()
+    with_bf16 = cpu["bf16_hardware"] if cfg.bf16 is None else bool(cfg.bf16)
     variants: list[tuple[str, str, AdaptiveConfig]] = []
     for name, mc in _methods(cfg).items():
         variants.append((name, "fp32", mc))
-        if cfg.bf16:
+        if with_bf16:
             variants.append((name, "bf16", replace(mc, autocast=torch.bfloat16)))
     encoders = [AdaptivePanoramaEncoder(model, v) for _, _, v in variants]
     times = [[] for _ in variants]
@@ -175,6 +187,11 @@ def run_bench(cfg: BenchConfig, progress: bool = True) -> BenchResult:
                 encoded[i].append(int((res.layers > 0).sum()))
     bar.close()
     out = BenchResult(asdict(cfg), float(np.mean([len(n) for n in navsets])))
+    out.config["cpu"] = cpu
+    out.config["bf16_run"] = with_bf16
+    out.config["bf16_reason"] = ("asked" if cfg.bf16 is not None else
+                                 "auto: the CPU has bf16 hardware" if with_bf16 else
+                                 "auto: no bf16 hardware (AMX-BF16 / AVX512-BF16), so bf16 would be emulated and slower")
     base_by_ac: dict[str, MethodResult] = {}
     for (name, ac, _), t, m, f, e in zip(variants, times, macs, flops, encoded):
         med = float(np.mean(t))

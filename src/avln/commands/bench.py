@@ -32,7 +32,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     enc.add_argument("--repeats", type=int, default=1, help="timed passes over all panoramas")
     enc.add_argument("--seed", type=int, default=0)
     enc.add_argument("--data-dir", default=default_data_dir(), help="dir with connectivity/ and r2r/ (navigable-view sets)")
-    enc.add_argument("--no-bf16", action="store_true", help="skip the bf16 autocast variants")
+    enc.add_argument("--bf16", choices=["auto", "on", "off"], default="auto",
+                     help="bf16 autocast variants: auto (default: only where the CPU has AMX-BF16 / AVX512-BF16; "
+                          "emulated bf16 is several times slower than fp32), on, off")
+    enc.add_argument("--no-bf16", action="store_true", help="same as --bf16 off")
     enc.add_argument("--threads", type=int, default=None)
     enc.add_argument("--weights", default=None, help="state dict (timm layout) to load into the encoder")
     enc.add_argument("--tome-r", type=ints, default=(),
@@ -46,7 +49,7 @@ def run_encoder(args: argparse.Namespace) -> int:
     from ..bench import BenchConfig, run_bench
 
     cfg = BenchConfig(model=args.model, k=args.k, aggressiveness=args.aggressiveness, panoramas=args.panoramas,
-                      warmup=args.warmup, repeats=args.repeats, seed=args.seed, data_dir=args.data_dir, bf16=not args.no_bf16,
+                      warmup=args.warmup, repeats=args.repeats, seed=args.seed, data_dir=args.data_dir, bf16=False if args.no_bf16 else {"auto": None, "on": True, "off": False}[args.bf16],
                       threads=args.threads, weights=args.weights, tome_r=tuple(args.tome_r))
     result = run_bench(cfg, progress=not args.json)
     text = result.to_json()
