@@ -13,11 +13,12 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     add_world_argument(p, "world or data directory: connectivity/ and r2r/ annotations (avln world build; or "
                           "../shared/data with --source mattersim)")
     p.add_argument("--split", default="val_unseen")
-    p.add_argument("--dataset", default="r2r", choices=["r2r", "r2r_back", "r2r_last"])
+    p.add_argument("--dataset", default="r2r", choices=["r2r", "r2r_back", "r2r_last", "cvdn"])
     add_agent_arguments(p)
     p.add_argument("--max-steps", type=int, default=None, help="step limit (default: the task's, 15 for R2R)")
     p.add_argument("--methods", default="base,mue,kext,kext+lsh,kext+thresholds,all",
-                   help="comma list: base, all, or '+'-joined kext/thresholds/lsh/mue; 'combinations' = all 7")
+                   help="comma list: base, all, or '+'-joined kext/thresholds/lsh/mue/tome; the peers nav-only (kext at k=0) "
+                        "and random-k (kext with random views); 'combinations' = all 7 of kext/thresholds/lsh")
     p.add_argument("--k", type=ints, default=(4,), help="k-extension k (list or range '1..6' sweeps)")
     p.add_argument("--kext-mode", choices=["index", "angular", "random"], default="index",
                    help="index (the paper), angular (wraps around), random (ablation: as many views as index, at random)")
