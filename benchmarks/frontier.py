@@ -39,12 +39,34 @@ GROUPS = {
 BASE_KEYS = ("SR", "SPL", "GMACs", "episodes")
 
 
+#: runs of ``benchmarks/side_views.py``'s agent study that are harness methods (name -> method, params)
+SIDE_VIEW_RUNS = {"navigable only (kext k=0)": ("kext", {"k": 0}),
+                  "navigable + random (kext random k=4)": ("kext", {"k": 4, "kext_mode": "random"}),
+                  "kext k=4 (index)": ("kext", {"k": 4})}
+
+
+def as_eval_report(report: dict) -> dict:
+    """An ``avln eval`` report as is; ``benchmarks/side_views.py``'s report as the eval rows of its agent
+    runs that are harness methods (navigable-only, random views, k = 4), each with its paired interval."""
+    if "results" in report or "agent_runs" not in report:
+        return report
+    runs = report["agent_runs"]
+    rows = [{"method": "base", "label": "base", "params": {}, **runs["results"]["base"]}]
+    for name, (method, params) in SIDE_VIEW_RUNS.items():
+        if name in runs["results"]:
+            rows.append({"method": method, "label": name, "params": params, **runs["results"][name],
+                         "paired_vs_base": runs["paired_vs_base"].get(name)})
+    return {"results": rows}
+
+
 def canonical_label(row: dict) -> str:
     """``method[param=value,...]`` over the parameters the method reads (all of them, swept or not)."""
     known = {f.name for f in fields(MethodParams)}
     params = {k: v for k, v in row.get("params", {}).items() if k in known}
     p = MethodParams(**params)
     rel = [f for f in relevant_params(row["method"]) if getattr(p, f) is not None]
+    if "kext" in row["method"].split("+") and p.kext_mode != MethodParams().kext_mode and "kext_mode" not in rel:
+        rel.append("kext_mode")  # random views are another method than k-extension's neighbours
     if not rel:
         return row["method"]
     return row["method"] + "[" + ",".join(f"{f}={getattr(p, f)}" for f in rel) + "]"
@@ -144,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     loaded = []
     for p in args.reports:
         try:
-            loaded.append((str(p), json.loads(p.read_text())))
+            loaded.append((str(p), as_eval_report(json.loads(p.read_text()))))
         except (OSError, json.JSONDecodeError) as exc:
             ap.error(f"{p}: {exc}")
     try:

@@ -26,8 +26,10 @@ BASE = _row("base", 50.0, 60.0)
 def test_merge_keeps_each_setting_once_and_refuses_another_base():
     main = {"results": [BASE, _row("kext", 49.0, 30.0, -1.0, -3.0, 1.0, k=4)]}
     sweep = {"results": [BASE, _row("kext", 49.0, 30.0, -1.0, -3.0, 1.0, k=4), _row("kext", 50.0, 6.0, 0.0, -2.0, 2.0, k=0)]}
+    sweep["results"].append(_row("kext", 50.0, 30.0, 0.0, -2.0, 2.0, k=4, kext_mode="random"))
     base, rows = frontier.merge([("main", main), ("sweep", sweep)])
-    assert [r["label"] for r in rows] == ["kext[k=4]", "kext[k=0]"] and rows[0]["source"] == "main"
+    assert [r["label"] for r in rows] == ["kext[k=4]", "kext[k=0]", "kext[k=4,kext_mode=random]"]
+    assert rows[0]["source"] == "main" and frontier.group_of(rows[2]) == "peer"
     other = {"results": [_row("base", 48.0, 60.0)]}
     with pytest.raises(ValueError, match="differs"):
         frontier.merge([("main", main), ("other", other)])
