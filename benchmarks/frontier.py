@@ -78,11 +78,11 @@ def group_of(row: dict) -> str:
         return "base"
     parts = set(name.split("+"))
     params = row.get("params", {})
+    if "tome" in parts:  # merging on top of any view selection
+        return "tome"
     if parts & {"nav-only", "random-k"} or (name == "kext" and (params.get("k") == 0
                                                                  or params.get("kext_mode") == "random")):
         return "peer"  # kext at k = 0 is navigable-only encoding, whatever it was called
-    if "tome" in parts:
-        return "tome"
     try:
         if "lsh" in method_mechanisms(name):
             return "cache"
