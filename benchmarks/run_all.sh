@@ -55,3 +55,18 @@ python benchmarks/sweeps.py --threads 1 \
   "--world worlds/default --agent duet --methods base,combinations --json $OUT/duet/eval_combinations.json"
 avln calibrate --world worlds/calib --split train --agent duet --relative --max-sr-drop 0.05 --k-values 1..4,6 --a-values 0,0.007,0.015,0.022 --lsh-values off,0.9,0.95 --json "$OUT/duet/calibrate_heldout.json" || true
 avln eval --world worlds/default --threads 1 --agent duet --methods base,kext+thresholds --k 1 --aggressiveness 0.015 --json "$OUT/duet/eval_calibrated_heldout_val_unseen.json"
+# session 12: the DUET-like agent's remaining tables (one process per bank: sweeps.py shares it)
+python benchmarks/sweeps.py --threads 1 \
+  "--world worlds/default --agent duet --methods base,kext+thresholds --aggressiveness 0,0.007,0.009,0.015,0.022 --json $OUT/duet/eval_a_sweep.json" \
+  "--world worlds/default --agent duet --methods base,kext,kext+lsh --lsh-cache paper --lsh-threshold 0.8,0.85,0.9,0.95 --json $OUT/duet/eval_lsh_sweep.json" \
+  "--world worlds/default --agent duet --dataset r2r_last --methods base,kext,kext+thresholds,all --lsh-cache honest,paper --json $OUT/duet/eval_r2r_last.json"
+# one setting for both agents, on held-out houses (issue 20)
+python benchmarks/joint_calibration.py --world worlds/calib --split train --agents reference,duet --relative --max-sr-drop 0.05 --k-values 0..4,6 --a-values 0,0.007,0.015,0.022 --lsh-values off,0.9,0.95 --json "$OUT/calibrate_joint_heldout.json"
+# peers, token merging and the frontier (issue 25)
+python benchmarks/sweeps.py --threads 1 \
+  "--world worlds/default --methods base,nav-only+tome --json $OUT/tome/eval_nav_only_tome_val_unseen.json" \
+  "--world worlds/default --agent duet --methods base,nav-only+tome --json $OUT/tome/eval_duet_nav_only_tome_val_unseen.json"
+python benchmarks/encoder_timing_paths.py --world worlds/default --limit 20 --repeats 3 --methods base,nav-only,nav-only+tome,kext,kext+tome,kext+thresholds+tome --json "$OUT/tome/encoder_timing_frontier.json"
+python benchmarks/frontier.py $OUT/eval_paper_methods.json $OUT/eval_k_sweep.json $OUT/eval_a_sweep.json $OUT/eval_combinations.json $OUT/side_views.json $OUT/tome/eval_nav_only_tome_val_unseen.json --title "reference agent, val_unseen (1092)" --json "$OUT/frontier_reference.json"
+python benchmarks/frontier.py $OUT/duet/eval_paper_methods.json $OUT/duet/eval_k_sweep.json $OUT/duet/eval_a_sweep.json $OUT/duet/eval_combinations.json $OUT/duet/eval_lsh_sweep.json $OUT/duet/eval_calibrated_heldout_val_unseen.json $OUT/tome/eval_duet_nav_only_tome_val_unseen.json --title "DUET-like agent, val_unseen (1092)" --json "$OUT/duet/frontier.json"
+# CPU backends (issue 24): see benchmarks/README.md "CPU backends" for its commands
