@@ -60,7 +60,8 @@ python benchmarks/sweeps.py --threads 1 \
   "--world worlds/default --agent duet --methods base,kext+thresholds --aggressiveness 0,0.007,0.009,0.015,0.022 --json $OUT/duet/eval_a_sweep.json" \
   "--world worlds/default --agent duet --methods base,kext,kext+lsh --lsh-cache paper --lsh-threshold 0.8,0.85,0.9,0.95 --json $OUT/duet/eval_lsh_sweep.json" \
   "--world worlds/default --agent duet --dataset r2r_last --methods base,kext,kext+thresholds,all --lsh-cache honest,paper --json $OUT/duet/eval_r2r_last.json" \
-  "--world worlds/default --agent duet --dataset r2r_back --methods base,kext,kext+thresholds,all --lsh-cache honest,paper --json $OUT/duet/eval_r2r_back.json"
+  "--world worlds/default --agent duet --dataset r2r_back --methods base,kext,kext+thresholds,all --lsh-cache honest,paper --json $OUT/duet/eval_r2r_back.json" \
+  "--world worlds/default --agent duet --methods base,kext+lsh --lsh-cache paper --lsh-metric cosine,vit1 --json $OUT/duet/eval_lsh_metric.json"
 # one setting for both agents, on held-out houses (issue 20)
 python benchmarks/joint_calibration.py --world worlds/calib --split train --agents reference,duet --relative --max-sr-drop 0.05 --k-values 0..4,6 --a-values 0,0.007,0.015,0.022 --lsh-values off,0.9,0.95 --json "$OUT/calibrate_joint_heldout.json"
 # peers, token merging and the frontier (issue 25)
