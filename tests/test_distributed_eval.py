@@ -12,12 +12,12 @@ import pytest
 
 from avln.cli import main
 from avln.distributed import Group
-from avln.resume import EpisodeLog, partial_path
-from tiny_setup import build_tiny_world, untrained_checkpoint
+from avln.resume import partial_path
+from test_resume import episodes, eval_args  # the same runs, compared the same way
+from tiny_setup import build_tiny_world, run_keeping_partial_log, untrained_checkpoint
 
 pytest.importorskip("mujoco")
 
-TIMING = ("encoder_seconds", "agent_seconds")
 
 
 @pytest.fixture(scope="module")
@@ -31,27 +31,11 @@ def checkpoint(world, tmp_path_factory):
                                 accept=lambda s: s["panoramas_per_trajectory"] > 2)
 
 
-def eval_args(world, checkpoint, out, *extra) -> list[str]:
-    return ["eval", "--world", str(world), "--checkpoint", str(checkpoint), "--split", "val_seen", "--limit", "6",
-            "--methods", "base,kext+lsh", "--k", "2", "--threads", "1",
-            "--json", str(out), *extra]
-
-
-def episodes(out) -> list[dict]:
-    rows = [json.loads(line) for line in out.with_suffix(".episodes.jsonl").read_text().splitlines()]
-    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
-
-
 @pytest.fixture(scope="module")
 def one_process(world, checkpoint, tmp_path_factory):
     """The one-process report, its episodes and its whole partial log (kept, as if killed at the end)."""
     out = tmp_path_factory.mktemp("one") / "eval.json"
-    mp = pytest.MonkeyPatch()
-    mp.setattr(EpisodeLog, "finish", lambda self: None)
-    try:
-        assert main(eval_args(world, checkpoint, out)) == 0
-    finally:
-        mp.undo()
+    run_keeping_partial_log(eval_args(world, checkpoint, out))
     log = partial_path(out).read_bytes()
     partial_path(out).unlink()
     return json.loads(out.read_text()), episodes(out), log

@@ -3,11 +3,6 @@ rest, giving the report an uninterrupted run gives; a cut-short or unreadable la
 log written with other settings is refused; reports are written atomically."""
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -15,7 +10,7 @@ import pytest
 import avln.evaluation as evaluation
 from avln.cli import main
 from avln.resume import EpisodeLog, partial_path, read_log
-from tiny_setup import build_tiny_world, untrained_checkpoint
+from tiny_setup import build_tiny_world, run_keeping_partial_log, sigkill_when_logged, untrained_checkpoint
 
 pytest.importorskip("mujoco")
 
@@ -58,12 +53,7 @@ def reference(world, checkpoint, tmp_path_factory):
 def full_log(world, checkpoint, tmp_path_factory):
     """The partial log of a whole run, kept (as if the run were killed just before writing its report)."""
     out = tmp_path_factory.mktemp("kept") / "eval.json"
-    mp = pytest.MonkeyPatch()
-    mp.setattr(EpisodeLog, "finish", lambda self: None)
-    try:
-        assert main(eval_args(world, checkpoint, out)) == 0
-    finally:
-        mp.undo()
+    run_keeping_partial_log(eval_args(world, checkpoint, out))
     return partial_path(out).read_bytes()
 
 
@@ -84,17 +74,7 @@ def test_sigkilled_run_resumes_to_the_uninterrupted_report(world, checkpoint, re
                                                            monkeypatch):
     out = tmp_path / "eval.json"
     log = partial_path(out)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "avln", *eval_args(world, checkpoint, out)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        if log.exists() and log.read_bytes().count(b"\n") >= 1 + 5:  # header + 5 episodes
-            break
-        time.sleep(0.01)
-    assert proc.poll() is None, "the run ended before it could be killed"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    sigkill_when_logged(eval_args(world, checkpoint, out), log, 1 + 5, 120)  # header + 5 episodes
     assert not out.exists()
     kept = read_log(log)
     assert 5 <= len(kept.rows) < 12  # 2 methods x 6 episodes: killed half-way

@@ -4,11 +4,6 @@ again with ``--resume`` reports what an uninterrupted study reports, from its pe
 episode) log; a log written with other settings is refused, naming what differs."""
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +11,8 @@ import pytest
 
 import avln.evaluation as evaluation
 from avln.cli import main
-from avln.resume import EpisodeLog, partial_path, read_log
-from tiny_setup import build_tiny_world, untrained_checkpoint
+from avln.resume import partial_path, read_log
+from tiny_setup import build_tiny_world, run_keeping_partial_log, sigkill_when_logged, untrained_checkpoint
 
 pytest.importorskip("mujoco")
 
@@ -65,12 +60,7 @@ def one_process(world, checkpoint, tmp_path_factory):
     """The one-process study: its report (less wall times), its markdown and its whole episode log (kept,
     as if the study were killed just before writing its report)."""
     out = tmp_path_factory.mktemp("one") / "rob"
-    mp = pytest.MonkeyPatch()
-    mp.setattr(EpisodeLog, "finish", lambda self: None)
-    try:
-        assert main(study_args(world, checkpoint, out)) == 0
-    finally:
-        mp.undo()
+    run_keeping_partial_log(study_args(world, checkpoint, out))
     report = results(out)
     assert len(report["results"]) == RUNS
     low = next(r for r in report["results"] if r["condition"] == "low_lighting-s3" and r["method"] == "all")
@@ -93,18 +83,8 @@ def test_sigkilled_study_resumes_to_the_uninterrupted_report(world, checkpoint, 
                                                              monkeypatch):
     out = tmp_path / "rob"
     log = log_of(out)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "avln", *study_args(world, checkpoint, out)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 150
     # past the clean runs into the corrupted ones, so both kinds come from the log
-    while time.time() < deadline and proc.poll() is None:
-        if log.exists() and log.read_bytes().count(b"\n") >= 1 + 20:
-            break
-        time.sleep(0.01)
-    assert proc.poll() is None, "the study ended before it could be killed"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    sigkill_when_logged(study_args(world, checkpoint, out), log, 1 + 20, 150)
     assert not (out / "robustness.json").exists()
     kept = read_log(log)
     assert 20 <= len(kept.rows) < RUNS * LIMIT

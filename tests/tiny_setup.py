@@ -49,3 +49,41 @@ def untrained_checkpoint(world: Path, path: Path, accept: Callable[[dict], bool]
             save_reference(path, vit, probe.agent.model, {"note": "untrained, for tests", "seed": seed}, fp16=False)
             break
     return path
+
+
+def run_keeping_partial_log(argv: list[str]) -> None:
+    """``avln ARGV`` with its per-episode log kept after the report is written, as if the run had been
+    killed just before the end (resume and sharding tests compare against that whole log)."""
+    import pytest
+
+    from avln.cli import main
+    from avln.resume import EpisodeLog
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(EpisodeLog, "finish", lambda self: None)
+    try:
+        assert main(argv) == 0
+    finally:
+        mp.undo()
+
+
+def sigkill_when_logged(argv: list[str], log: Path, lines: int, timeout_s: float) -> None:
+    """Run ``python -m avln ARGV`` in a subprocess and SIGKILL it once its per-episode ``log`` has ``lines``
+    lines (header included); fails if the run ends on its own first."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "avln", *argv], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + timeout_s
+    while time.time() < deadline and proc.poll() is None:
+        if log.exists() and log.read_bytes().count(b"\n") >= lines:
+            break
+        time.sleep(0.01)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
