@@ -407,3 +407,32 @@ def test_paired_vs_base_pairs_rows_by_episode_id():
     assert got["SR"]["mcnemar_p"] == mcnemar(by_id(base, "SR"), by_id(other, "SR"))["p_exact"]
     with pytest.raises(ValueError, match="different episodes"):
         paired_vs_base({"base": base, "sgm": other[1:]})
+
+
+def test_an_explicit_lsh_threshold_reaches_the_cache_unchanged(tiny_world, tiny_agent, tmp_path, monkeypatch):
+    """Through both parsers: not given -> the continuous 0.95; given (even the discrete default 0.85) -> as
+    given, in the report and in the cache that ran; a sweep or a value outside (0, 1] -> DataError."""
+    import argparse
+    import json
+
+    from avln.cli import main
+    from avln.continuous import evaluate as ce
+    from avln.continuous.encoding import CE_LSH_THRESHOLD
+    from avln.graph import DataError
+
+    monkeypatch.setattr(ce, "load_agent", lambda *a, **k: tiny_agent)
+    for extra, want in (([], CE_LSH_THRESHOLD), (["--lsh-threshold", "0.85"], 0.85), (["--lsh-threshold", "0.9"], 0.9)):
+        out = tmp_path / f"r{len(extra)}_{want}.json"
+        argv = ["eval", "--continuous", "--world", str(tiny_world), "--methods", "sgm+lsh", "--limit", "1",
+                "--threads", "1", "--json", str(out)] + extra
+        assert main(argv) == 0
+        rep = json.loads(out.read_text())
+        assert rep["lsh_threshold"] == want and rep["methods"]["sgm+lsh"]["lsh_config"]["threshold"] == want
+    own = argparse.ArgumentParser()
+    ce.add_arguments(own)
+    assert ce.lsh_threshold_of(own.parse_args([])) == CE_LSH_THRESHOLD
+    assert ce.lsh_threshold_of(own.parse_args(["--lsh-threshold", "0.85"])) == 0.85
+    assert ce.make_encoder("sgm+lsh", tiny_agent.backbone, 0.85).cache.config.threshold == 0.85
+    for bad in ((0.85, 0.9), 1.5, 0.0):
+        with pytest.raises(DataError, match="threshold"):
+            ce.lsh_threshold_of(argparse.Namespace(lsh_threshold=bad))

@@ -226,7 +226,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--per-path", type=int, default=None, help="first N instructions of each path only")
     parser.add_argument("--checkpoint", default=None, help="continuous agent checkpoint (default: the shipped one)")
     parser.add_argument("--sgm", default=None, help="SGM checkpoint (default: the shipped one)")
-    parser.add_argument("--lsh-threshold", type=float, default=CE_LSH_THRESHOLD)
+    parser.add_argument("--lsh-threshold", type=float, default=None,
+                        help=f"cache similarity threshold (default: the continuous {CE_LSH_THRESHOLD})")
     parser.add_argument("--lsh-cache", default=CE_LSH_CACHE,
                         help=f"LSH cache design(s) of the cached methods: {' or '.join(PRESETS)}; a comma list "
                              "(honest,paper) runs each cached method once per design")
@@ -235,15 +236,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md)")
 
 
+def lsh_threshold_of(args: argparse.Namespace) -> float:
+    """The cache threshold a command line asked for: not given (``None``, or the discrete parser's
+    ``(None,)``) is the continuous default :data:`CE_LSH_THRESHOLD`; an explicit value, whatever it is,
+    reaches the cache unchanged (an explicit 0.85 once became 0.95 here). A sweep is refused: the
+    continuous harness runs one threshold."""
+    thr = getattr(args, "lsh_threshold", None)
+    if isinstance(thr, (tuple, list)):
+        values = [t for t in thr if t is not None]
+        if len(values) > 1:
+            raise DataError(f"--continuous runs one LSH threshold, got {len(values)} ({', '.join(map(str, values))})")
+        thr = values[0] if values else None
+    if thr is None:
+        return CE_LSH_THRESHOLD
+    thr = float(thr)
+    if not 0.0 < thr <= 1.0:
+        raise DataError(f"--lsh-threshold must be in (0, 1], got {thr}")
+    return thr
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point for ``avln eval --continuous`` (the lead's parser) and for this module's parser.
 
     With the discrete parser, a method list that is not continuous (its default) means all three
-    continuous methods, and the discrete LSH default (0.85) means the continuous 0.95."""
+    continuous methods; an ``--lsh-threshold`` not given means the continuous default (0.95), and one given
+    is used as given (:func:`lsh_threshold_of`)."""
     torch.set_num_threads(getattr(args, "threads", None) or 1)  # the discrete parser's default is None
-    thr = getattr(args, "lsh_threshold", CE_LSH_THRESHOLD)
-    if thr is None or isinstance(thr, (tuple, list)):  # the discrete parser: (None,) when not given
-        thr = CE_LSH_THRESHOLD if thr is None or tuple(thr) in ((0.85,), (None,)) else float(thr[0])
+    thr = lsh_threshold_of(args)
     cache = lsh_designs(getattr(args, "lsh_cache", None) or CE_LSH_CACHE)  # the discrete parser: a tuple
     agent = load_agent(getattr(args, "checkpoint", None) or DEFAULT_AGENT_CHECKPOINT, getattr(args, "sgm", None))
     report = evaluate_continuous(args.world, _methods(args.methods), args.split, args.limit, agent, float(thr),
