@@ -69,10 +69,14 @@ class Task:
             out["RGS"] = float(out["SR"] > 0 and target is not None and chose is not None and str(chose) == str(target))
         return out
 
-    def teacher_action(self, graph: NavGraph, viewpoint: str, candidates, item) -> int:
+    def teacher_action(self, graph: NavGraph, viewpoint: str, candidates, item, trajectory: Sequence[str] = ()) -> int:
         """Candidate index of the next hop of the shortest path to the goal (a goal region: to its nearest
-        viewpoint from here), or STOP_ACTION at the goal."""
-        if self.goal_region:
+        viewpoint from here), or STOP_ACTION at the goal. An item with a ``midstop`` (R2R-Back) is walked to
+        the midstop first, until ``trajectory`` (the viewpoints visited so far) holds it, then to the goal."""
+        midstop = getattr(item, "midstop", None)
+        if midstop is not None and midstop != viewpoint and midstop not in trajectory:
+            goal = midstop
+        elif self.goal_region:
             region = self.region(item)
             if viewpoint in region:
                 return STOP_ACTION

@@ -12,6 +12,7 @@ from typing import Sequence
 import torch
 
 from ..interfaces import Action, AgentBundle, AgentContext, EpisodeStart, Move, StepObservation, Stop
+from .dialog import start_ids
 from .model import EpisodeState, NavAgent, collate_steps, make_step_input
 
 
@@ -22,7 +23,8 @@ class ReferenceAgent:
         self.model = model
 
     def start(self, episodes: Sequence[EpisodeStart]) -> list[EpisodeState]:
-        return [self.model.start(e.text, e.viewpoint) for e in episodes]
+        m = self.model
+        return [m.start(e.text, e.viewpoint, start_ids(m.tokenizer, e, m.cfg.max_instr_len)) for e in episodes]
 
     def act(self, states: Sequence[EpisodeState], observations: Sequence[StepObservation]) -> list[Action]:
         if len(observations) == 1:

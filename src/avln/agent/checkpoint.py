@@ -114,11 +114,74 @@ def load_agent_state(state: Mapping[str, Any]) -> NavAgent:
 
 
 def load_reference(path: str | Path | None = None, map_location: str | torch.device = "cpu") -> ReferenceModels:
-    """Load the shipped (or a given) reference checkpoint; both models come back in eval mode, fp32."""
-    path = Path(path) if path is not None else default_checkpoint_path()
+    """Load the shipped (or a given) reference checkpoint; both models come back in eval mode, fp32.
+
+    ``path`` may also be an agent-only checkpoint (:func:`save_agent_only`: a task fine-tune), whose ViT is
+    the shipped one (checked by fingerprint), or the bare name of a file in ``avln/checkpoints``
+    (``reference_r2r_back``)."""
+    path = resolve_checkpoint(path)
+    if _format_of(path) == AGENT_ONLY_FORMAT:
+        return load_agent_only(path, map_location)
     state, vit = read_checkpoint(path, FORMAT_VERSION, "reference", "run `avln train all`",
                                  "a DUET-like checkpoint goes with --agent duet", map_location)
     return ReferenceModels(vit, load_agent_state(state), dict(state.get("meta", {})))
+
+
+#: agent-only checkpoints (task fine-tunes): the policy, its config and vocabulary; the ViT is the shipped one
+AGENT_ONLY_FORMAT = "avln-agent-only/1"
+
+
+def resolve_checkpoint(path: str | Path | None) -> Path:
+    """``path``, or the shipped reference checkpoint when None, or ``avln/checkpoints/<name>.pt`` when ``path``
+    is a bare name that is no file here."""
+    if path is None:
+        return default_checkpoint_path()
+    p = Path(path)
+    if not p.exists() and p.parent == Path(".") and p.suffix in ("", ".pt"):
+        shipped = default_checkpoint_path().with_name(p.stem + ".pt")
+        if shipped.is_file():
+            return shipped
+    return p
+
+
+def _format_of(path: Path) -> Any:
+    if not path.is_file():
+        return None
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError):
+        return None
+    return state.get("format") if isinstance(state, dict) else None
+
+
+def save_agent_only(path: str | Path, agent: NavAgent, vit: VisionTransformer, meta: Mapping[str, Any] | None = None,
+                    ) -> Path:
+    """The policy alone (fp16), with the fingerprint of the ViT whose features it was trained on (the shipped
+    one): a task fine-tune ships in ~2 MB instead of repeating the 11 MB ViT."""
+    from ..bank import vit_fingerprint
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"format": AGENT_ONLY_FORMAT, "vit_fingerprint": vit_fingerprint(vit),
+                "agent_config": agent.cfg.to_dict(), "agent": half_state(agent),
+                "tokenizer": agent.tokenizer.state_dict(),
+                "meta": json.loads(json.dumps(dict(meta or {}), default=str))}, path)
+    return path
+
+
+def load_agent_only(path: str | Path, map_location: str | torch.device = "cpu",
+                    vit_checkpoint: str | Path | None = None) -> ReferenceModels:
+    """An agent-only checkpoint with the shipped reference ViT (or ``vit_checkpoint``'s); refused if that ViT
+    is not the one the agent was trained on."""
+    from ..bank import vit_fingerprint
+
+    state = torch.load(Path(path), map_location=map_location, weights_only=True)
+    if not isinstance(state, dict) or state.get("format") != AGENT_ONLY_FORMAT:
+        raise DataError(f"{path}: not an agent-only checkpoint ({AGENT_ONLY_FORMAT})")
+    base = load_reference(vit_checkpoint or default_checkpoint_path(), map_location)
+    if vit_fingerprint(base.vit) != state["vit_fingerprint"]:
+        raise DataError(f"{path}: trained on features of another ViT than {vit_checkpoint or default_checkpoint_path()}")
+    return ReferenceModels(base.vit, load_agent_state(state), dict(state.get("meta", {})))
 
 
 def strip_hamt_prefixes(state: Mapping[str, Any], prefixes: tuple[str, ...] = HAMT_PREFIXES) -> dict[str, Tensor]:

@@ -18,7 +18,7 @@ import numpy as np
 from ..geometry import Candidate
 from ..graph import NavGraph, load_graph
 from ..metrics import SUCCESS_RADIUS, aggregate  # noqa: F401  (SUCCESS_RADIUS: re-exported by avln.agent)
-from ..tasks import TASKS
+from ..tasks import TASKS, Task
 
 #: HAMT's step limit for R2R.
 MAX_STEPS = 15
@@ -101,6 +101,8 @@ class R2RTask:
 
     item: object
     graph: NavGraph
+    #: the task family whose teacher and metrics apply (R2R; R2R-Back / CVDN for fine-tunes)
+    task: Task = R2R
 
     @property
     def goal(self) -> str:
@@ -110,13 +112,14 @@ class R2RTask:
     def reset(self, env: NavEnv) -> Observation:
         return env.reset(self.item.scan, self.item.path[0], self.item.heading)
 
-    def teacher_action(self, obs: Observation) -> int:
-        """Index of the candidate that is the next hop of the shortest path to the goal; STOP at the goal."""
-        return R2R.teacher_action(self.graph, obs.viewpoint, obs.candidates, self.item)
+    def teacher_action(self, obs: Observation, trajectory: Sequence[str] = ()) -> int:
+        """Index of the candidate that is the next hop of the shortest path to the goal; STOP at the goal
+        (``trajectory``, the viewpoints visited so far, tells an R2R-Back teacher whether the midstop is done)."""
+        return self.task.teacher_action(self.graph, obs.viewpoint, obs.candidates, self.item, trajectory)
 
     def metrics(self, trajectory: Sequence[str]) -> dict[str, float]:
         """The harness's metrics (:func:`avln.metrics.episode_metrics`: TL, NE, OSR, SR, SPL, nDTW, SDTW)."""
-        return R2R.metrics(self.graph, trajectory, self.item)
+        return self.task.metrics(self.graph, trajectory, self.item)
 
 
 def summarise(metrics: Sequence[dict[str, float]]) -> dict[str, float]:

@@ -397,12 +397,13 @@ class NavAgent(nn.Module):
         return torch.bernoulli(torch.full((n, 1, dim), 1 - p, device=device)) / (1 - p)
 
     # ---------------------------------------------------------------- inference API
-    def start(self, instruction: str, viewpoint: str | None = None) -> "EpisodeState":
+    def start(self, instruction: str, viewpoint: str | None = None, ids: Sequence[int] | None = None) -> "EpisodeState":
         """Encode the instruction once; the returned state accumulates the history.
 
         ``viewpoint`` (the start viewpoint id) lets an agent with ``visited_flag`` know the way back is
-        a revisit; candidates' viewpoint ids are recorded as the agent moves."""
-        ids = self.tokenizer.encode(instruction, self.cfg.max_instr_len)
+        a revisit; candidates' viewpoint ids are recorded as the agent moves. ``ids``: token ids to read
+        instead of the instruction's (a dialog's, :mod:`.dialog`)."""
+        ids = list(ids) if ids is not None else self.tokenizer.encode(instruction, self.cfg.max_instr_len)
         dev = self.word_embed.weight.device
         tok, pad = self.encode_ids([ids])
         with torch.no_grad():

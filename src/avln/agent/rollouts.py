@@ -13,15 +13,16 @@ from .model import NavAgent
 
 
 def evaluate(agent: NavAgent, items: Sequence, connectivity_dir: str | Path, features, batch_size: int = 64,
-             desc: str | None = None) -> dict[str, float]:
+             desc: str | None = None, task: str = "r2r") -> dict[str, float]:
     """Greedy rollouts with full features (batched); mean TL, NE, OSR, SR, SPL, nDTW, SDTW over ``items``
     (fractions) and their number ``n``."""
-    records = rollouts(agent, items, connectivity_dir, features, batch_size, desc)
+    records = rollouts(agent, items, connectivity_dir, features, batch_size, desc, task)
     return {**mean_metrics(records), "n": len(records)}
 
 
 def rollouts(agent: NavAgent, items: Sequence, connectivity_dir: str | Path, features, batch_size: int = 64,
-             desc: str | None = None) -> list[EpisodeRecord]:
-    """Greedy batched R2R episodes with ``features(scan, vp) -> (36, D)``, in the order of ``items``."""
-    return run_episodes(list(items), task_for("r2r"), GraphEnv(connectivity_dir), ReferenceAgent(agent),
+             desc: str | None = None, task: str = "r2r") -> list[EpisodeRecord]:
+    """Greedy batched episodes of ``task`` (default R2R) with ``features(scan, vp) -> (36, D)``, in the
+    order of ``items``."""
+    return run_episodes(list(items), task_for(task), GraphEnv(connectivity_dir), ReferenceAgent(agent),
                         FeatureObserver(features), batch_size=batch_size, progress=desc)

@@ -44,6 +44,8 @@ class AgentTrainConfig:
     eval_every: int = 500
     eval_items: int = 400  # per split during training (0 = all)
     seed: int = 0
+    #: the task trained for (avln.tasks.TASKS): its teacher and step limit; "r2r" is the shipped recipe
+    task: str = "r2r"
     threads: int = 1  # torch threads per process
     #: data-parallel processes: each takes 1/procs of every batch and the gradients are summed, so
     #: ``procs`` single-threaded processes use the cores better than one process with ``procs`` threads

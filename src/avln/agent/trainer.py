@@ -23,8 +23,10 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from ..graph import NavGraph, load_graph
+from ..tasks import task_for
 from ..text import Tokenizer
-from .env import MAX_STEPS, STOP, NavEnv, R2RTask
+from .env import STOP, NavEnv, R2RTask
+from .dialog import item_ids
 from .episode import Episode
 from .features import FeatureBank
 from .model import AgentConfig, NavAgent, StepInput, collate_steps
@@ -50,6 +52,7 @@ class Trainer:
         self.rng = np.random.default_rng(cfg.seed if world == 1 else [cfg.seed, rank])
         self.order_rng = self.rng if world == 1 else np.random.default_rng(cfg.seed)
         self.order: list[int] = []
+        self.task = task_for(cfg.task)  # teacher, step limit and metrics of the task trained for
 
     def graph(self, scan: str) -> NavGraph:
         return load_graph(self.connectivity_dir, scan)
@@ -74,13 +77,13 @@ class Trainer:
     def new_episodes(self, items: Sequence) -> list[Episode]:
         eps = []
         for it in items:
-            task = R2RTask(it, self.graph(it.scan))
-            env = NavEnv(self.connectivity_dir, None, MAX_STEPS)
+            task = R2RTask(it, self.graph(it.scan), self.task)
+            env = NavEnv(self.connectivity_dir, None, self.task.max_steps)
             eps.append(Episode(task, env, task.reset(env)))
         return eps
 
     def encode_language(self, items: Sequence) -> tuple[torch.Tensor, torch.Tensor]:
-        ids = [self.agent.tokenizer.encode(it.instruction, self.agent.cfg.max_instr_len) for it in items]
+        ids = [item_ids(self.agent.tokenizer, it, self.agent.cfg.max_instr_len) for it in items]
         tok, pad = self.agent.encode_ids(ids)
         return self.agent.encode_language(tok, pad), pad
 
@@ -97,7 +100,7 @@ class Trainer:
         for i, ep in enumerate(self.new_episodes(items)):
             while not ep.env.done:
                 step = self.observe(ep, augment=True)
-                a = ep.task.teacher_action(ep.obs)
+                a = ep.task.teacher_action(ep.obs, ep.env.trajectory)
                 steps.append(step)
                 targets.append(len(ep.obs.candidates) if a == STOP else a)
                 owner.append(i)
@@ -118,14 +121,14 @@ class Trainer:
         eps = self.new_episodes(items)
         lang, pad = self.encode_language(items)
         losses, count = [], 0
-        for _ in range(MAX_STEPS + 1):
+        for _ in range(self.task.max_steps + 1):
             active = [i for i, ep in enumerate(eps) if not ep.env.done]
             if not active:
                 break
             steps = [self.observe(eps[i], augment=True) for i in active]
             targets = []
             for i in active:
-                a = eps[i].task.teacher_action(eps[i].obs)
+                a = eps[i].task.teacher_action(eps[i].obs, eps[i].env.trajectory)
                 targets.append(len(eps[i].obs.candidates) if a == STOP else a)
             logits = self.agent(lang, pad, collate_steps(steps, active))
             losses.append(self._loss(logits, targets, [len(s.cand) for s in steps], reduce="sum"))

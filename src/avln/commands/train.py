@@ -33,6 +33,8 @@ SUBCOMMANDS = {
               "avln.agent.pipeline:run"),
     "all": ("vit, then features, then agent: the shipped checkpoint", "avln.agent.cli_args:add_all_arguments",
             "avln.agent.pipeline:run_all"),
+    "finetune": ("fine-tune the shipped reference agent for R2R-Back or CVDN (agent-only checkpoint)",
+                 "avln.agent.finetune:add_arguments", "avln.agent.finetune:run"),
     "duet": ("train the DUET-like agent (avln --agent duet) by the same imitation recipe",
              "avln.duet.config:add_arguments", "avln.duet.train:run"),
     "sgm": ("train the scan-only subgoal module", "avln.continuous.train_sgm:add_arguments",

@@ -1,0 +1,192 @@
+"""``avln train finetune``: a short fine-tune of the shipped R2R reference agent for another task.
+
+The paper evaluates an agent trained for each benchmark; ours was trained for R2R only, so on R2R-Back it
+walks to the goal and stops there (1.6-2.0 SR). This fine-tunes it with the R2R recipe's own pieces (the
+same cached feature banks of the shared ViT, the same test-time-like augmentation, teacher then teacher +
+student forcing, :func:`.trainer.train_loop`) on the task's training items, with the task's teacher and
+step limit (:mod:`avln.tasks`: R2R-Back walks to the midstop, then back; CVDN walks towards the target
+room). Before training the agent is grown for 30-step episodes and, for dialogs, for new words
+(:mod:`.history`; both leave its outputs unchanged). The result ships agent-only
+(:func:`.checkpoint.save_agent_only`) with the base agent's and the fine-tune's SR on the same validation
+episodes, paired.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from functools import partial
+from pathlib import Path
+import numpy as np
+import torch
+
+from ..graph import DataError
+from .train_config import AgentTrainConfig
+
+#: tasks a fine-tune can target, and the dataset each validates on
+TASKS = ("r2r_back", "cvdn")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..cli_common import add_world_argument
+
+    add_world_argument(parser, "embedded world directory")
+    d = AgentTrainConfig()
+    parser.add_argument("--task", required=True, choices=TASKS)
+    parser.add_argument("--init", default=None, help="reference checkpoint to start from (default: the shipped one)")
+    parser.add_argument("--out", required=True, help="run directory: feature banks (cached) and the checkpoint")
+    parser.add_argument("--features-from", default=None,
+                        help="a run directory whose cached feature banks of the same ViT to link (e.g. runs/duet)")
+    parser.add_argument("--max-history", type=int, default=30, help="history positions after growing (the step limit)")
+    parser.add_argument("--teacher-iters", type=int, default=100)
+    parser.add_argument("--mixed-iters", type=int, default=500)
+    parser.add_argument("--agent-batch-size", type=int, default=d.batch_size)
+    parser.add_argument("--agent-lr", type=float, default=3e-4)
+    parser.add_argument("--warmup", type=int, default=50)
+    parser.add_argument("--aug-paths", type=int, default=d.aug_paths,
+                        help="generated paths (r2r_back) or dialog games (cvdn) per train house")
+    parser.add_argument("--agent-world", action="append", default=[], metavar="DIR")
+    parser.add_argument("--agent-world-aug-paths", type=int, default=d.agent_world_aug_paths)
+    parser.add_argument("--feature-layers", default="4,6,8,10")
+    parser.add_argument("--eval-every", type=int, default=200)
+    parser.add_argument("--eval-items", type=int, default=300)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--install", action="store_true",
+                        help="copy the agent-only checkpoint + card into avln/checkpoints as reference_<task>")
+
+
+def config_from_args(args: argparse.Namespace) -> AgentTrainConfig:
+    return AgentTrainConfig(task=args.task, teacher_iters=args.teacher_iters, mixed_iters=args.mixed_iters,
+                            batch_size=args.agent_batch_size, lr=args.agent_lr, warmup=args.warmup,
+                            aug_paths=args.aug_paths, agent_worlds=tuple(str(w) for w in args.agent_world),
+                            agent_world_aug_paths=args.agent_world_aug_paths, eval_every=args.eval_every,
+                            eval_items=args.eval_items, seed=args.seed, threads=args.threads, procs=1)
+
+
+def task_items(task: str, world: str | Path, split: str) -> list:
+    """The task's items of one split of the world (R2R-Back from R2R; CVDN from ``cvdn/NDH_<split>.json``)."""
+    from ..datasets import load_dataset
+
+    return load_dataset(task, split, world)
+
+
+def training_items(task: str, world: str | Path, cfg: AgentTrainConfig) -> list:
+    """The task's training items: its train split plus ``cfg.aug_paths`` generated paths / games per train
+    house, and each ``cfg.agent_worlds`` world's houses, scans renamed as the R2R recipe does."""
+    from ..datasets import to_back
+
+    if task == "r2r_back":
+        from .augment import extra_world_items
+        from .pipeline import training_items as r2r_items
+
+        items, _ = r2r_items(world, cfg)
+        for w in cfg.agent_worlds:
+            items += extra_world_items(world, w, cfg.agent_world_aug_paths, cfg.seed)
+        return [to_back(it) for it in items]
+    if task == "cvdn":
+        from ..world.dialog import generated_ndh_items
+
+        items = task_items("cvdn", world, "train")
+        items += generated_ndh_items(world, cfg.aug_paths, salt=1 + cfg.seed)
+        for w in cfg.agent_worlds:
+            items += generated_ndh_items(w, cfg.agent_world_aug_paths, salt=1 + cfg.seed, all_houses=True, tag=True,
+                                         held_out_world=world)
+        return items
+    raise DataError(f"no fine-tune recipe for task {task!r}; choose from {TASKS}")
+
+
+def link_banks(src: str | Path, out: Path) -> list[str]:
+    """Symlink ``src``'s cached feature banks (``features*.h5``) into ``out`` where ``out`` has none; the
+    pipeline still checks each bank's ViT fingerprint before using it."""
+    linked = []
+    for f in sorted(Path(src).glob("features*.h5")):
+        dst = out / f.name
+        if not dst.exists():
+            os.symlink(f.resolve(), dst)
+            linked.append(f.name)
+    return linked
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..paired import paired_difference
+    from .checkpoint import default_checkpoint_path, load_reference, save_agent_only
+    from .cli_args import feature_layers
+    from .history import extend_history, extend_vocabulary
+    from .pipeline import ensure_features, with_agent_worlds
+    from .rollouts import evaluate, rollouts
+    from .trainer import Policy, Trainer, train_loop
+
+    cfg = config_from_args(args)
+    torch.set_num_threads(cfg.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.features_from:
+        print(f"linked {link_banks(args.features_from, out)} from {args.features_from}")
+    t0 = time.time()
+    base = load_reference(args.init)
+    layers = feature_layers(args)
+    bank = ensure_features(base.vit, args.world, out, layers)
+    conn = Path(args.world) / "connectivity"
+    if cfg.agent_worlds:
+        bank, conn, _ = with_agent_worlds(base.vit, args.world, out, cfg, bank, layers)
+    items = training_items(cfg.task, args.world, cfg)
+    val = {s: task_items(cfg.task, args.world, s) for s in ("val_seen", "val_unseen")}
+    agent = extend_history(base.agent, args.max_history)
+    added = 0
+    if cfg.task == "cvdn":
+        agent, added = extend_vocabulary(agent, (it.instruction for it in items))
+    print(f"fine-tuning for {cfg.task}: {len(items)} training items, history {base.agent.cfg.max_history} -> "
+          f"{agent.cfg.max_history}, {added} words added; data ready in {time.time() - t0:.0f} s")
+    policy = Policy(build=lambda *_: agent, trainer=Trainer, evaluate=partial(evaluate, task=cfg.task))
+    tuned, summary = train_loop(items, conn, bank, cfg, val, None, None, policy=policy)
+    # paired: the base agent and the fine-tune on the same validation episodes, clean features
+    final = {}
+    for split, its in val.items():
+        recs = {name: rollouts(a, its, conn, bank, desc=f"{name} {split}", task=cfg.task)
+                for name, a in (("base", base.agent), ("finetuned", tuned))}
+        row = {}
+        for metric in ("SR", "SPL", "OSR") + (("GP",) if cfg.task == "cvdn" else ()):
+            a = np.array([r.metrics[metric] for r in recs["base"]], float)
+            b = np.array([r.metrics[metric] for r in recs["finetuned"]], float)
+            scale = 1.0 if metric == "GP" else 100.0
+            diff = paired_difference(a * scale, b * scale)  # fine-tune minus base
+            row[metric] = {"base": float(a.mean() * scale), "finetuned": float(b.mean() * scale),
+                           "difference": diff}
+        final[split] = {"n": len(its), **row}
+    print(json.dumps(final, indent=1, default=float))
+    meta = {
+        "trained_with": "avln train finetune",
+        "command": "avln " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("avln") else None,
+        "task": cfg.task, "init": str(args.init or default_checkpoint_path().name),
+        "base_agent_sha256": _sha256(Path(args.init) if args.init else default_checkpoint_path()),
+        "history": {"from": base.agent.cfg.max_history, "to": tuned.cfg.max_history,
+                    "how": "rows past the old last copy it (avln.agent.history.extend_history)"},
+        "words_added": added, "vocab_size": len(tuned.tokenizer),
+        "training_items": len(items), "torch": str(torch.__version__), "threads": cfg.threads,
+        "agent_training": summary, "wall_s_total": round(time.time() - t0, 1),
+        "paired_vs_base": final,
+        "sr": {s: final[s]["SR"]["finetuned"] / 100 for s in final},
+    }
+    ckpt = save_agent_only(out / f"reference_{cfg.task}.pt", tuned, base.vit, meta)
+    card = out / f"reference_{cfg.task}.json"
+    card.write_text(json.dumps({"file": ckpt.name, "sha256": _sha256(ckpt),
+                                "size_mb": round(ckpt.stat().st_size / 1e6, 2), **meta}, indent=2, default=float) + "\n")
+    print(f"wrote {ckpt} ({ckpt.stat().st_size / 1e6:.1f} MB) and {card}")
+    if args.install:
+        import shutil
+
+        dst = default_checkpoint_path().with_name(ckpt.name)
+        shutil.copyfile(ckpt, dst)
+        shutil.copyfile(card, dst.with_suffix(".json"))
+        print(f"installed as {dst} (avln eval --checkpoint {dst.stem})")
+    return 0
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
