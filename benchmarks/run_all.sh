@@ -62,6 +62,8 @@ python benchmarks/sweeps.py --threads 1 \
   "--world worlds/default --agent duet --dataset r2r_last --methods base,kext,kext+thresholds,all --lsh-cache honest,paper --json $OUT/duet/eval_r2r_last.json" \
   "--world worlds/default --agent duet --dataset r2r_back --methods base,kext,kext+thresholds,all --lsh-cache honest,paper --json $OUT/duet/eval_r2r_back.json" \
   "--world worlds/default --agent duet --methods base,kext+lsh --lsh-cache paper --lsh-metric cosine,vit1 --json $OUT/duet/eval_lsh_metric.json"
+# the DUET-like agent under image corruptions (issue 20; sessions 12-13)
+avln robustness --world worlds/default --agent duet --out "$OUT/duet/robustness" --limit 20 --lsh-cache honest,paper --threads 1
 # one setting for both agents, on held-out houses (issue 20)
 python benchmarks/joint_calibration.py --world worlds/calib --split train --agents reference,duet --relative --max-sr-drop 0.05 --k-values 0..4,6 --a-values 0,0.007,0.015,0.022 --lsh-values off,0.9,0.95 --json "$OUT/calibrate_joint_heldout.json"
 # peers, token merging and the frontier (issue 25)
