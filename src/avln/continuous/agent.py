@@ -58,11 +58,14 @@ class Trajectory:
     stopped: bool
     views_encoded: int = 0
     views_cached: int = 0
-    macs: int = 0  # visual encoder (our CNN) + cache overheads
-    sgm_macs: int = 0
+    macs: int = 0  # visual encoder (its own backbone at its input size) + cache overheads
+    vitb16_macs: int = 0  # the same views priced as ViT-B/16 at 224 (0 when the backbone is not a ViT)
+    sgm_macs: int = 0  # subgoal module (and the CNN of its image branch, if any)
+    sgm_r152_macs: int = 0  # the image branch's views priced as ResNet-152 at 480x640 (0 for a scan-only SGM)
     #: per cache hit, in order: cosine of the served embedding and the view's own (cache off); only with a cache
     hit_fidelity: list[float] = field(default_factory=list)
     fidelity_seconds: float = 0.0  # wall time of that side pass (not part of the episode's cost)
+    offnode: list[float] = field(default_factory=list)  # per decision: metres to the nearest graph node
 
 
 def subgoal_geometry(subgoals: list[Subgoal], step: int) -> torch.Tensor:
@@ -73,54 +76,56 @@ def subgoal_geometry(subgoals: list[Subgoal], step: int) -> torch.Tensor:
     return geometry_features(h, d, step)
 
 
+@torch.no_grad()
+def scan_subgoals(sgm: SubgoalUNet, env: WorldEnv, nms_cfg: NMSConfig, image: torch.Tensor | None = None) -> list[Subgoal]:
+    """The SGM's subgoals at the agent's pose: laser scan -> radial occupancy grid (+ ``image``: (D, sectors)
+    features for an SGM with an image branch) -> distribution -> NMS peaks."""
+    ranges, headings = env.scan()
+    g = occupancy_grid(ranges, headings, sgm.grid, env.config.max_range)
+    logits = sgm(torch.from_numpy(g)[None], None if image is None else image[None])
+    return nms(SubgoalUNet.distribution(logits)[0].numpy(), nms_cfg, sgm.grid)
+
+
+def unet_macs(sgm: SubgoalUNet) -> int:
+    """MACs of one forward pass of a subgoal U-Net (torch's flop counter / 2), image branch included."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    grid = torch.zeros(1, sgm.cfg.in_channels, sgm.grid.range_bins, sgm.grid.heading_bins)
+    image = torch.zeros(1, sgm.cfg.image_dim, sgm.grid.heading_bins) if sgm.cfg.image_dim else None
+    with FlopCounterMode(display=False) as fc, torch.no_grad():
+        sgm(grid, image)
+    return fc.get_total_flops() // 2
+
+
 class ContinuousAgent:
     def __init__(self, sgm: SubgoalUNet, cnn: ResNet, policy: CrossModalPolicy, tokenizer: Tokenizer,
                  config: AgentConfig = AgentConfig()):
         self.sgm, self.cnn, self.policy, self.tokenizer, self.config = sgm.eval(), cnn.eval(), policy.eval(), tokenizer, config
         self.backbone = CNNBackbone(cnn, config.view_size)
         self._sgm_macs: int | None = None
+        #: ``chooser(env, subgoals) -> subgoal index or -1 (STOP)`` replaces the policy when set
+        #: (:mod:`avln.continuous.choosers`: the random and oracle bounds)
+        self.chooser = None
 
     # -- perception -------------------------------------------------------------------------------
-    @torch.no_grad()
     def predict_subgoals(self, env: WorldEnv) -> list[Subgoal]:
-        ranges, headings = env.scan()
-        g = occupancy_grid(ranges, headings, self.sgm.grid, env.config.max_range)
-        probs = SubgoalUNet.distribution(self.sgm(torch.from_numpy(g)[None]))[0].numpy()
-        return nms(probs, self.config.nms, self.sgm.grid)
+        return scan_subgoals(self.sgm, env, self.config.nms)
 
     def sgm_macs(self) -> int:
         """MACs of one SGM forward pass (conv layers, via torch's flop counter / 2)."""
         if self._sgm_macs is None:
-            from torch.utils.flop_counter import FlopCounterMode
-
-            with FlopCounterMode(display=False) as fc, torch.no_grad():
-                self.sgm(torch.zeros(1, 4, self.sgm.grid.range_bins, self.sgm.grid.heading_bins))
-            self._sgm_macs = fc.get_total_flops() // 2
+            self._sgm_macs = unet_macs(self.sgm)
         return self._sgm_macs
 
     def observe(self, env: WorldEnv, encoder, step: int, traj: Trajectory | None = None) -> Decision:
         """Subgoals, their views rendered and encoded by ``encoder``; updates the trajectory's compute."""
         subgoals = self.predict_subgoals(env)
         sub_views = [view_index_for_heading(env.heading + s.rel_heading) for s in subgoals]
-        views = sorted(set(sub_views))
-        render = views_to_render(encoder_method(encoder), views)
-        images = dict(zip(render, env.render_views(render)))
-        res = encode_panorama(encoder, images, views, self.config.view_size)
+        res = encode_views(env, encoder, sub_views, self.config.view_size, traj)
         if traj is not None:
-            counts = res.counts()
-            traj.views_encoded += counts["full"] + counts["exited"]
-            traj.views_cached += counts["cached"]
-            traj.macs += encoder.macs(res)
             traj.sgm_macs += self.sgm_macs()
-            if getattr(encoder, "cache", None) is not None and counts["cached"]:
-                # untimed side pass, after the encode (its MACs and seconds never see it): what each hit served
-                t0 = time.perf_counter()
-                hits = np.flatnonzero(res.status == ViewStatus.CACHED)
-                fid = encoder.served_fidelity(res, panorama_array(images, self.config.view_size))
-                traj.hit_fidelity += [float(f) for f in fid[hits]]
-                traj.fidelity_seconds += time.perf_counter() - t0
         feats = res.features[sub_views] if sub_views else torch.zeros(0, self.backbone.embed_dim)
-        return Decision(subgoals, views, sub_views, feats, subgoal_geometry(subgoals, step))
+        return Decision(subgoals, sorted(set(sub_views)), sub_views, feats, subgoal_geometry(subgoals, step))
 
     def encode_text(self, text: str) -> torch.Tensor:
         return torch.tensor([self.tokenizer.encode(text, self.config.max_text)])
@@ -130,6 +135,8 @@ class ContinuousAgent:
     def run_episode(self, env: WorldEnv, episode: Episode, encoder) -> Trajectory:
         env.reset(episode)
         encoder.reset_episode()
+        if self.chooser is not None:
+            self.chooser.begin(episode.episode_id)
         text = self.encode_text(episode.instruction)
         state = self.policy.initial_state(1)
         traj = Trajectory(episode.episode_id, [env.position], 0, 0, False)
@@ -141,8 +148,11 @@ class ContinuousAgent:
             vis = dec.features[None] if k else torch.zeros(1, 1, self.backbone.embed_dim)
             geo = dec.geo[None] if k else torch.zeros(1, 1, 5)
             mask = torch.ones(1, max(k, 1), dtype=torch.bool) if k else torch.zeros(1, 1, dtype=torch.bool)
-            logits, state = self.policy(text, state, vis, geo, mask, step)
-            choice = int(logits[0].argmax())
+            if self.chooser is not None:  # a reference chooser instead of the policy (evaluate's bounds)
+                choice = self.chooser(env, dec.subgoals) + 1
+            else:
+                logits, state = self.policy(text, state, vis, geo, mask, step)
+                choice = int(logits[0].argmax())
             if choice == 0:
                 traj.stopped = True
                 break
@@ -158,6 +168,39 @@ class ContinuousAgent:
         torch.save({"config": cfg, "cnn": self.cnn.state_dict(), "policy": self.policy.state_dict(),
                     "policy_config": self.policy.cfg.to_dict(), "tokenizer": self.tokenizer.state_dict(),
                     "extra": extra or {}}, path)
+
+
+def encode_views(env: WorldEnv, encoder, sub_views: list[int], view_size: tuple[int, int],
+                 traj: Trajectory | None = None, images: dict[int, np.ndarray] | None = None):
+    """Render the views ``encoder``'s method needs (all 36 for ``base``, else the subgoal views; those already
+    in ``images`` are not rendered again), encode them with ``sub_views`` as the navigable views, and add
+    the compute to ``traj``: views encoded / cached, MACs of the backbone (and as ViT-B/16 at 224 for a
+    ViT), and what each cache hit served (an untimed side pass). Both continuous agents perceive this way."""
+    from ..compute import ViTCost
+    from ..models.vit import VIT_B16_CONFIG
+
+    views = sorted(set(sub_views))
+    render = views_to_render(encoder_method(encoder), views)
+    images = {} if images is None else images
+    todo = [v for v in render if v not in images]
+    images.update(zip(todo, env.render_views(todo)))
+    shown = {v: images[v] for v in render}
+    res = encode_panorama(encoder, shown, views, view_size)
+    if traj is not None:
+        counts = res.counts()
+        traj.views_encoded += counts["full"] + counts["exited"]
+        traj.views_cached += counts["cached"]
+        traj.macs += encoder.macs(res)
+        if isinstance(encoder.cost, ViTCost):
+            traj.vitb16_macs += res.macs(ViTCost.from_config(VIT_B16_CONFIG))
+        if getattr(encoder, "cache", None) is not None and counts["cached"]:
+            # untimed side pass, after the encode (its MACs and seconds never see it): what each hit served
+            t0 = time.perf_counter()
+            hits = np.flatnonzero(res.status == ViewStatus.CACHED)
+            fid = encoder.served_fidelity(res, panorama_array(shown, view_size))
+            traj.hit_fidelity += [float(f) for f in fid[hits]]
+            traj.fidelity_seconds += time.perf_counter() - t0
+    return res
 
 
 def encoder_method(encoder) -> str:

@@ -87,17 +87,20 @@ def r152_view_macs() -> int:
         return resnet("resnet152").macs(480, 640)
 
 
-def make_encoder(method: str, backbone: CNNBackbone, lsh_threshold: float = CE_LSH_THRESHOLD,
-                 lsh_cache: str = CE_LSH_CACHE) -> AdaptivePanoramaEncoder:
-    """The encoder of a method; ``encoder.method`` tells the agent which views to render."""
+def make_encoder(method: str, backbone, lsh_threshold: float = CE_LSH_THRESHOLD,
+                 lsh_cache: str = CE_LSH_CACHE, preprocess=None) -> AdaptivePanoramaEncoder:
+    """The encoder of a method over any backbone (our CNN, the shipped ViT); ``preprocess``: the backbone's
+    own input transform (default ImageNet normalisation); ``encoder.method`` tells the agent which views to
+    render."""
     if method == "base":
-        enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig())
+        enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig(), preprocess)
     elif method == "sgm":
-        enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig(kext=KExtConfig(k=0)))
+        enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig(kext=KExtConfig(k=0)), preprocess)
     elif method == "sgm+lsh":
         # the subgoal views are the only views encoded, so every one of them may come from the cache
         lsh = LSHConfig.preset(lsh_cache, threshold=lsh_threshold)
-        enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig(kext=KExtConfig(k=0), lsh=lsh, cache_navigable=True))
+        enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig(kext=KExtConfig(k=0), lsh=lsh, cache_navigable=True),
+                                      preprocess)
     else:
         raise ValueError(f"unknown continuous method {method!r}; choose from {METHODS}")
     enc.method = method  # type: ignore[attr-defined]

@@ -34,7 +34,8 @@ from ..cli_common import DEFAULT_WORLD
 from ..graph import DataError
 from ..mechanisms.lsh import PRESETS
 from ..metrics import success_metrics
-from .agent import DEFAULT_AGENT_CHECKPOINT, ContinuousAgent, Trajectory, load_agent
+from .agent import DEFAULT_AGENT_CHECKPOINT, Trajectory, load_agent
+from .choosers import CHOOSERS
 from .encoding import CE_LSH_CACHE, CE_LSH_THRESHOLD, METHODS, make_encoder, r152_view_macs
 from .env import load_episodes, open_env
 
@@ -45,47 +46,6 @@ CACHED_METHODS = ("sgm+lsh",)
 #: what a cached run reports about its hits (the keys of :func:`avln.evaluation.hit_fidelity` kept here:
 #: the continuous agent has no viewpoints, so the hits' provenance is not tracked)
 FIDELITY_KEYS = ("fidelity_hits", "fidelity_median", "fidelity_p10", "share_fidelity_ge_0.9")
-
-
-class _RandomPolicy(torch.nn.Module):
-    """Uniform over STOP and the real candidates (the chance baseline)."""
-
-    def __init__(self, policy, seed: int):
-        super().__init__()
-        self.inner = policy
-        self.gen = torch.Generator().manual_seed(seed)
-
-    def initial_state(self, b: int):
-        return self.inner.initial_state(b)
-
-    def forward(self, text, state, vis, geo, mask, step):
-        k = int(mask[0].sum())
-        logits = torch.full((1, mask.shape[1] + 1), -math.inf)
-        logits[0, int(torch.randint(k + 1, (1,), generator=self.gen))] = 0.0
-        return logits, state
-
-
-class _OraclePolicy(torch.nn.Module):
-    """Privileged reference: the subgoal nearest the goal (geodesic), STOP within 1 m or without progress --
-    the imitation teacher, i.e. the ceiling the SGM's subgoals allow."""
-
-    def __init__(self, policy, agent: ContinuousAgent, env, stop_radius: float = 1.0, min_progress: float = 0.5):
-        super().__init__()
-        self.inner, self.agent, self.env = policy, agent, env
-        self.stop_radius, self.min_progress = stop_radius, min_progress
-
-    def initial_state(self, b: int):
-        return self.inner.initial_state(b)
-
-    def forward(self, text, state, vis, geo, mask, step):
-        env, subgoals = self.env, self.agent.last_decision.subgoals
-        d0 = env.geodesic_to_goal()
-        dists = [env.geodesic_to_goal(s.position(env.position, env.heading)) for s in subgoals]
-        logits = torch.full((1, mask.shape[1] + 1), -math.inf)
-        best = int(np.argmin(dists)) if dists else -1
-        stop = d0 <= self.stop_radius or best < 0 or dists[best] > d0 - self.min_progress
-        logits[0, 0 if stop else best + 1] = 0.0
-        return logits, state
 
 
 def episode_metrics(env, traj: Trajectory, shortest: float) -> dict[str, float]:
@@ -138,60 +98,129 @@ def paired_vs_base(per_episode: dict[str, list[dict]], seed: int = 0) -> dict[st
     return paired_vs("base", records, seed=seed)
 
 
-def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS, split: str = "val_unseen",
-                        limit: int | None = None, agent: ContinuousAgent | None = None,
-                        lsh_threshold: float = CE_LSH_THRESHOLD, seed: int = 0, progress: bool = True,
-                        per_path: int | None = None, lsh_cache: str | Sequence[str] = CE_LSH_CACHE) -> dict:
-    """Run every method (a cached one once per design of ``lsh_cache``) over the split's episodes; returns
-    {'methods': {label: metrics}, 'per_episode': {label: [row, ...]}, ...}."""
-    for m in methods:
-        if m not in ALL_METHODS:
-            raise DataError(f"unknown continuous method {m!r}; choose from {ALL_METHODS}")
-    designs = lsh_designs(lsh_cache)
-    agent = agent or load_agent()
-    episodes = load_episodes(world_dir, split, limit, per_path)
-    env = open_env(world_dir, agent.config.view_size)
-    r152 = r152_view_macs()
-    report: dict = {"world": str(world_dir), "split": split, "episodes": len(episodes), "lsh_threshold": lsh_threshold,
-                    "lsh_cache": designs[0] if len(designs) == 1 else designs,
-                    "cnn_view_macs": agent.backbone.cost_model().macs_per_view, "r152_view_macs": r152,
-                    "sgm_macs_per_decision": agent.sgm_macs(), "methods": {}, "per_episode": {}}
-    real_policy = agent.policy
-    for label, method, design in method_runs(methods, designs):
-        t0 = time.perf_counter()
-        encoder = make_encoder(method if method in METHODS else "sgm", agent.backbone, lsh_threshold,
-                               design or designs[0])
-        agent.policy = {"random": lambda: _RandomPolicy(real_policy, seed),
-                        "oracle": lambda: _OraclePolicy(real_policy, agent, env)}.get(method, lambda: real_policy)()
-        rows, trajs = [], []
+def paired_between(per_episode: dict[str, list[dict]], pairs: Sequence[tuple[str, str]], seed: int = 0) -> dict[str, dict]:
+    """``{"B - A": paired}`` for each (A, B) of ``pairs`` present in ``per_episode`` (B - A on their common
+    episodes: :func:`avln.evaluation.paired_vs`)."""
+    from ..evaluation import paired_vs
+
+    out = {}
+    for a, b in pairs:
+        if a in per_episode and b in per_episode and a != b:
+            common = {r["episode_id"] for r in per_episode[a]} & {r["episode_id"] for r in per_episode[b]}
+            records = {lab: [{"episode_id": r["episode_id"], "metrics": r} for r in per_episode[lab]
+                             if r["episode_id"] in common] for lab in (a, b)}
+            out[f"{b} - {a}"] = paired_vs(a, records, seed=seed)[b]
+    return out
+
+
+def discrete_rows(log: str | Path, label: str = "base") -> list[dict]:
+    """Per-episode rows of a discrete run (an ``avln eval`` ``.episodes.jsonl``): ``{"episode_id", metrics...}``
+    of its run ``label``, to pair the same agent's discrete episodes with its continuous ones."""
+    path = Path(log)
+    if not path.is_file():
+        raise DataError(f"no discrete episode log {path}")
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = [{"episode_id": r["episode_id"], **r["metrics"]} for r in rows if r.get("label") == label]
+    if not rows:
+        raise DataError(f"{path} has no episodes of run {label!r}")
+    return rows
+
+
+def _run_method(agent, env, episodes, label: str, method: str, design: str | None, lsh_threshold: float,
+                seed: int, progress: bool, r152: int) -> tuple[dict, list[dict]]:
+    """One run: every episode with ``method``'s encoder (a chooser for random / oracle)."""
+    t0 = time.perf_counter()
+    encoder = make_encoder(method if method in METHODS else "sgm", agent.backbone, lsh_threshold, design or CE_LSH_CACHE,
+                           getattr(agent, "preprocess", None))
+    agent.chooser = CHOOSERS[method](seed) if method == "random" else CHOOSERS[method]() if method in CHOOSERS else None
+    rows, trajs = [], []
+    try:
         for ep in tqdm(episodes, desc=label, unit="ep", disable=not progress):
             traj = agent.run_episode(env, ep, encoder)
             env.reset(ep)
             shortest = env.geodesic_to_goal()
             m = episode_metrics(env, traj, shortest)
-            m.update(GMACs=traj.macs / 1e9, GMACs_R152=traj.views_encoded * r152 / 1e9, views_encoded=traj.views_encoded,
+            m.update(GMACs=traj.macs / 1e9, GMACs_R152=traj.views_encoded * r152 / 1e9,
+                     GMACs_vit_b16=traj.vitb16_macs / 1e9, views_encoded=traj.views_encoded,
                      views_cached=traj.views_cached, decisions=traj.decisions, actions=traj.actions,
-                     stopped=float(traj.stopped), SGM_GMACs=traj.sgm_macs / 1e9)
+                     stopped=float(traj.stopped), SGM_GMACs=traj.sgm_macs / 1e9, SGM_GMACs_R152=traj.sgm_r152_macs / 1e9)
+            if traj.offnode:
+                m["offnode_m"] = float(np.mean(traj.offnode))
             rows.append({"episode_id": ep.episode_id, **m})
             trajs.append(traj)
-        keys = [k for k in rows[0] if k != "episode_id"] if rows else []
-        agg: dict = {k: float(np.mean([r[k] for r in rows])) for k in keys}
-        for k in ("OSR", "SR", "SPL", "stopped"):
-            if k in agg:
-                agg[k] *= 100.0
-        agg["views_per_decision"] = agg.get("views_encoded", 0.0) / max(agg.get("decisions", 1.0), 1e-9)
-        agg["cache_hit_rate"] = agg.get("views_cached", 0.0) / max(agg.get("views_cached", 0.0) + agg.get("views_encoded", 0.0), 1e-9)
-        if encoder.cache is not None:
-            # the resolved design, so a report says what ran even after a preset's defaults change
-            agg.update(method=method, lsh_cache=design, lsh_config=asdict(encoder.cache.config),
-                       **fidelity_summary(trajs))
-        agg["seconds"] = time.perf_counter() - t0 - sum(t.fidelity_seconds for t in trajs)  # without the side pass
-        report["methods"][label] = agg
-        report["per_episode"][label] = rows
-    agent.policy = real_policy
-    env.close()
+    finally:
+        agent.chooser = None
+    keys = [k for k in rows[0] if k != "episode_id"] if rows else []
+    agg: dict = {k: float(np.mean([r[k] for r in rows])) for k in keys}
+    for k in ("OSR", "SR", "SPL", "stopped"):
+        if k in agg:
+            agg[k] *= 100.0
+    agg["views_per_decision"] = agg.get("views_encoded", 0.0) / max(agg.get("decisions", 1.0), 1e-9)
+    agg["cache_hit_rate"] = agg.get("views_cached", 0.0) / max(agg.get("views_cached", 0.0) + agg.get("views_encoded", 0.0), 1e-9)
+    agg["method"] = method
+    if encoder.cache is not None:
+        # the resolved design, so a report says what ran even after a preset's defaults change
+        agg.update(lsh_cache=design, lsh_config=asdict(encoder.cache.config), **fidelity_summary(trajs))
+    agg["seconds"] = time.perf_counter() - t0 - sum(t.fidelity_seconds for t in trajs)  # without the side pass
+    return agg, rows
+
+
+def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS, split: str = "val_unseen",
+                        limit: int | None = None, agent=None, lsh_threshold: float = CE_LSH_THRESHOLD, seed: int = 0,
+                        progress: bool = True, per_path: int | None = None,
+                        lsh_cache: str | Sequence[str] = CE_LSH_CACHE,
+                        others: dict[str, tuple[object, Sequence[str]]] | None = None,
+                        discrete_log: str | Path | None = None, discrete_label: str = "base") -> dict:
+    """Run every method (a cached one once per design of ``lsh_cache``) over the split's episodes with
+    ``agent`` (a :class:`ContinuousAgent` or a :class:`avln.continuous.transfer.TransferredAgent`; default the
+    shipped continuous agent), then ``others`` ({name: (agent, methods)}, runs labelled ``name:method``) on the
+    same episodes. Paired: every run against ``base``, every other agent's run against the main agent's
+    same method, and with ``discrete_log`` every main run against that discrete run's same episodes.
+    Returns {'methods': {label: metrics}, 'per_episode': {label: [row, ...]}, 'paired': {...}, ...}."""
+    for m in list(methods) + [m for _, ms in (others or {}).values() for m in ms]:
+        if m not in ALL_METHODS:
+            raise DataError(f"unknown continuous method {m!r}; choose from {ALL_METHODS}")
+    designs = lsh_designs(lsh_cache)
+    agent = agent or load_agent()
+    episodes = load_episodes(world_dir, split, limit, per_path)
+    discrete = discrete_rows(discrete_log, discrete_label) if discrete_log else None
+    r152 = r152_view_macs()
+    probe = make_encoder("sgm", agent.backbone)
+    report: dict = {"world": str(world_dir), "split": split, "episodes": len(episodes), "lsh_threshold": lsh_threshold,
+                    "lsh_cache": designs[0] if len(designs) == 1 else designs,
+                    "agent": getattr(agent, "name", "ce"), "view_size": list(agent.config.view_size),
+                    "view_macs": probe.cost.view_macs(probe.cost.depth), "r152_view_macs": r152,
+                    "sgm_macs_per_decision": agent.sgm_macs(), "methods": {}, "per_episode": {}}
+    image_sgm = getattr(agent, "image_sgm", None)
+    if image_sgm is not None:
+        report["image_sgm"] = image_sgm.describe()
+    runs = [(agent, label, m, d) for label, m, d in method_runs(methods, designs)]
+    for name, (other, ms) in (others or {}).items():
+        runs += [(other, f"{name}:{label}", m, d) for label, m, d in method_runs(ms, designs)]
+    envs: dict[tuple, object] = {}
+    try:
+        for who, label, method, design in runs:
+            size = tuple(who.config.view_size)
+            env = envs.setdefault(size, open_env(world_dir, size))
+            agg, rows = _run_method(who, env, episodes, label, method, design, lsh_threshold, seed, progress, r152)
+            report["methods"][label] = agg
+            report["per_episode"][label] = rows
+    finally:
+        for env in envs.values():
+            env.close()
     for label, paired in paired_vs_base(report["per_episode"], seed).items():
         report["methods"][label]["paired_vs_base"] = paired
+    pairs = [(label, label.split(":", 1)[1]) for label in report["per_episode"] if ":" in label]
+    per_episode = dict(report["per_episode"])
+    if discrete is not None:
+        ids = {ep.episode_id for ep in episodes}
+        per_episode["discrete"] = [r for r in discrete if r["episode_id"] in ids]
+        d = per_episode["discrete"]
+        report["discrete"] = {"log": str(discrete_log), "label": discrete_label, "episodes": len(d),
+                              "SR": 100.0 * float(np.mean([r["SR"] for r in d])) if d else None,
+                              "SPL": 100.0 * float(np.mean([r["SPL"] for r in d])) if d else None}
+        pairs += [("discrete", label) for label in report["per_episode"] if ":" not in label]
+    report["paired"] = paired_between(per_episode, pairs, seed)
     return report
 
 
@@ -201,15 +230,22 @@ def _cell(v) -> str:
 
 def markdown(report: dict) -> str:
     """One row per run; hit fidelity and the paired SR difference to base where the report has them
-    (older reports, without them, print '-')."""
+    (older reports, without them, print '-'); then the other paired comparisons (agents, discrete)."""
     from ..evaluation import paired_cell
 
-    cols = ("TL", "NE", "OSR", "SR", "SPL", "GMACs", "GMACs_R152", "views_per_decision", "cache_hit_rate", "decisions",
-            "fidelity_median", "fidelity_p10")
+    cols = ("TL", "NE", "OSR", "SR", "SPL", "GMACs", "GMACs_vit_b16", "GMACs_R152", "SGM_GMACs", "SGM_GMACs_R152",
+            "views_per_decision", "cache_hit_rate", "decisions", "fidelity_median", "fidelity_p10")
     lines = ["| method | " + " | ".join(cols) + " | SR - base [95% CI] (McNemar p) |", "|---" * (len(cols) + 2) + "|"]
     for name, m in report["methods"].items():
         lines.append(f"| {name} | " + " | ".join(_cell(m.get(c)) for c in cols) + " | "
                      + paired_cell((m.get("paired_vs_base") or {}).get("SR")) + " |")
+    if report.get("discrete"):
+        d = report["discrete"]
+        lines += ["", f"Discrete ({d['label']} of {d['log']}) on the same {d['episodes']} episodes: SR {_cell(d['SR'])}, "
+                      f"SPL {_cell(d['SPL'])}"]
+    if report.get("paired"):
+        lines += ["", "| paired | SR [95% CI] (McNemar p) | SPL [95% CI] |", "|---|---|---|"]
+        lines += [f"| {k} | {paired_cell(v.get('SR'))} | {paired_cell(v.get('SPL'))} |" for k, v in report["paired"].items()]
     return "\n".join(lines)
 
 
@@ -224,8 +260,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--methods", default=",".join(METHODS), help=f"comma list of {', '.join(ALL_METHODS)}")
     parser.add_argument("--limit", type=int, default=None, help="first N episodes only")
     parser.add_argument("--per-path", type=int, default=None, help="first N instructions of each path only")
-    parser.add_argument("--checkpoint", default=None, help="continuous agent checkpoint (default: the shipped one)")
-    parser.add_argument("--sgm", default=None, help="SGM checkpoint (default: the shipped one)")
+    parser.add_argument("--agent", default="reference",
+                        help="the policy: a discrete agent transferred through subgoals (reference, duet, or "
+                             "package.module:factory) or 'ce', the continuous CNN agent")
+    parser.add_argument("--checkpoint", default=None, help="the agent's checkpoint (default: the shipped one)")
+    parser.add_argument("--sgm", default=None, help="scan-only SGM checkpoint (default: the shipped one)")
+    parser.add_argument("--image-sgm", default=None,
+                        help="image SGM checkpoint: predicts base's subgoals from all 36 views (default: base uses the scan-only SGM)")
+    parser.add_argument("--compare-agents", default=None,
+                        help="comma list of agents (as --agent) also run, with --compare-methods, on the same episodes "
+                             "(labelled agent:method, paired against the main agent's same method)")
+    parser.add_argument("--compare-methods", default="sgm", help="methods of the --compare-agents")
+    parser.add_argument("--discrete-log", default=None,
+                        help="an avln eval .episodes.jsonl of the same agent in discrete VLN: its --discrete-label "
+                             "run on the same episodes is paired with every continuous run")
+    parser.add_argument("--discrete-label", default="base")
     parser.add_argument("--lsh-threshold", type=float, default=None,
                         help=f"cache similarity threshold (default: the continuous {CE_LSH_THRESHOLD})")
     parser.add_argument("--lsh-cache", default=CE_LSH_CACHE,
@@ -234,6 +283,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md)")
+
+
+def continuous_agent(name: str, args: argparse.Namespace, checkpoint: str | None = None):
+    """``ce``: the continuous CNN agent; any other name: that discrete agent transferred through subgoals."""
+    sgm = getattr(args, "sgm", None)
+    if name == "ce":
+        return load_agent(checkpoint or DEFAULT_AGENT_CHECKPOINT, sgm)
+    from .transfer import load_transferred
+
+    return load_transferred(name, checkpoint, sgm, getattr(args, "image_sgm", None), args.world)
 
 
 def lsh_threshold_of(args: argparse.Namespace) -> float:
@@ -264,9 +323,14 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(getattr(args, "threads", None) or 1)  # the discrete parser's default is None
     thr = lsh_threshold_of(args)
     cache = lsh_designs(getattr(args, "lsh_cache", None) or CE_LSH_CACHE)  # the discrete parser: a tuple
-    agent = load_agent(getattr(args, "checkpoint", None) or DEFAULT_AGENT_CHECKPOINT, getattr(args, "sgm", None))
+    agent = continuous_agent(getattr(args, "agent", None) or "reference", args, getattr(args, "checkpoint", None))
+    others = {}
+    for name in [n.strip() for n in (getattr(args, "compare_agents", None) or "").split(",") if n.strip()]:
+        others[name] = (continuous_agent(name, args), _methods(getattr(args, "compare_methods", None) or "sgm"))
     report = evaluate_continuous(args.world, _methods(args.methods), args.split, args.limit, agent, float(thr),
-                                 getattr(args, "seed", 0), per_path=getattr(args, "per_path", None), lsh_cache=cache)
+                                 getattr(args, "seed", 0), per_path=getattr(args, "per_path", None), lsh_cache=cache,
+                                 others=others, discrete_log=getattr(args, "discrete_log", None),
+                                 discrete_label=getattr(args, "discrete_label", None) or "base")
     print(markdown(report))
     if getattr(args, "out", None):
         write_report(report, args.out)
