@@ -124,3 +124,25 @@ def test_dialog_config_bounds_the_games(world):
     for g in games["train"] + games["val_unseen"]:
         assert len(g.exchanges) == len(g.path) - 1  # one step per answer
         assert len(g.path) - 1 >= cfg.min_steps
+
+
+@pytest.mark.parametrize("task", ["cvdn", "r2r_back"])
+def test_finetune_grows_the_agent_and_ships_it_agent_only(world, written, tmp_path, task):
+    from tiny_setup import untrained_checkpoint
+
+    from avln.agent.checkpoint import load_reference
+
+    init = untrained_checkpoint(world, tmp_path / "ref.pt")
+    out = tmp_path / "run"
+    assert cli_main(["train", "finetune", "--task", task, "--world", str(world), "--init", str(init), "--out", str(out),
+                     "--teacher-iters", "2", "--mixed-iters", "1", "--aug-paths", "1", "--agent-batch-size", "4",
+                     "--eval-every", "100", "--eval-items", "4"]) == 0
+    tuned = load_reference(out / f"reference_{task}.pt")  # the ViT comes from --init, checked by fingerprint
+    base = load_reference(init)
+    assert tuned.agent.cfg.max_history == 30 and base.agent.cfg.max_history == 16
+    assert (len(tuned.agent.tokenizer) > len(base.agent.tokenizer)) == (task == "cvdn")  # dialog words added
+    card = json.loads((out / f"reference_{task}.json").read_text())
+    paired = card["paired_vs_base"]["val_unseen"]
+    assert paired["n"] == len(load_dataset(task, "val_unseen", world))
+    assert ("GP" in paired) == (task == "cvdn") and paired["SR"]["difference"]["n"] == paired["n"]
+    assert (out / f"reference_{task}.pt").stat().st_size < (init.stat().st_size)

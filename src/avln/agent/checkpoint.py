@@ -155,14 +155,15 @@ def _format_of(path: Path) -> Any:
 
 
 def save_agent_only(path: str | Path, agent: NavAgent, vit: VisionTransformer, meta: Mapping[str, Any] | None = None,
-                    ) -> Path:
-    """The policy alone (fp16), with the fingerprint of the ViT whose features it was trained on (the shipped
-    one): a task fine-tune ships in ~2 MB instead of repeating the 11 MB ViT."""
+                    vit_from: str = "reference") -> Path:
+    """The policy alone (fp16), with the fingerprint of the ViT whose features it was trained on and the
+    checkpoint holding that ViT (``vit_from``: the shipped reference by default): a task fine-tune ships in
+    ~2 MB instead of repeating the 11 MB ViT."""
     from ..bank import vit_fingerprint
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"format": AGENT_ONLY_FORMAT, "vit_fingerprint": vit_fingerprint(vit),
+    torch.save({"format": AGENT_ONLY_FORMAT, "vit_fingerprint": vit_fingerprint(vit), "vit_from": str(vit_from),
                 "agent_config": agent.cfg.to_dict(), "agent": half_state(agent),
                 "tokenizer": agent.tokenizer.state_dict(),
                 "meta": json.loads(json.dumps(dict(meta or {}), default=str))}, path)
@@ -171,16 +172,20 @@ def save_agent_only(path: str | Path, agent: NavAgent, vit: VisionTransformer, m
 
 def load_agent_only(path: str | Path, map_location: str | torch.device = "cpu",
                     vit_checkpoint: str | Path | None = None) -> ReferenceModels:
-    """An agent-only checkpoint with the shipped reference ViT (or ``vit_checkpoint``'s); refused if that ViT
-    is not the one the agent was trained on."""
+    """An agent-only checkpoint with the ViT of ``vit_checkpoint`` (default: the checkpoint it names, the
+    shipped reference unless a fine-tune started elsewhere); refused if that ViT is not the one the agent was
+    trained on."""
     from ..bank import vit_fingerprint
 
     state = torch.load(Path(path), map_location=map_location, weights_only=True)
     if not isinstance(state, dict) or state.get("format") != AGENT_ONLY_FORMAT:
         raise DataError(f"{path}: not an agent-only checkpoint ({AGENT_ONLY_FORMAT})")
-    base = load_reference(vit_checkpoint or default_checkpoint_path(), map_location)
+    source = resolve_checkpoint(vit_checkpoint or state.get("vit_from") or None)
+    if _format_of(source) == AGENT_ONLY_FORMAT:
+        raise DataError(f"{path}: its ViT checkpoint {source} is agent-only too")
+    base = load_reference(source, map_location)
     if vit_fingerprint(base.vit) != state["vit_fingerprint"]:
-        raise DataError(f"{path}: trained on features of another ViT than {vit_checkpoint or default_checkpoint_path()}")
+        raise DataError(f"{path}: trained on features of another ViT than {source}'s")
     return ReferenceModels(base.vit, load_agent_state(state), dict(state.get("meta", {})))
 
 

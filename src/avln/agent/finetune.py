@@ -171,7 +171,8 @@ def run(args: argparse.Namespace) -> int:
         "paired_vs_base": final,
         "sr": {s: final[s]["SR"]["finetuned"] / 100 for s in final},
     }
-    ckpt = save_agent_only(out / f"reference_{cfg.task}.pt", tuned, base.vit, meta)
+    vit_from = "reference" if args.init is None else str(Path(args.init).resolve())
+    ckpt = save_agent_only(out / f"reference_{cfg.task}.pt", tuned, base.vit, meta, vit_from=vit_from)
     card = out / f"reference_{cfg.task}.json"
     card.write_text(json.dumps({"file": ckpt.name, "sha256": _sha256(ckpt),
                                 "size_mb": round(ckpt.stat().st_size / 1e6, 2), **meta}, indent=2, default=float) + "\n")
