@@ -20,6 +20,11 @@ viewpoint; ``extra`` keeps the ``player_path`` (what the navigator walked), ``en
 viewpoints: Goal Progress is measured towards the nearest of them), ``target`` (the object the game names),
 ``dialog_history`` and ``nav_history``. The instruction text is the target followed by the dialog turns,
 oldest first, each as ``role: message`` (our choice; HAMT/VLN-BERT join the same parts with separator tokens).
+
+Object goals (``avln.world.object_tasks``): the embedded world's REVERIE files add ``end_panos``, every
+viewpoint that sees the target within 3 m (kept in ``extra``: success is stopping at one of them); ``soon``
+(``DIR/soon/SOON_<split>.json``, the embedded world only) has a start, a target object, its ``end_panos``
+and coarse-to-fine descriptions, one item per description.
 """
 
 from __future__ import annotations
@@ -34,10 +39,12 @@ from typing import Any, Callable
 from .graph import DataError, connectivity_path, load_graph
 
 #: Names accepted by :func:`load_dataset`.
-DATASETS = ("r2r", "r2r_last", "r2r_back", "reverie", "cvdn")
+DATASETS = ("r2r", "r2r_last", "r2r_back", "reverie", "cvdn", "soon")
 #: Splits of the public files; the embedded world writes train / val_seen / val_unseen only.
 R2R_SPLITS = ("train", "val_seen", "val_unseen", "test")
-REVERIE_SPLITS = ("val_seen", "val_unseen", "test")
+REVERIE_SPLITS = ("train", "val_seen", "val_unseen", "test")  # train: the embedded world's
+#: SOON-style tasks exist on the embedded world only (``avln world tasks --kind soon``)
+SOON_SPLITS = ("train", "val_seen", "val_unseen")
 CVDN_SPLITS = ("train", "val_seen", "val_unseen", "test")
 #: NDH dialog roles, in the order a turn pair comes
 CVDN_ROLES = ("navigator", "oracle")
@@ -90,6 +97,8 @@ def annotation_path(name: str, split: str, data_dir: str | Path) -> Path:
         return Path(data_dir) / "reverie" / f"REVERIE_{split}.json"
     if name == "cvdn":
         return Path(data_dir) / "cvdn" / f"NDH_{split}.json"
+    if name == "soon":
+        return Path(data_dir) / "soon" / f"SOON_{split}.json"
     return Path(data_dir) / "r2r" / f"R2R_{split}.json"
 
 
@@ -152,6 +161,8 @@ def _parse_reverie(raw: dict, split: str) -> list[NavItem]:
     obj_id = None if raw.get("objId") is None else int(raw["objId"])
     goal = path[-1] if (distance is not None or len(path) > 1) else None
     extra = {k: raw[k] for k in ("path_id", "ix", "instructions_l") if k in raw}
+    if raw.get("end_panos") is not None:  # the embedded world's: every viewpoint that sees the target within 3 m
+        extra["end_panos"] = _viewpoint_list(raw["end_panos"], "end_panos")
     return [
         NavItem(
             instr_id=f"{ident}_{k}",
@@ -170,6 +181,25 @@ def _parse_reverie(raw: dict, split: str) -> list[NavItem]:
         )
         for k, text in enumerate(instructions)
     ]
+
+
+def _parse_soon(raw: dict, split: str) -> list[NavItem]:
+    """The embedded world's SOON-style item: a start, a target object (``target.obj_id``), the viewpoints that
+    see it within 3 m (``end_panos``: success is stopping within 3 m of one of them) and descriptions."""
+    path = _viewpoint_list(raw["path"])
+    if raw["start"] != path[0]:
+        raise ValueError(f"'path' starts at {path[0]!r}, not at start {raw['start']!r}")
+    target = raw["target"]
+    if not isinstance(target, dict) or not isinstance(target.get("obj_id"), int):
+        raise ValueError("'target' must be an object with an integer 'obj_id'")
+    end_panos = _viewpoint_list(raw["end_panos"], "end_panos")
+    ident = str(raw["id"])
+    extra = {"end_panos": end_panos, "target_object": dict(target),
+             "description_parts": raw.get("description_parts")}
+    return [NavItem(instr_id=f"{ident}_{k}", scan=str(raw["scan"]), path_id=ident, path=path,
+                    heading=float(raw["heading"]), instruction=text, distance=float(raw["distance"]), instr_index=k,
+                    dataset="soon", split=split, goal=path[-1], obj_id=int(target["obj_id"]), extra=extra)
+            for k, text in enumerate(_instruction_list(raw["instructions"]))]
 
 
 def dialog_text(target: str, turns: list[dict]) -> str:
@@ -261,7 +291,7 @@ def to_back(item: NavItem) -> NavItem:
 
 
 _PARSERS: dict[str, Callable[[dict, str], list[NavItem]]] = {"r2r": _parse_r2r, "reverie": _parse_reverie,
-                                                              "cvdn": _parse_cvdn}
+                                                              "cvdn": _parse_cvdn, "soon": _parse_soon}
 _DERIVE: dict[str, Callable[[NavItem], NavItem]] = {"r2r_last": to_last, "r2r_back": to_back}
 
 
@@ -314,4 +344,4 @@ def load_dataset(
 def splits_for(name: str) -> tuple[str, ...]:
     """Public splits of a dataset (the embedded world has train / val_seen / val_unseen of R2R)."""
     _check_name(name)
-    return {"reverie": REVERIE_SPLITS, "cvdn": CVDN_SPLITS}.get(name, R2R_SPLITS)
+    return {"reverie": REVERIE_SPLITS, "cvdn": CVDN_SPLITS, "soon": SOON_SPLITS}.get(name, R2R_SPLITS)

@@ -286,6 +286,14 @@ class Evaluator:
             raise DataError(f"agent {cfg.agent!r} encodes panoramas, and --source none gives none: use a panorama "
                             "source, or feed the agent precomputed features (--features FILE.hdf5)")
         self.agent, self.meta = self.bundle.agent, self.bundle.meta
+        objects = None
+        if self.task.grounding:  # the agent names an object when it stops, among those the sidecars list
+            from .grounding import grounded
+            from .world.objects import object_source
+
+            objects = object_source(world)
+            self.agent, head = grounded(self.agent, cfg.agent, cfg.checkpoint)
+            self.meta = {**self.meta, "grounding": head}
         self.vit = self.bundle.backbone  # the backbone the adaptive encoder runs (None: precomputed features)
         if cfg.backend != "eager" and self.vit is not None:  # its blocks on another runtime (--backend)
             from .backends import BackendUnavailable, apply_backend
@@ -301,7 +309,7 @@ class Evaluator:
             # the bank reads through the same panorama cache as the encoder: each viewpoint is read once
             self.bank = FeatureBank.lazy(self.vit, self.panorama, self.bundle.preprocess)
         self.b16 = _vitb16_cost()
-        self.env = GraphEnv(self.connectivity)
+        self.env = GraphEnv(self.connectivity, objects=objects)
 
     def with_transform(self, transform: ImageTransform | None) -> "Evaluator":
         """An evaluator for another image condition sharing this one's world, models and panorama cache
@@ -487,7 +495,12 @@ def paired_vs(baseline: str, episodes: dict[str, list[EpisodeRecord]], seed: int
     from .paired import compare_methods
 
     rows = {label: [{"episode_id": r["episode_id"], **r["metrics"]} for r in recs] for label, recs in episodes.items()}
-    out = compare_methods(rows, baseline=baseline, metrics=("SR", "SPL"), seed=seed)
+    first = next((recs[0]["metrics"] for recs in episodes.values() if recs), {})
+    # grounding tasks: RGS / RGSPL too (RGS is binary, so it gets McNemar's test as SR does)
+    grounding = tuple(m for m in ("RGS", "RGSPL") if m in first)
+    progress = ("GP",) if "GP" in first else ()  # goal-region tasks (CVDN): metres, left unscaled
+    out = compare_methods(rows, baseline=baseline, metrics=("SR", "SPL") + grounding + progress, seed=seed,
+                          scale={m: 100.0 for m in ("SR", "SPL") + grounding}, binary=("SR", "RGS")[:1 + bool(grounding)])
     return {label: {m: {k: v[k] for k in ("diff", "ci_low", "ci_high", "se", "resolved") if k in v}
                     | ({"mcnemar_p": v["mcnemar"]["p_exact"], "discordant": v["mcnemar"]["discordant"]}
                        if "mcnemar" in v else {})

@@ -92,11 +92,15 @@ class EpisodeStart:
 
 @dataclass(frozen=True)
 class ObjectCandidate:
-    """An object visible from the current viewpoint (grounding tasks), in the view that sees it."""
+    """An object visible from the current viewpoint (grounding tasks), in the view that sees most of it:
+    ``box`` its 2D box there (x0, y0, x1, y1, normalised to [0, 1], y down), ``distance`` metres from the
+    camera. ``label`` (its category) is for people and tests; avln's grounding heads do not read it."""
 
     object_id: str
     view_index: int
     label: str = ""
+    box: tuple[float, float, float, float] | None = None
+    distance: float | None = None
 
 
 @dataclass

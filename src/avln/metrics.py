@@ -8,6 +8,10 @@ exp(-DTW / (|reference| * 3 m)); SDTW = SR * nDTW.
 Goal-region tasks (CVDN's NDH: the goal is a room, a set of viewpoints) measure every distance to the
 nearest viewpoint of the region, and add GP, goal progress: the geodesic distance to the region at the start
 minus at the end, in metres (negative when the agent moved away), as the NDH evaluation defines it.
+
+Object-goal tasks (REVERIE, SOON) measure navigation against the set of viewpoints that see the target
+within 3 m (REVERIE: stop at one of them; SOON: within 3 m of one) and add RGS and RGSPL
+(:func:`grounding_metrics`): the stop must also name the target object.
 """
 
 from __future__ import annotations
@@ -79,17 +83,26 @@ def region_distance(graph: NavGraph, viewpoint: str, region: Sequence[str]) -> f
 
 
 def region_metrics(graph: NavGraph, trajectory: Sequence[str], reference: Sequence[str], region: Sequence[str],
-                   radius: float = SUCCESS_RADIUS) -> dict[str, float]:
+                   radius: float = SUCCESS_RADIUS, ndtw_radius: float | None = None) -> dict[str, float]:
     """The metrics of :func:`episode_metrics` with the goal a region (distances to its nearest viewpoint),
-    plus ``GP``; nDTW is against ``reference`` (CVDN: the planner path)."""
+    plus ``GP``; nDTW is against ``reference`` (CVDN: the planner path) at ``ndtw_radius`` (default
+    ``radius``; REVERIE's success radius is 0, stop in the set, while its nDTW keeps 3 m)."""
     if not trajectory:
         raise ValueError("empty trajectory")
     to_goal = [region_distance(graph, v, region) for v in trajectory]
     shortest = to_goal[0]
     out = success_metrics(to_goal[-1], min(to_goal), graph.path_length(trajectory), shortest, radius)
-    n = ndtw(graph, trajectory, reference, radius)
+    n = ndtw(graph, trajectory, reference, radius if ndtw_radius is None else ndtw_radius)
     out.update(nDTW=n, SDTW=out["SR"] * n, GP=float(shortest - to_goal[-1]))
     return out
+
+
+def grounding_metrics(navigation: dict[str, float], target, chosen) -> dict[str, float]:
+    """REVERIE's remote grounding: RGS, navigation success with the target object named at the stop (ids
+    compared as strings), and RGSPL, RGS weighted by path efficiency as SPL is (SOON reports it too)."""
+    rgs = float(navigation["SR"] > 0 and target is not None and chosen is not None and str(chosen) == str(target))
+    efficiency = navigation["SPL"] / navigation["SR"] if navigation["SR"] > 0 else 0.0
+    return {"RGS": rgs, "RGSPL": rgs * efficiency}
 
 
 def success_metrics(final_distance: float, closest_distance: float, path_length: float, shortest: float,
@@ -107,7 +120,7 @@ def success_metrics(final_distance: float, closest_distance: float, path_length:
 
 
 #: metrics reported as percentages in tables (as papers do)
-PERCENT_METRICS = ("OSR", "SR", "SPL", "nDTW", "SDTW")
+PERCENT_METRICS = ("OSR", "SR", "SPL", "nDTW", "SDTW", "RGS", "RGSPL")
 
 
 def aggregate(per_episode: Sequence[dict[str, float]]) -> dict[str, float]:

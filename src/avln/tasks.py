@@ -12,7 +12,7 @@ from typing import Sequence
 
 from .graph import DataError, NavGraph
 from .interfaces import EpisodeStart, Stop
-from .metrics import SUCCESS_RADIUS, episode_metrics, region_distance, region_metrics
+from .metrics import SUCCESS_RADIUS, episode_metrics, grounding_metrics, region_distance, region_metrics
 
 STOP_ACTION = -1
 
@@ -28,6 +28,11 @@ class Task:
     grounding: bool = False
     #: the goal is a region, the item's ``extra["end_panos"]`` (CVDN's NDH: the target room); metrics add GP
     goal_region: bool = False
+    #: a grounding item that lists the viewpoints seeing its target within 3 m (``extra["end_panos"]``, the
+    #: embedded world's REVERIE / SOON) succeeds within this distance of one of them: 0 for REVERIE (stop
+    #: where the target is visible), ``success_radius`` when None (SOON: within 3 m); items without the list
+    #: (the public REVERIE files) keep the goal viewpoint and ``success_radius``
+    goal_set_radius: float | None = None
 
     def start(self, item, seed: int = 0) -> EpisodeStart:
         """What the agent is told: the instruction, dialog or target description of ``item``."""
@@ -43,12 +48,17 @@ class Task:
         """The goal viewpoint: the item's goal, or for a goal region one of its viewpoints (the item's goal if
         it lies in the region, else the first listed; the teacher walks to the region's nearest viewpoint
         from wherever it is, see :meth:`teacher_action`)."""
-        if self.goal_region:
+        if self.uses_region(item):
             region = self.region(item)
             goal = getattr(item, "goal", None)
             return goal if goal in region else region[0]
         goal = getattr(item, "goal", None)
         return goal if goal is not None else item.path[-1]
+
+    def uses_region(self, item) -> bool:
+        """Whether ``item``'s goal is a set of viewpoints: always for goal-region tasks, and for grounding
+        items that list the viewpoints seeing their target."""
+        return self.goal_region or (self.grounding and bool((getattr(item, "extra", None) or {}).get("end_panos")))
 
     def region(self, item) -> tuple[str, ...]:
         region = tuple((getattr(item, "extra", None) or {}).get("end_panos") or ())
@@ -57,16 +67,20 @@ class Task:
         return region
 
     def metrics(self, graph: NavGraph, trajectory: Sequence[str], item, stop: Stop | None = None) -> dict[str, float]:
-        """The episode's metrics. Grounding tasks add RGS (stopped at the goal and named the target object);
-        goal-region tasks measure distances to the region and add GP."""
+        """The episode's metrics. Grounding tasks add RGS and RGSPL (navigation success and the target object
+        named, :func:`avln.metrics.grounding_metrics`); goal-region tasks measure distances to the region and
+        add GP; grounding items with a goal set measure against it (see :attr:`goal_set_radius`)."""
         if self.goal_region:
             return region_metrics(graph, trajectory, list(item.path), self.region(item), self.success_radius)
-        out = episode_metrics(graph, trajectory, list(item.path), self.goal(item), self.success_radius,
-                              midstop=getattr(item, "midstop", None))
+        if self.uses_region(item):
+            radius = self.success_radius if self.goal_set_radius is None else self.goal_set_radius
+            out = region_metrics(graph, trajectory, list(item.path), self.region(item), radius,
+                                 ndtw_radius=self.success_radius)
+        else:
+            out = episode_metrics(graph, trajectory, list(item.path), self.goal(item), self.success_radius,
+                                  midstop=getattr(item, "midstop", None))
         if self.grounding:
-            target = getattr(item, "obj_id", None)
-            chose = None if stop is None else stop.object_id
-            out["RGS"] = float(out["SR"] > 0 and target is not None and chose is not None and str(chose) == str(target))
+            out.update(grounding_metrics(out, getattr(item, "obj_id", None), None if stop is None else stop.object_id))
         return out
 
     def teacher_action(self, graph: NavGraph, viewpoint: str, candidates, item, trajectory: Sequence[str] = ()) -> int:
@@ -76,7 +90,7 @@ class Task:
         midstop = getattr(item, "midstop", None)
         if midstop is not None and midstop != viewpoint and midstop not in trajectory:
             goal = midstop
-        elif self.goal_region:
+        elif self.uses_region(item):
             region = self.region(item)
             if viewpoint in region:
                 return STOP_ACTION
@@ -98,7 +112,10 @@ TASKS: dict[str, Task] = {
     "r2r": Task("r2r", 15),
     "r2r_last": Task("r2r_last", 15),
     "r2r_back": Task("r2r_back", 30),
-    "reverie": Task("reverie", 15, grounding=True),
+    # REVERIE: stop where the target is visible within 3 m, then name it; SOON: within 3 m of such a
+    # viewpoint, 20 actions as DUET's SOON set-up
+    "reverie": Task("reverie", 15, grounding=True, goal_set_radius=0.0),
+    "soon": Task("soon", 20, grounding=True),
     # CVDN's NDH: navigate towards the target room from the dialog so far; 30 actions, as the paper's HAMT
     "cvdn": Task("cvdn", 30, goal_region=True),
 }

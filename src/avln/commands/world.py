@@ -26,6 +26,33 @@ def _build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _objects(args: argparse.Namespace) -> int:
+    from avln.world.objects import write_objects
+
+    t0 = time.perf_counter()
+    counts = write_objects(args.world, args.scan or None)
+    print(f"wrote object sidecars of {len(counts)} houses ({sum(counts.values())} sightings) in "
+          f"{time.perf_counter() - t0:.1f} s -> {Path(args.world) / 'objects'}")
+    return 0
+
+
+#: ``avln world tasks --kind``: which generator writes each kind (module:function(world_dir) -> counts)
+TASK_KINDS: dict[str, str] = {"reverie": "avln.world.object_tasks:write_reverie",
+                              "soon": "avln.world.object_tasks:write_soon",
+                              "cvdn": "avln.world.dialog:write_ndh"}
+
+
+def _tasks(args: argparse.Namespace) -> int:
+    import importlib
+
+    t0 = time.perf_counter()
+    for kind in args.kind:
+        module, _, func = TASK_KINDS[kind].partition(":")
+        counts = getattr(importlib.import_module(module), func)(args.world)
+        print(f"{kind}: instructions {counts} in {time.perf_counter() - t0:.1f} s -> {Path(args.world) / kind}")
+    return 0
+
+
 def _show(args: argparse.Namespace) -> int:
     from avln.world.store import PanoramaStore
     from avln.world.viz import panorama_montage, save_png
@@ -79,6 +106,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--keep", action="store_true",
                    help="keep panorama stores whose house layout and sizes are unchanged (re-writes graphs/tasks)")
     b.set_defaults(func=_build)
+    o = wsub.add_parser("objects", help="per-view object instances (ids, 2D boxes, distances) from the house layouts "
+                                        "and the stores' class maps, into <world>/objects/ (no re-rendering)")
+    o.add_argument("--world", required=True, help="world directory (avln world build)")
+    o.add_argument("--scan", action="append", default=None, help="only this house (repeatable)")
+    o.set_defaults(func=_objects)
+    t = wsub.add_parser("tasks", help="generate task files of other kinds from an existing world (deterministic "
+                                      "from its seed; the panorama stores are only read)")
+    t.add_argument("--world", required=True, help="world directory (avln world build)")
+    t.add_argument("--kind", action="append", required=True, choices=sorted(TASK_KINDS),
+                   help="reverie (needs `avln world objects` first), soon (likewise), cvdn (dialog games towards a "
+                        "room, NDH format); repeatable")
+    t.set_defaults(func=_tasks)
     s = wsub.add_parser("show", help="write one panorama as a 3x12 image")
     s.add_argument("dir")
     s.add_argument("--scan", required=True)

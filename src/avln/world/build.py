@@ -243,6 +243,12 @@ def build_world(config: WorldConfig, out_dir: str | Path, progress: bool = True,
             tasks["val_unseen"] += sample_tasks(house, nav, config.val_unseen_paths, rng)
     counts = write_r2r(tasks, out / "r2r")
     (out / "connectivity" / "scans.txt").write_text("\n".join(train + unseen) + "\n")
+    # per-view object instances (from the layouts and the stores' class maps), then the object-goal tasks
+    from .object_tasks import KINDS, write_tasks
+    from .objects import write_objects
+
+    write_objects(out, train + unseen)
+    object_counts = {kind: write_tasks(out, kind, seed=config.seed, houses=(train, unseen)) for kind in KINDS}
     build_s = time.perf_counter() - t_start
     n_vps = sum(s["viewpoints"] for s in summaries.values())
     meta = {
@@ -259,7 +265,8 @@ def build_world(config: WorldConfig, out_dir: str | Path, progress: bool = True,
         "object_categories": list(OBJECT_CATEGORIES),
         "colours": list(COLOURS),
         "counts": {"houses": len(jobs), "viewpoints": n_vps,
-                   "paths": {k: len(v) for k, v in tasks.items()}, "instructions": counts},
+                   "paths": {k: len(v) for k, v in tasks.items()}, "instructions": counts,
+                   "object_tasks": object_counts},
         "houses": {s: summaries[s] for s, _ in jobs},
         "build_seconds": round(build_s, 1),
         "render_seconds_per_panorama": _per_panorama(summaries),

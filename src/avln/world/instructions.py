@@ -232,3 +232,120 @@ def instructions_for(house: House, nav: NavData, path: list[int], start_heading:
         if len(out) == n:
             break
     return out
+
+
+# ------------------------------------------------------------------ object goals (REVERIE- and SOON-style)
+# A remote object goal is named by what a person would say to send someone there: REVERIE-style, a short
+# high-level command (room, target colour and category, maybe a neighbour); SOON-style, a longer
+# coarse-to-fine description (attributes, neighbours, room, region of the house). Generated text only.
+
+#: what one may be asked to do with an object of each category (REVERIE instructions are commands)
+OBJECT_VERBS: dict[str, tuple[str, ...]] = {
+    "sofa": ("sit on", "tidy the cushions on", "vacuum"), "armchair": ("sit in", "move", "dust"),
+    "bed": ("make", "change the sheets on", "sit on"), "table": ("wipe", "clear", "set"),
+    "chair": ("push in", "sit on", "wipe"), "desk": ("tidy", "clean", "wipe"),
+    "lamp": ("turn on", "switch off", "dust"), "plant": ("water", "move", "check on"),
+    "fridge": ("open", "clean", "check"), "stove": ("turn off", "clean", "check"),
+    "counter": ("wipe", "clean", "clear"), "tv": ("turn on", "switch off", "dust"),
+    "bookshelf": ("dust", "tidy", "get a book from"), "wardrobe": ("open", "tidy", "close"),
+    "toilet": ("clean", "flush", "check"), "bathtub": ("clean", "fill", "rinse"),
+    "sink": ("clean", "rinse", "turn off the tap at"), "bench": ("sit on", "wipe", "move"),
+    "painting": ("straighten", "look at", "dust"), "cabinet": ("open", "dust", "close"),
+}
+_GENERIC_VERBS = ("find", "look at", "walk up to")
+
+
+def object_words(o: Obj) -> str:
+    """``colour category``, with the category's everyday name (REVERIE always names the target this way)."""
+    base = SINGULAR_NAMES.get(o.category, o.category)
+    return f"{o.colour} {base}"
+
+
+def relation(o: Obj, other: Obj) -> str:
+    """A spatial word for ``o`` relative to a neighbouring object: paintings hang above, the rest stand by."""
+    if o.z > 0.5 and other.z <= 0.5:
+        return "above"
+    if other.z > 0.5 and o.z <= 0.5:
+        return "below"
+    return "next to" if math.dist((o.x, o.y), (other.x, other.y)) < 1.5 else "near"
+
+
+def neighbours(o: Obj, house: House, k: int = 2, radius: float = 2.5) -> list[Obj]:
+    """Up to ``k`` other objects of the same room within ``radius`` metres, nearest first."""
+    near = [p for p in house.objects if p.id != o.id and p.room == o.room and math.dist((o.x, o.y), (p.x, p.y)) < radius]
+    return sorted(near, key=lambda p: (math.dist((o.x, o.y), (p.x, p.y)), p.id))[:k]
+
+
+def _room_words(o: Obj, house: House, rng: np.random.Generator) -> str:
+    room = next(r for r in house.rooms if r.id == o.room)
+    same = sum(r.type == room.type for r in house.rooms)
+    return room_name(room, rng, detail=0.9 if same > 1 else 0.3)
+
+
+def reverie_instruction(o: Obj, house: House, rng: np.random.Generator) -> str:
+    """A short high-level command for a remote object goal: room, colour and category, maybe a neighbour."""
+    verb = _pick(rng, list(OBJECT_VERBS.get(o.category, ()) + _GENERIC_VERBS))
+    room = _room_words(o, house, rng)
+    target = f"the {object_words(o)}"
+    near = neighbours(o, house, k=1)
+    if near and rng.random() < 0.5:
+        target += f" {relation(o, near[0])} the {object_words(near[0])}"
+    form = int(rng.integers(4))
+    if form == 0:
+        text = f"go to the {room} and {verb} {target}"
+    elif form == 1:
+        text = f"{verb} {target} in the {room}"
+    elif form == 2:
+        text = f"in the {room}, {verb} {target}"
+    else:
+        text = f"please {verb} {target} that is in the {room}"
+    return _cap(text) + "."
+
+
+def region_words(o: Obj, house: House) -> str:
+    """Where in the house the target's room lies (compass words, +y = north), or 'the middle'."""
+    x0, y0, x1, y1 = house.bounds
+    room = next(r for r in house.rooms if r.id == o.room)
+    cx, cy = room.centre
+    fx, fy = (cx - x0) / max(x1 - x0, 1e-9), (cy - y0) / max(y1 - y0, 1e-9)
+    ns = "north" if fy > 0.62 else "south" if fy < 0.38 else ""
+    ew = "east" if fx > 0.62 else "west" if fx < 0.38 else ""
+    if not ns and not ew:
+        return "the middle of the house"
+    return f"the {ns + '-' + ew if ns and ew else ns or ew} side of the house"
+
+
+def size_word(o: Obj) -> str | None:
+    """'tall' / 'low' / 'large' / 'small' where the object stands out for its category."""
+    if o.h >= 1.6:
+        return "tall"
+    if o.h <= 0.6 and o.category not in ("painting",):
+        return "low"
+    if o.w * o.d >= 2.0:
+        return "large"
+    if o.w * o.d <= 0.25 and o.category not in ("painting",):
+        return "small"
+    return None
+
+
+def soon_description(o: Obj, house: House, rng: np.random.Generator) -> tuple[str, dict[str, str]]:
+    """A coarse-to-fine SOON-style target description and its parts (attributes, neighbours, room,
+    region): the object, what stands around it, the room it is in, and where that room is."""
+    size = size_word(o)
+    base = SINGULAR_NAMES.get(o.category, o.category)
+    attributes = " ".join(w for w in (size, o.colour, base) if w)
+    near = neighbours(o, house, k=2)
+    neigh = " and ".join(f"the {object_words(p)}" for p in near)
+    rel = relation(o, near[0]) if near else ""
+    room = _room_words(o, house, rng)
+    region = region_words(o, house)
+    parts = {"attributes": attributes, "neighbours": f"{rel} {neigh}".strip(), "room": room, "region": region}
+    opening = _pick(rng, [f"I am looking for a {attributes}.", f"Find the {attributes}.",
+                          f"There is a {attributes} I need you to find.", f"Please go to a {attributes}."])
+    sentences = [opening]
+    if near:
+        sentences.append(_pick(rng, [f"It is {rel} {neigh}.", f"You will see it {rel} {neigh}.",
+                                     f"The {base} stands {rel} {neigh}."]))
+    sentences.append(_pick(rng, [f"It is in the {room}, on {region}.", f"The {base} is in the {room} on {region}.",
+                                 f"Look in the {room}; that room is on {region}."]))
+    return " ".join(sentences), parts
