@@ -219,3 +219,20 @@ def test_a_jump_walks_the_map_back(tiny_world):
     start = np.asarray(traj.positions[0])
     assert script.seen[1].viewpoint != "start" and script.seen[2].viewpoint == "start"
     assert np.linalg.norm(np.asarray(traj.positions[-1]) - start) < 0.5 < max(np.linalg.norm(np.asarray(p) - start) for p in traj.positions)
+
+
+def test_a_step_without_observation_moves_the_same(tiny_world):
+    """``step(observe=False)`` (what the controller uses) leaves the agent where ``step()`` does."""
+    from avln.continuous.env import load_episodes, open_env
+    from avln.world.continuous import Action
+
+    ep = load_episodes(tiny_world, "val_unseen")[0]
+    envs = [open_env(tiny_world, SIZE), open_env(tiny_world, SIZE)]
+    for e in envs:
+        e.reset(ep)
+    for act in [Action.FORWARD, Action.TURN_LEFT, Action.FORWARD, Action.FORWARD, Action.TURN_RIGHT, Action.FORWARD] * 3:
+        obs, _, info = envs[0].env.step(act)
+        none, _, info2 = envs[1].env.step(act, observe=False)
+        assert obs is not None and none is None and info["collided"] == info2["collided"]
+        assert np.allclose(envs[0].position, envs[1].position) and envs[0].heading == envs[1].heading
+        envs[0].env.done = envs[1].env.done = False

@@ -61,9 +61,11 @@ def world_json(world_dir: str | Path) -> Path:
     return path
 
 
-def load_episodes(world_dir: str | Path, split: str, limit: int | None = None, per_path: int | None = None) -> list[Episode]:
+def load_episodes(world_dir: str | Path, split: str, limit: int | None = None, per_path: int | None = None,
+                  stride: int | None = None) -> list[Episode]:
     """(path, instruction) pairs of ``DIR/r2r/R2R_<split>.json`` in file order: the first ``per_path``
-    instructions of every path (all by default), then the first ``limit`` of those."""
+    instructions of every path (all by default), every ``stride``-th of those (a subset spread over all
+    houses, which a ``limit`` in file order is not), then the first ``limit``."""
     path = Path(world_dir) / "r2r" / f"R2R_{split}.json"
     if not path.is_file():
         raise DataError(f"no episodes for split {split!r}: {path} does not exist")
@@ -71,6 +73,9 @@ def load_episodes(world_dir: str | Path, split: str, limit: int | None = None, p
     for item in json.loads(path.read_text()):
         for j, instr in enumerate(item["instructions"][:per_path]):
             out.append(Episode(f"{item['path_id']}_{j}", item["scan"], list(item["path"]), float(item["heading"]), instr))
+    if stride is not None and stride < 1:
+        raise DataError(f"stride must be at least 1, got {stride}")
+    out = out[:: stride or 1]
     return out[:limit] if limit else out
 
 
@@ -128,7 +133,7 @@ class WorldEnv:
     def step(self, action: Action) -> bool:
         """One low-level action (the episode is ours to end: STOP is never sent); True on collision."""
         self.env.done = False
-        _, _, info = self.env.step(action)
+        _, _, info = self.env.step(action, observe=False)  # the agent senses once per decision, not per action
         return bool(info["collided"])
 
     def scan(self) -> tuple[np.ndarray, np.ndarray]:

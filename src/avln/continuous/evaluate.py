@@ -170,20 +170,25 @@ def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS,
                         progress: bool = True, per_path: int | None = None,
                         lsh_cache: str | Sequence[str] = CE_LSH_CACHE,
                         others: dict[str, tuple[object, Sequence[str]]] | None = None,
-                        discrete_log: str | Path | None = None, discrete_label: str = "base") -> dict:
+                        discrete_log: str | Path | dict[str, str | Path] | None = None,
+                        discrete_label: str = "base", stride: int | None = None,
+                        partial_out: str | Path | None = None) -> dict:
     """Run every method (a cached one once per design of ``lsh_cache``) over the split's episodes with
     ``agent`` (a :class:`ContinuousAgent` or a :class:`avln.continuous.transfer.TransferredAgent`; default the
     shipped continuous agent), then ``others`` ({name: (agent, methods)}, runs labelled ``name:method``) on the
     same episodes. Paired: every run against ``base``, every other agent's run against the main agent's
-    same method, and with ``discrete_log`` every main run against that discrete run's same episodes.
+    same method, and with ``discrete_log`` (a path for the main agent, or {agent name: path}, "" = the main
+    agent) every run of that agent against its discrete run's same episodes. ``partial_out``: the report so
+    far is written there after every run (a long run killed midway keeps its finished runs).
     Returns {'methods': {label: metrics}, 'per_episode': {label: [row, ...]}, 'paired': {...}, ...}."""
     for m in list(methods) + [m for _, ms in (others or {}).values() for m in ms]:
         if m not in ALL_METHODS:
             raise DataError(f"unknown continuous method {m!r}; choose from {ALL_METHODS}")
     designs = lsh_designs(lsh_cache)
     agent = agent or load_agent()
-    episodes = load_episodes(world_dir, split, limit, per_path)
-    discrete = discrete_rows(discrete_log, discrete_label) if discrete_log else None
+    episodes = load_episodes(world_dir, split, limit, per_path, stride)
+    logs = discrete_log if isinstance(discrete_log, dict) else ({"": discrete_log} if discrete_log else {})
+    discrete = {name: (str(path), discrete_rows(path, discrete_label)) for name, path in logs.items()}
     r152 = r152_view_macs()
     probe = make_encoder("sgm", agent.backbone)
     report: dict = {"world": str(world_dir), "split": split, "episodes": len(episodes), "lsh_threshold": lsh_threshold,
@@ -205,6 +210,8 @@ def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS,
             agg, rows = _run_method(who, env, episodes, label, method, design, lsh_threshold, seed, progress, r152)
             report["methods"][label] = agg
             report["per_episode"][label] = rows
+            if partial_out is not None:
+                write_report({**report, "partial": True}, partial_out)
     finally:
         for env in envs.values():
             env.close()
@@ -212,14 +219,17 @@ def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS,
         report["methods"][label]["paired_vs_base"] = paired
     pairs = [(label, label.split(":", 1)[1]) for label in report["per_episode"] if ":" in label]
     per_episode = dict(report["per_episode"])
-    if discrete is not None:
-        ids = {ep.episode_id for ep in episodes}
-        per_episode["discrete"] = [r for r in discrete if r["episode_id"] in ids]
-        d = per_episode["discrete"]
-        report["discrete"] = {"log": str(discrete_log), "label": discrete_label, "episodes": len(d),
-                              "SR": 100.0 * float(np.mean([r["SR"] for r in d])) if d else None,
-                              "SPL": 100.0 * float(np.mean([r["SPL"] for r in d])) if d else None}
-        pairs += [("discrete", label) for label in report["per_episode"] if ":" not in label]
+    ids = {ep.episode_id for ep in episodes}
+    report["discrete"] = {}
+    for name, (path, rows) in discrete.items():
+        key = f"{name}:discrete" if name else "discrete"
+        d = per_episode[key] = [r for r in rows if r["episode_id"] in ids]
+        report["discrete"][name or report["agent"]] = {
+            "log": path, "label": discrete_label, "episodes": len(d),
+            "SR": 100.0 * float(np.mean([r["SR"] for r in d])) if d else None,
+            "SPL": 100.0 * float(np.mean([r["SPL"] for r in d])) if d else None}
+        mine = [lab for lab in report["per_episode"] if (lab.split(":", 1)[0] == name if name else ":" not in lab)]
+        pairs += [(key, lab) for lab in mine]
     report["paired"] = paired_between(per_episode, pairs, seed)
     return report
 
@@ -239,14 +249,38 @@ def markdown(report: dict) -> str:
     for name, m in report["methods"].items():
         lines.append(f"| {name} | " + " | ".join(_cell(m.get(c)) for c in cols) + " | "
                      + paired_cell((m.get("paired_vs_base") or {}).get("SR")) + " |")
-    if report.get("discrete"):
-        d = report["discrete"]
-        lines += ["", f"Discrete ({d['label']} of {d['log']}) on the same {d['episodes']} episodes: SR {_cell(d['SR'])}, "
-                      f"SPL {_cell(d['SPL'])}"]
+    for who, d in (report.get("discrete") or {}).items():
+        lines += ["", f"{who}, discrete ({d['label']} of {d['log']}) on the same {d['episodes']} episodes: "
+                      f"SR {_cell(d['SR'])}, SPL {_cell(d['SPL'])}"]
     if report.get("paired"):
         lines += ["", "| paired | SR [95% CI] (McNemar p) | SPL [95% CI] |", "|---|---|---|"]
         lines += [f"| {k} | {paired_cell(v.get('SR'))} | {paired_cell(v.get('SPL'))} |" for k, v in report["paired"].items()]
     return "\n".join(lines)
+
+
+def paper_table(report: dict) -> str:
+    """The paper's continuous table: navigation, then GMACs per trajectory of the agent's encoder as measured
+    (its own backbone at its input size), priced as ViT-B/16 at 224 and per encoded view as ResNet-152 at
+    480x640, and of the subgoal module (an image SGM's CNN on all 36 views, as ours and as ResNet-152);
+    the paired SR difference to base; the cache's hit rate and what its hits served."""
+    from ..evaluation import paired_cell
+
+    head = ("| method | TL (m) | NE (m) | OSR | SR | SPL | views / decision | GMACs (agent encoder) | as ViT-B/16 224 | "
+            "as ResNet-152 480x640 | SGM GMACs (ours) | SGM as ResNet-152 | SR - base, paired [95% CI] | cache hit | "
+            "hit fidelity median / p10 |")
+    out = [head, "|---" * 15 + "|"]
+    for name, m in report["methods"].items():
+        fid = "-" if m.get("fidelity_median") is None else f"{m['fidelity_median']:.2f} / {m['fidelity_p10']:.2f}"
+        hit = f"{m['cache_hit_rate']:.2f}" if m.get("lsh_config") else "-"
+        b16 = f"{m['GMACs_vit_b16']:.0f}" if m.get("GMACs_vit_b16") else "-"
+        r152 = f"{m['SGM_GMACs_R152']:.0f}" if m.get("SGM_GMACs_R152") else "-"
+        out.append(f"| {name} | {m['TL']:.2f} | {m['NE']:.2f} | {m['OSR']:.1f} | {m['SR']:.1f} | {m['SPL']:.1f} | "
+                   f"{m['views_per_decision']:.2f} | {m['GMACs']:.1f} | {b16} | {m['GMACs_R152']:.0f} | "
+                   f"{m['SGM_GMACs']:.2f} | {r152} | {paired_cell((m.get('paired_vs_base') or {}).get('SR'))} | {hit} | "
+                   f"{fid} |")
+    for who, d in (report.get("discrete") or {}).items():
+        out.append(f"| {who}, discrete ({d['label']}, same episodes) | - | - | - | {d['SR']:.1f} | {d['SPL']:.1f} |" + " - |" * 9)
+    return "\n".join(out)
 
 
 def _methods(text) -> list[str]:
@@ -260,6 +294,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--methods", default=",".join(METHODS), help=f"comma list of {', '.join(ALL_METHODS)}")
     parser.add_argument("--limit", type=int, default=None, help="first N episodes only")
     parser.add_argument("--per-path", type=int, default=None, help="first N instructions of each path only")
+    parser.add_argument("--stride", type=int, default=None, help="then every Nth episode (spread over all houses)")
     parser.add_argument("--agent", default="reference",
                         help="the policy: a discrete agent transferred through subgoals (reference, duet, or "
                              "package.module:factory) or 'ce', the continuous CNN agent")
@@ -272,8 +307,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(labelled agent:method, paired against the main agent's same method)")
     parser.add_argument("--compare-methods", default="sgm", help="methods of the --compare-agents")
     parser.add_argument("--discrete-log", default=None,
-                        help="an avln eval .episodes.jsonl of the same agent in discrete VLN: its --discrete-label "
-                             "run on the same episodes is paired with every continuous run")
+                        help="an avln eval .episodes.jsonl of the same agent in discrete VLN (or a comma list of "
+                             "AGENT=PATH for --compare-agents): its --discrete-label run on the same episodes is "
+                             "paired with every continuous run of that agent")
     parser.add_argument("--discrete-label", default="base")
     parser.add_argument("--lsh-threshold", type=float, default=None,
                         help=f"cache similarity threshold (default: the continuous {CE_LSH_THRESHOLD})")
@@ -283,6 +319,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md)")
+
+
+def discrete_logs(text: str | None) -> dict[str, str]:
+    """``PATH`` (the main agent's) or a comma list of ``[agent=]PATH`` -> {agent name ("" = main): path}."""
+    out = {}
+    for item in [t.strip() for t in (text or "").split(",") if t.strip()]:
+        name, _, path = item.rpartition("=")
+        out[name] = path
+    return out
 
 
 def continuous_agent(name: str, args: argparse.Namespace, checkpoint: str | None = None):
@@ -329,11 +374,18 @@ def run(args: argparse.Namespace) -> int:
         others[name] = (continuous_agent(name, args), _methods(getattr(args, "compare_methods", None) or "sgm"))
     report = evaluate_continuous(args.world, _methods(args.methods), args.split, args.limit, agent, float(thr),
                                  getattr(args, "seed", 0), per_path=getattr(args, "per_path", None), lsh_cache=cache,
-                                 others=others, discrete_log=getattr(args, "discrete_log", None),
-                                 discrete_label=getattr(args, "discrete_label", None) or "base")
+                                 others=others, discrete_log=discrete_logs(getattr(args, "discrete_log", None)),
+                                 discrete_label=getattr(args, "discrete_label", None) or "base",
+                                 stride=getattr(args, "stride", None),
+                                 partial_out=(Path(args.out).with_suffix(".partial.json") if getattr(args, "out", None) else None))
+    argv = __import__("sys").argv
+    prog = "python -m avln.continuous.evaluate" if argv[0].endswith("evaluate.py") else "avln"
+    report["command"] = " ".join([prog] + argv[1:])
     print(markdown(report))
     if getattr(args, "out", None):
         write_report(report, args.out)
+        for stale in Path(args.out).parent.glob(Path(args.out).stem + ".partial.*"):  # superseded by the report
+            stale.unlink()
         print(f"wrote {args.out}")
     return 0
 
@@ -345,8 +397,9 @@ def write_report(report: dict, out_json: str | Path) -> dict[str, Path]:
     out.parent.mkdir(parents=True, exist_ok=True)
     rows = report.get("per_episode") or {}
     out.write_text(json.dumps({k: v for k, v in report.items() if k != "per_episode"}, indent=1))
-    paths = {"json": out, "markdown": out.with_suffix(".md")}
+    paths = {"json": out, "markdown": out.with_suffix(".md"), "paper": out.with_suffix(".paper.md")}
     paths["markdown"].write_text(markdown(report) + "\n")
+    paths["paper"].write_text(paper_table(report) + "\n")
     if rows:
         paths["episodes"] = out.with_suffix(".episodes.jsonl")
         with paths["episodes"].open("w") as f:

@@ -136,8 +136,11 @@ class ContinuousEnv:
         self.steps, self.done, self.collisions = 0, False, 0
         return self.observe()
 
-    def step(self, action: Action | int) -> tuple[dict, bool, dict]:
-        """Apply one low-level action; returns (observation, done, info)."""
+    def step(self, action: Action | int, observe: bool = True) -> tuple[dict | None, bool, dict]:
+        """Apply one low-level action; returns (observation, done, info). ``observe=False`` skips the
+        observation (laser and ground-truth subgoals: most of a step's cost) and returns None for it, and
+        the distance to the goal unless the action is STOP, for callers that only move (a controller walking
+        to a subgoal)."""
         if self.done:
             raise RuntimeError("episode is over; call reset()")
         action = Action(int(action))
@@ -152,11 +155,11 @@ class ContinuousEnv:
         self.collisions += int(collided)
         self.done = action == Action.STOP or self.steps >= self.cfg.max_steps
         info = {"collided": collided, "steps": self.steps}
-        if self.episode is not None:
+        if self.episode is not None and (observe or action == Action.STOP):  # a geodesic search per call
             d = self.distance_to_goal()
             info["distance_to_goal"] = d
             info["success"] = bool(self.done and action == Action.STOP and d <= self.cfg.success_distance)
-        return self.observe(), self.done, info
+        return (self.observe() if observe else None), self.done, info
 
     def _move(self, dist: float) -> bool:
         """Move forward with collision; returns True if the full step was blocked or shortened."""
