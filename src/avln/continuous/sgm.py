@@ -29,18 +29,23 @@ from .occupancy import CHANNELS, DEFAULT_GRID, RadialGrid
 class SGMConfig:
     in_channels: int = len(CHANNELS)
     widths: tuple[int, ...] = (12, 16, 24, 32, 40)  # per level, finest first (24x48 ... 1x3)
-    image_dim: int = 0  # 0: scan only
+    image_dim: int = 0  # 0: scan only; else the width of each sector's image input
     image_channels: int = 8
+    #: panorama rows whose view features each sector's image input concatenates (1: the horizon row;
+    #: (0, 1, 2): all 36 views, Sim2Sim's base)
+    image_rows: tuple[int, ...] = (1,)
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["widths"] = list(self.widths)
+        d["image_rows"] = list(self.image_rows)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "SGMConfig":
         d = dict(d)
         d["widths"] = tuple(d["widths"])
+        d["image_rows"] = tuple(d.get("image_rows", (1,)))
         return cls(**d)
 
 
@@ -109,12 +114,19 @@ class SubgoalUNet(nn.Module):
         return torch.softmax(logits.flatten(1), dim=1)
 
 
-def sector_features(view_features: np.ndarray | Tensor, agent_heading: float, grid: RadialGrid = DEFAULT_GRID) -> Tensor:
-    """(36, D) panorama features -> (D, heading_bins): each sector gets the horizon view nearest its
-    absolute heading (image-branch input)."""
+def sector_views(agent_heading: float, grid: RadialGrid = DEFAULT_GRID) -> np.ndarray:
+    """(heading_bins,) heading step (0..11) of the view nearest each sector's absolute heading."""
+    return np.array([view_index_for_heading(agent_heading + float(h)) % 12 for h in grid.heading_centres()])
+
+
+def sector_features(view_features: np.ndarray | Tensor, agent_heading: float, grid: RadialGrid = DEFAULT_GRID,
+                    rows: tuple[int, ...] = (1,)) -> Tensor:
+    """(36, D) panorama features -> (len(rows) * D, heading_bins): each sector gets the views nearest its
+    absolute heading in each of ``rows`` (row-major: row ``rows[0]``'s D channels first), the image-branch
+    input."""
     feats = torch.as_tensor(view_features, dtype=torch.float32)
-    idx = [view_index_for_heading(agent_heading + float(h)) for h in grid.heading_centres()]
-    return feats[idx].T.contiguous()
+    steps = sector_views(agent_heading, grid)
+    return torch.cat([feats[[r * 12 + int(s) for s in steps]].T for r in rows]).contiguous()
 
 
 def save_sgm(model: SubgoalUNet, path, extra: dict | None = None) -> None:

@@ -11,6 +11,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
@@ -25,9 +26,23 @@ class SGMSamples:
     grids: np.ndarray  # (N, 4, R, H) float32
     cells: list[np.ndarray]  # ground-truth subgoal cells per sample
     polar: list[np.ndarray]  # (K, 2) (distance, relative heading) per sample
+    #: with ``view_features``: (N, 36, D) features of each pose's 36 views and (N,) the agent's headings
+    views: np.ndarray | None = None
+    headings: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.grids)
+
+    def image_input(self, idx, rows: tuple[int, ...], grid: RadialGrid = DEFAULT_GRID):
+        """(B, len(rows) * D, heading_bins) image-branch inputs of samples ``idx`` (:func:`sector_features`),
+        or None for samples without views."""
+        if self.views is None:
+            return None
+        import torch
+
+        from .sgm import sector_features
+
+        return torch.stack([sector_features(self.views[i], float(self.headings[i]), grid, rows) for i in idx])
 
 
 def split_scans(world_dir: str | Path, split: str) -> list[str]:
@@ -44,9 +59,10 @@ def relative_polar(agent_xy: np.ndarray, agent_heading: float, pts: np.ndarray) 
 
 
 def sample_grids(env: WorldEnv, n: int, scans: list[str], rng: np.random.Generator, grid: RadialGrid = DEFAULT_GRID,
-                 desc: str = "poses") -> SGMSamples:
-    """``n`` samples spread evenly over ``scans``."""
-    grids, cells, polar = [], [], []
+                 desc: str = "poses", view_features: Callable[[np.ndarray], np.ndarray] | None = None) -> SGMSamples:
+    """``n`` samples spread evenly over ``scans``; with ``view_features`` (uint8 (36, H, W, 3) -> (36, D)),
+    the 36 views of every pose are rendered at the env's view size and their features kept."""
+    grids, cells, polar, views, agent_headings = [], [], [], [], []
     per = int(math.ceil(n / len(scans)))
     bar = tqdm(total=per * len(scans), desc=desc, unit="pose", leave=False)
     for scan in scans:
@@ -76,15 +92,25 @@ def sample_grids(env: WorldEnv, n: int, scans: list[str], rng: np.random.Generat
             grids.append(occupancy_grid(ranges, headings, grid, env.config.max_range))
             cells.append(np.unique(grid.cell_of(pol[:, 0], pol[:, 1])))
             polar.append(pol)
+            if view_features is not None:
+                views.append(np.asarray(view_features(env.render_views(range(36))), np.float32))
+                agent_headings.append(env.heading)
             got += 1
             bar.update(1)
     bar.close()
-    return SGMSamples(np.stack(grids), cells, polar)
+    if view_features is None:
+        return SGMSamples(np.stack(grids), cells, polar)
+    return SGMSamples(np.stack(grids), cells, polar, np.stack(views), np.array(agent_headings, np.float64))
 
 
-def make_samples(world_dir: str | Path, split: str, n: int, seed: int) -> SGMSamples:
-    env = open_env(world_dir)
+def make_samples(world_dir: str | Path, split: str, n: int, seed: int,
+                 view_features: Callable[[np.ndarray], np.ndarray] | None = None,
+                 view_size: tuple[int, int] = (64, 64)) -> SGMSamples:
+    """The poses of ``seed`` (the same poses with and without ``view_features``: images are rendered after
+    the pose is drawn and never consume the generator)."""
+    env = open_env(world_dir, view_size)
     try:
-        return sample_grids(env, n, split_scans(world_dir, split), np.random.default_rng(seed), desc=f"{split} poses")
+        return sample_grids(env, n, split_scans(world_dir, split), np.random.default_rng(seed), desc=f"{split} poses",
+                            view_features=view_features)
     finally:
         env.close()

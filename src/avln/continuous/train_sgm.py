@@ -38,20 +38,32 @@ class SGMTrainConfig:
     seed: int = 0
 
 
-def predict(model: SubgoalUNet, grids: np.ndarray, batch: int = 128) -> np.ndarray:
-    """(N, 4, R, H) grids -> (N, cells) subgoal distributions."""
+def image_inputs(model: SubgoalUNet, data: SGMSamples) -> torch.Tensor | None:
+    """(N, image_dim, H) image-branch inputs of every sample, or None for a scan-only model."""
+    if not model.cfg.image_dim:
+        return None
+    if data.views is None:
+        raise ValueError("this SGM has an image branch: its samples need view features (make_samples(view_features=...))")
+    return data.image_input(range(len(data)), model.cfg.image_rows, model.grid)
+
+
+def predict(model: SubgoalUNet, data: SGMSamples | np.ndarray, batch: int = 128) -> np.ndarray:
+    """Samples (or bare (N, 4, R, H) grids for a scan-only model) -> (N, cells) subgoal distributions."""
     model.eval()
+    grids = data.grids if isinstance(data, SGMSamples) else data
+    images = image_inputs(model, data) if isinstance(data, SGMSamples) else None
     out = []
     with torch.no_grad():
         for i in range(0, len(grids), batch):
-            out.append(SubgoalUNet.distribution(model(torch.from_numpy(grids[i : i + batch]))).numpy())
+            img = None if images is None else images[i : i + batch]
+            out.append(SubgoalUNet.distribution(model(torch.from_numpy(grids[i : i + batch]), img)).numpy())
     return np.concatenate(out)
 
 
 def evaluate_sgm(model: SubgoalUNet, data: SGMSamples, nms_cfg: NMSConfig = NMSConfig(), radius: float = 1.0,
                  self_support: int | None = None) -> dict:
     """Sinkhorn divergence (exact by default) and precision / recall of the NMS subgoals at ``radius`` m."""
-    probs = predict(model, data.grids)
+    probs = predict(model, data)
     loss = SinkhornDivergence(SinkhornConfig(self_support=self_support))
     vals = []
     for i in range(0, len(probs), 4):  # small chunks: the exact self term is a 1152x1152 kernel per sample
@@ -69,10 +81,14 @@ def evaluate_sgm(model: SubgoalUNet, data: SGMSamples, nms_cfg: NMSConfig = NMSC
             "true_subgoals_per_pose": n_t / len(probs), "poses": len(probs)}
 
 
-def train(train_data: SGMSamples, cfg: SGMTrainConfig, model_cfg: SGMConfig = SGMConfig(), progress: bool = True) -> SubgoalUNet:
+def train(train_data: SGMSamples, cfg: SGMTrainConfig, model_cfg: SGMConfig = SGMConfig(), progress: bool = True,
+          model: SubgoalUNet | None = None) -> SubgoalUNet:
+    """Sinkhorn training with rotation augmentation (grid, image input and targets rolled together); from
+    scratch, or continuing ``model``."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    model = SubgoalUNet(model_cfg)
+    model = model if model is not None else SubgoalUNet(model_cfg)
+    images = image_inputs(model, train_data)
     loss_fn = SinkhornDivergence(SinkhornConfig(self_support=cfg.self_support))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = cfg.epochs * int(np.ceil(len(train_data) / cfg.batch_size))
@@ -89,8 +105,9 @@ def train(train_data: SGMSamples, cfg: SGMTrainConfig, model_cfg: SGMConfig = SG
             x = grids[idx]
             shift = int(rng.integers(48))  # rotation augmentation: any heading offset, targets follow
             x = x.roll(shift, dims=-1)
+            img = None if images is None else images[idx].roll(shift, dims=-1)
             cells = [(c // 48) * 48 + (c % 48 + shift) % 48 for c in (train_data.cells[j] for j in idx)]
-            loss = loss_fn(SubgoalUNet.distribution(model(x)), cells).mean()
+            loss = loss_fn(SubgoalUNet.distribution(model(x, img)), cells).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
