@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .device import module_device
 from .encoder import BankEntry
 from .interfaces import EarlyExitBackbone, PanoramaSource, ProbingBackbone
 from .models.vit import preprocess as default_preprocess
@@ -35,13 +36,19 @@ Key = tuple[str, str]
 @torch.inference_mode()
 def encode_layers(model: EarlyExitBackbone, images: np.ndarray, preprocess: Callable | None = None) -> BankEntry:
     """Replayable bank entry of one panorama (36, H, W, 3) uint8: every block's CLS feature, every block's
-    exit similarity and, for probing backbones, the first-layer probes."""
-    x = (preprocess or default_preprocess)(images)
+    exit similarity and, for probing backbones, the first-layer probes. The model runs where its parameters
+    are (a GPU too); the entry is kept on the CPU, where the encoder replays it."""
+    x = (preprocess or default_preprocess)(images).to(module_device(model))
     if isinstance(model, ProbingBackbone):
         feats, sims, probes = model.forward_layers(x, with_probe=True)
-        return BankEntry(feats.float().clone(), sims.float().clone(), probes.float().clone())
+        return BankEntry(_host(feats), _host(sims), _host(probes))
     feats, sims = model.forward_layers(x)
-    return BankEntry(feats.float().clone(), sims.float().clone())
+    return BankEntry(_host(feats), _host(sims))
+
+
+def _host(t: torch.Tensor) -> torch.Tensor:
+    """A float32 CPU copy of a model output (a copy on the CPU too: the entry owns its memory)."""
+    return t.float().cpu().clone() if t.device.type == "cpu" else t.float().cpu()
 
 
 @dataclass

@@ -43,6 +43,9 @@ class BenchConfig:
     weights: str | None = None  # optional state dict (timm layout) for realistic exit behaviour
     #: ToMe r values: each adds ``tome(r=R)`` (all 36 views, merged) and ``kext(k=K)+tome(r=R)``
     tome_r: tuple[int, ...] = ()
+    #: where the encoder runs (``--device``: cpu, cuda, cuda:N, auto; :mod:`avln.device`). Timings on a GPU
+    #: include copying each panorama there and the features back (what the harness pays per step)
+    device: str = "cpu"
 
 
 @dataclass
@@ -79,6 +82,9 @@ class BenchResult:
                 f"{m.views_encoded_per_panorama:.1f} | {m.seconds_per_panorama:.3f} | {m.panorama_views_per_s:.1f} | "
                 f"{m.macs_reduction:.2f}x | {m.wall_speedup:.2f}x | {m.speedup_over_reduction:.2f} |"
             )
+        dev = self.config.get("device_info") or {}
+        if dev.get("device", "cpu") != "cpu":
+            rows += ["", f"Device: {dev['device']} ({dev.get('name')}, CUDA {dev.get('cuda')})"]
         cpu = self.config.get("cpu") or {}
         if cpu:
             rows.append("")
@@ -142,13 +148,16 @@ def _methods(cfg: BenchConfig) -> dict[str, AdaptiveConfig]:
 
 
 def run_bench(cfg: BenchConfig, progress: bool = True) -> BenchResult:
+    from .device import canonical, device_info, resolve_device
+
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    device = resolve_device(cfg.device)  # DataError for cuda without a GPU, before the model is built
     torch.manual_seed(cfg.seed)
     model = create_model(cfg.model)
     if cfg.weights:
         load_weights(model, cfg.weights)
-    model.eval()
+    model.eval().to(device)
     size = model.cfg.img_size
     rng = np.random.default_rng(cfg.seed)
     navsets = sample_navigable_sets(cfg.panoramas, cfg.seed, cfg.data_dir, cfg.split)
@@ -160,7 +169,9 @@ def run_bench(cfg: BenchConfig, progress: bool = True) -> BenchResult:
     from .backends import cpu_features
 
     cpu = cpu_features()
-    with_bf16 = cpu["bf16_hardware"] if cfg.bf16 is None else bool(cfg.bf16)
+    # bf16 hardware where the encoder runs: the CPU's AMX / AVX512-BF16, or a GPU's bf16 units (Ampere on)
+    bf16_hw = cpu["bf16_hardware"] if device.type == "cpu" else bool(torch.cuda.is_bf16_supported())
+    with_bf16 = bf16_hw if cfg.bf16 is None else bool(cfg.bf16)
     variants: list[tuple[str, str, AdaptiveConfig]] = []
     for name, mc in _methods(cfg).items():
         variants.append((name, "fp32", mc))
@@ -186,11 +197,14 @@ def run_bench(cfg: BenchConfig, progress: bool = True) -> BenchResult:
                 flops[i].append(sum(enc.cost.flop_counter_flops(int(l)) for l in res.layers))
                 encoded[i].append(int((res.layers > 0).sum()))
     bar.close()
-    out = BenchResult(asdict(cfg), float(np.mean([len(n) for n in navsets])))
+    out = BenchResult({**asdict(cfg), "device": canonical(cfg.device)}, float(np.mean([len(n) for n in navsets])))
+    out.config["device_info"] = device_info(device)
     out.config["cpu"] = cpu
     out.config["bf16_run"] = with_bf16
     out.config["bf16_reason"] = ("asked" if cfg.bf16 is not None else
+                                 "auto: the GPU supports bf16" if with_bf16 and device.type != "cpu" else
                                  "auto: the CPU has bf16 hardware" if with_bf16 else
+                                 "auto: the GPU has no bf16 support" if device.type != "cpu" else
                                  "auto: no bf16 hardware (AMX-BF16 / AVX512-BF16), so bf16 would be emulated and slower")
     base_by_ac: dict[str, MethodResult] = {}
     for (name, ac, _), t, m, f, e in zip(variants, times, macs, flops, encoded):

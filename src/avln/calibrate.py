@@ -159,6 +159,8 @@ class CalibrationConfig:
     #: the panorama source (``avln eval --source``; ``none`` with an agent fed from a feature file)
     source: str = "world"
     source_options: dict[str, str] = field(default_factory=dict)
+    #: where the encoder and agent run (``--device``, resolved by :func:`avln.device.canonical`)
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_sr_drop, (int, float)) and 0.0 <= self.max_sr_drop <= 1.0):
@@ -295,7 +297,7 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
                                            params=cfg.params, limit=cfg.limit, use_bank=True,
                                            checkpoint=cfg.checkpoint, seed=cfg.seed, agent=cfg.agent,
                                            agent_options=dict(cfg.agent_options), source=cfg.source,
-                                           source_options=dict(cfg.source_options)),
+                                           source_options=dict(cfg.source_options), device=cfg.device),
                                 progress=progress, group=group)
     if ev.bank is None and ev.vit is None:  # an agent fed from precomputed features: only k can be searched
         if any(a != 0 for a in cfg.a_values) or any(t is not None for t in cfg.lsh_values) or any(cfg.tome_values):
@@ -343,9 +345,12 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
             "within_budget": r["within_budget"], "pareto": id(r) in front,
             "chosen": s == chosen, "summary": r["summary"],
         })
+    from .device import device_info, resolve_device
+
     report = {
         "config": {**asdict(cfg), "params": asdict(cfg.params)},
         "agent": ev.meta,
+        "device": device_info(getattr(ev, "device", None) or resolve_device(cfg.device)),  # (a test's evaluator has none)
         "episodes": len(ev.items),
         "base": {"SR": base["SR"], "SPL": base["SPL"], "GMACs": base["GMACs"], "summary": base},
         "budget": {"max_sr_drop": cfg.max_sr_drop, "relative": cfg.relative, "min_SR": budget.min_sr,

@@ -46,14 +46,38 @@ def key_value(text: str) -> tuple[str, str]:
     return key.strip(), value.strip()
 
 
+#: what ``--device`` accepts (``cuda:N`` for any N); resolved by :func:`avln.device.resolve_device`
+DEVICE_CHOICES = ("cpu", "cuda", "cuda:N", "auto")
+DEFAULT_DEVICE = "cpu"
+
+
+def parse_device(text: str) -> str:
+    """argparse type of ``--device``: the spec, lower-cased, if it is one of :data:`DEVICE_CHOICES`."""
+    spec = str(text).strip().lower()
+    head, sep, index = spec.partition(":")
+    if not (spec in ("cpu", "cuda", "auto") or (head == "cuda" and sep and index.isdigit())):
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(DEVICE_CHOICES)}, got {text!r}")
+    return spec
+
+
+def add_device_argument(p: argparse.ArgumentParser) -> None:
+    """``--device``, the same for every command that runs the encoder: eval, calibrate and robustness
+    (through :func:`add_agent_choice`), bench encoder, features export."""
+    p.add_argument("--device", type=parse_device, default=DEFAULT_DEVICE, metavar="{cpu,cuda,cuda:N,auto}",
+                   help="where the encoder, feature bank and agent run (default cpu; auto: cuda if available; under "
+                        "torchrun / --procs, cuda is each rank's LOCAL_RANK GPU); results come back to the CPU and "
+                        "MACs do not depend on it")
+
+
 def add_agent_choice(p: argparse.ArgumentParser) -> None:
     """``--agent`` / ``--agent-option``: which agent runs (every command that runs one: eval, calibrate,
-    robustness)."""
+    robustness), and ``--device``: where it and the encoder run."""
     p.add_argument("--agent", default="reference",
                    help="agent: 'reference' (the shipped one), 'duet', or package.module:factory, a callable taking an "
                         "avln.interfaces.AgentContext and returning an AgentBundle (agent + backbone or features)")
     p.add_argument("--agent-option", action="append", type=key_value, default=[], metavar="KEY=VALUE",
                    help="passed to the agent factory as ctx.options (repeatable)")
+    add_device_argument(p)
 
 
 def add_agent_arguments(p: argparse.ArgumentParser) -> None:

@@ -29,6 +29,7 @@ from .mechanisms.early_exit import ExitConfig, exit_mask, view_thresholds
 from .mechanisms.kext import KExtConfig, view_rank
 from .mechanisms.lsh import MODEL_METRICS, LSHCache, LSHConfig
 from .mechanisms.tome import ToMeConfig
+from .device import module_device, to_cpu
 from .interfaces import Backbone, EarlyExitBackbone, ProbingBackbone
 from .models.vit import preprocess as default_preprocess
 
@@ -51,7 +52,7 @@ class AdaptiveConfig:
     tome: ToMeConfig | None = None
     #: run encoded views as one budgeted batch (False: one view at a time, the slow reference)
     batched: bool = True
-    #: autocast dtype for the backbone on CPU (``torch.bfloat16``) or None for fp32
+    #: autocast dtype for the backbone, on its device (``torch.bfloat16``), or None for fp32
     autocast: torch.dtype | None = None
     #: let the cache serve navigable views too. Off in discrete VLN (the views the agent chooses between
     #: are always fresh); on in continuous VLN, where the subgoal views are the only views encoded.
@@ -98,6 +99,10 @@ class AdaptivePanoramaEncoder:
 
     ``preprocess`` turns uint8 (N, H, W, 3) views into the backbone's input (default: ImageNet
     normalisation, :func:`avln.models.vit.preprocess`); a user's backbone may bring its own.
+
+    The encoder runs where the backbone's parameters are (``backbone.to("cuda")`` first for a GPU; see
+    :mod:`avln.device`): inputs and thresholds go there, and everything it returns (features, exit
+    layers, cache probes) comes back on the CPU, so callers and the cache never see a device.
     """
 
     def __init__(self, backbone: Backbone, config: AdaptiveConfig = AdaptiveConfig(),
@@ -113,6 +118,7 @@ class AdaptivePanoramaEncoder:
                                  "merging use an image metric (ncc, cosine, ssim)")
             backbone = with_tome(backbone, config.tome.r)  # ValueError for a backbone that is not a ViT
         self.backbone = backbone.eval()
+        self.device = module_device(backbone)
         self.config = config
         self.preprocess = preprocess or default_preprocess
         self.cost = cost_model(backbone)
@@ -224,7 +230,7 @@ class AdaptivePanoramaEncoder:
                 start = None
                 if probe_states is not None:  # block 1 already ran for the probe: reuse it
                     row = {v: j for j, v in enumerate(kept)}
-                    sel = torch.tensor([row[v] for v in todo], dtype=torch.int64)
+                    sel = torch.tensor([row[v] for v in todo], dtype=torch.int64, device=probe_states[0].device)
                     start = (probe_states[0][sel], probe_states[1][sel])
                 feats, exit_layers, block_rows = self._run(images[todo], thresholds[todo], start)
             features[todo] = feats.float()
@@ -283,8 +289,8 @@ class AdaptivePanoramaEncoder:
             return bank.probes[torch.from_numpy(np.asarray(views, dtype=np.int64))], None
         if not isinstance(self.backbone, ProbingBackbone):
             raise ValueError(f"{type(self.backbone).__name__} has no first_layer_states; use lsh metric 'cosine'")
-        h0, h1 = self.backbone.first_layer_states(self.preprocess(images[views]))
-        return h1.mean(1).float(), (h0, h1)
+        h0, h1 = self.backbone.first_layer_states(self._input(images[views]))
+        return to_cpu(h1.mean(1).float()), (h0, h1)  # probes go to the (CPU) cache; the states stay for the misses
 
     def _exit_min_layers(self) -> int | None:
         return None if self.config.exit is None else self.config.exit.min_layers
@@ -293,17 +299,24 @@ class AdaptivePanoramaEncoder:
              ) -> tuple[Tensor, np.ndarray, list[int]]:
         """Backbone over the views to encode; batched, or one by one as the reference. ``start``: their
         (tokens, block-1 output) when a ``vit1`` probe computed them already."""
-        x = self.preprocess(images)
-        ctx = torch.autocast("cpu", dtype=self.config.autocast) if self.config.autocast is not None else nullcontext()
-        thr = torch.from_numpy(thresholds)
+        x = self._input(images)
+        ctx = (torch.autocast(self.device.type, dtype=self.config.autocast) if self.config.autocast is not None
+               else nullcontext())
+        thr = torch.from_numpy(np.ascontiguousarray(thresholds)).to(self.device)
         with ctx:
             if not self.config.batched:
                 outs = [self._run_one(x[i : i + 1], thr[i : i + 1],
                                       None if start is None else (start[0][i : i + 1], start[1][i : i + 1]))
                         for i in range(len(x))]
                 rows = [sum(1 for _, l in outs if l >= b) for b in range(1, self.backbone.depth + 1)]
-                return torch.cat([f for f, _ in outs]), np.array([l for _, l in outs]), [r for r in rows if r]
-            return self._run_batch(x, thr, start)
+                return to_cpu(torch.cat([f for f, _ in outs])), np.array([l for _, l in outs]), [r for r in rows if r]
+            feats, layers, rows = self._run_batch(x, thr, start)
+            return to_cpu(feats), layers, rows
+
+    def _input(self, images: np.ndarray) -> Tensor:
+        """The backbone's input for uint8 views, on the backbone's device."""
+        x = self.preprocess(images)
+        return x if x.device == self.device else x.to(self.device)
 
     def _run_batch(self, x: Tensor, thr: Tensor, start: tuple[Tensor, Tensor] | None = None
                    ) -> tuple[Tensor, np.ndarray, list[int]]:
@@ -311,10 +324,10 @@ class AdaptivePanoramaEncoder:
             n = len(x)
             return self.backbone.forward_features(x), np.full(n, self.backbone.depth), [n] * self.backbone.depth
         if self.config.exit is None:  # resume from block 1 without exits
-            res = self.backbone.forward_early_exit(x, torch.ones(len(x)), 1, start)
+            res = self.backbone.forward_early_exit(x, torch.ones(len(x), device=x.device), 1, start)
         else:
             res = self.backbone.forward_early_exit(x, thr, self.config.exit.min_layers, start)
-        return res.features, res.exit_layer.numpy(), res.block_rows
+        return res.features, to_cpu(res.exit_layer).numpy(), res.block_rows
 
     def _run_one(self, x: Tensor, thr: Tensor, start: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, int]:
         feats, layers, _ = self._run_batch(x, thr, start)

@@ -178,6 +178,8 @@ class EvalConfig:
     source_options: dict[str, str] = field(default_factory=dict)
     #: CPU runtime of the backbone's blocks (:mod:`avln.backends`; ``avln eval --backend``); eager = PyTorch
     backend: str = "eager"
+    #: where the encoder, bank and agent run (``--device``, :mod:`avln.device`): cpu, cuda, cuda:N or auto
+    device: str = "cpu"
 
 
 #: one episode's record (``avln.episodes.EpisodeRecord``); the name the harness used before
@@ -280,8 +282,14 @@ class Evaluator:
         size = None
         if self.store is not None:
             size = tuple(self.panorama(self.items[0].scan, self.items[0].path[0]).shape[1:3])
-        ctx = AgentContext(str(world), cfg.checkpoint, size, dict(cfg.agent_options))
+        from .device import check_backend, module_device, resolve_device
+
+        self.device = resolve_device(cfg.device, group)  # DataError for cuda without a GPU, before the models load
+        check_backend(cfg.backend, self.device)
+        ctx = AgentContext(str(world), cfg.checkpoint, size, dict(cfg.agent_options), device=str(self.device))
         self.bundle = load_agent(cfg.agent, ctx)
+        if isinstance(self.bundle.backbone, torch.nn.Module) and module_device(self.bundle.backbone) != self.device:
+            self.bundle.backbone = self.bundle.backbone.to(self.device)  # a factory that left it on the CPU
         if self.store is None and self.bundle.backbone is not None:
             raise DataError(f"agent {cfg.agent!r} encodes panoramas, and --source none gives none: use a panorama "
                             "source, or feed the agent precomputed features (--features FILE.hdf5)")
@@ -422,6 +430,8 @@ class Evaluator:
         return [r for r, _ in pairs], [x for _, x in pairs]
 
     def run(self) -> dict:
+        from .device import device_info
+
         cfg = self.cfg
         runs = expand_runs(cfg.methods, cfg.params, cfg.sweeps)
         results: list[dict] = []
@@ -467,6 +477,7 @@ class Evaluator:
         return {
             "config": {**asdict(cfg), "params": asdict(cfg.params)},
             "agent": self.meta,
+            "device": device_info(self.device),
             # counted from the records (not len(self.bank)), so a resumed or sharded run reports the same
             "bank": None if self.bank is None else {"entries": len(banked)},
             "results": results,

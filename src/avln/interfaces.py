@@ -246,3 +246,7 @@ class AgentContext:
     checkpoint: str | None = None
     image_size: tuple[int, int] | None = None  # (H, W) of the panorama source's views, when known
     options: Mapping[str, str] = field(default_factory=dict)  # ``--agent-option key=value`` pairs
+    #: where the factory should put its models (``--device``, resolved: ``cpu``, ``cuda:0`` ...; see
+    #: :mod:`avln.device`). The harness moves a returned backbone there itself; an agent that ignores it
+    #: runs on the CPU, reading the CPU features the encoder hands it
+    device: str = "cpu"

@@ -78,6 +78,22 @@ def evaluator_settings(evaluator) -> dict:
     }
 
 
+#: settings added after logs were first written, with the value every older log ran with: a header that
+#: lacks one is read with it (so a CPU run's log from before ``--device`` existed still resumes on the CPU)
+LEGACY_DEFAULTS: dict[tuple[str, str], object] = {
+    ("config", "device"): "cpu", ("calibration", "device"): "cpu", ("study", "device"): "cpu",
+}
+
+
+def with_legacy_defaults(settings: dict) -> dict:
+    """``settings`` with every :data:`LEGACY_DEFAULTS` entry its section lacks filled in."""
+    out = dict(settings)
+    for (section, key), value in LEGACY_DEFAULTS.items():
+        if isinstance(out.get(section), dict) and key not in out[section]:
+            out[section] = {**out[section], key: value}
+    return out
+
+
 def partial_path(out_json: str | Path, rank: int = 0, world: int = 1) -> Path:
     """Where rank ``rank`` of ``world`` logs the episodes of the report ``out_json``."""
     suffix = ".partial.jsonl" if world <= 1 else f".partial.rank{rank}.jsonl"
@@ -118,8 +134,12 @@ class LogContents:
     dropped: int = 0  # lines not trusted (a last line cut short or unreadable)
 
 
-def read_log(path: Path) -> LogContents:
-    """Parse a partial log. A header cut short counts as an empty log; see the module doc for lines."""
+def read_log(path: Path, parse: "Callable[[bytes], dict | None] | None" = None, marker: str = HEADER_KEY,
+             what: str = "episode log") -> LogContents:
+    """Parse a partial log. A header cut short counts as an empty log; see the module doc for lines.
+    ``parse`` / ``marker`` / ``what``: another append-only log with the same rules (the header's marker,
+    a line's parser returning its row or None; ``avln.export_log`` keeps a feature export's progress so)."""
+    parse = parse or _parse_row
     data = path.read_bytes()
     lines = data.split(b"\n")
     tail = lines.pop()  # after the last newline: b"" if the file ends cleanly, else a line cut short
@@ -127,14 +147,14 @@ def read_log(path: Path) -> LogContents:
         return LogContents(None, dropped=int(bool(tail)))
     try:
         header = json.loads(lines[0])
-        ok = isinstance(header, dict) and header.get(HEADER_KEY) == FORMAT and "settings" in header
+        ok = isinstance(header, dict) and header.get(marker) == FORMAT and "settings" in header
     except ValueError:
         ok = False
     if not ok:
-        raise DataError(f"{path}: line 1 is not an avln episode log header; delete the file to start afresh")
+        raise DataError(f"{path}: line 1 is not an avln {what} header; delete the file to start afresh")
     out = LogContents(header["settings"], valid_bytes=len(lines[0]) + 1)
     for n, line in enumerate(lines[1:], start=2):
-        row = _parse_row(line)
+        row = parse(line)
         if row is None:
             if n < len(lines) or tail:
                 raise DataError(f"{path}: line {n} is unreadable but not the last one: the file was damaged, not "
@@ -189,6 +209,8 @@ class EpisodeLog:
             total = dropped = 0
             for path in found:
                 contents = read_log(path)
+                if contents.settings is not None:
+                    contents.settings = with_legacy_defaults(contents.settings)
                 if contents.settings is not None and contents.settings != self.settings:
                     diff = _differences(contents.settings, self.settings)
                     raise DataError(f"--resume: {path} was written by a run with other settings ("

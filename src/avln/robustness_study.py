@@ -75,6 +75,8 @@ class StudyConfig:
     #: LSH cache designs to run every cached method with (``avln.mechanisms.lsh.PRESETS``); with more than
     #: one, a cached method's rows are labelled ``method[design]``
     lsh_caches: tuple[str, ...] = (DEFAULT_PRESET,)
+    #: where the encoder and agent run (``--device``, resolved by :func:`avln.device.canonical`)
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         if self.severity not in SEVERITIES:
@@ -290,7 +292,7 @@ def run_study(cfg: StudyConfig, progress: bool = True, log: Log = _stderr,
     proto = evaluator or Evaluator(
         EvalConfig(cfg.world_dir, split=cfg.split, dataset=cfg.dataset, methods=TABLE1_METHODS, params=cfg.params,
                    max_steps=cfg.max_steps, limit=cfg.limit, use_bank=True, checkpoint=cfg.checkpoint,
-                   seed=cfg.seed, agent=cfg.agent, agent_options=dict(cfg.agent_options)),
+                   seed=cfg.seed, agent=cfg.agent, agent_options=dict(cfg.agent_options), device=cfg.device),
         progress=progress, group=group)
     if group is not None and proto.group is None:
         proto.group = group
@@ -326,9 +328,12 @@ def run_study(cfg: StudyConfig, progress: bool = True, log: Log = _stderr,
     bar.close()
     _add_relative_metrics(results)
     log(f"robustness study done in {(time.perf_counter() - t_start) / 60:.1f} min")
+    from .device import device_info, resolve_device
+
     return {
         "config": {**asdict(cfg), "params": asdict(cfg.params)},
         "agent": proto.meta,
+        "device": device_info(getattr(proto, "device", None) or resolve_device(cfg.device)),
         "episodes": len(proto.items),
         "conditions": [{"label": c.label, "title": c.title, "corruption": c.corruption, "severity": c.severity,
                         "denoise": c.denoise, "online": not c.pristine} for c in conds],

@@ -64,15 +64,18 @@ def reference_factory(ctx: AgentContext) -> AgentBundle:
     from .checkpoint import load_reference
 
     models = load_reference(ctx.checkpoint)
-    return AgentBundle(ReferenceAgent(models.agent.eval()), backbone=models.vit.eval(), meta=models.meta)
+    device = getattr(ctx, "device", "cpu")
+    return AgentBundle(ReferenceAgent(models.agent.to(device).eval()), backbone=models.vit.to(device).eval(),
+                       meta=models.meta)
 
 
 def batch_language(states: Sequence) -> tuple[torch.Tensor, torch.Tensor]:
     """Stack episodes' encoded instructions (``state.lang`` (1, L, H), ``state.lang_pad`` (1, L)) into one
     right-padded batch (N, max L, H) and its padding mask (True = padding)."""
     length = max(s.lang.shape[1] for s in states)
-    lang = torch.zeros(len(states), length, states[0].lang.shape[2], dtype=states[0].lang.dtype)
-    pad = torch.ones(len(states), length, dtype=torch.bool)
+    dev = states[0].lang.device  # the model's (a GPU's): no round trip through the CPU
+    lang = torch.zeros(len(states), length, states[0].lang.shape[2], dtype=states[0].lang.dtype, device=dev)
+    pad = torch.ones(len(states), length, dtype=torch.bool, device=dev)
     for i, s in enumerate(states):
         lang[i, : s.lang.shape[1]] = s.lang[0]
         pad[i, : s.lang.shape[1]] = s.lang_pad[0]

@@ -7,7 +7,7 @@ import json
 import os
 from pathlib import Path
 
-from ..cli_common import ints
+from ..cli_common import add_device_argument, ints
 from ..models.vit import MODELS
 
 
@@ -40,6 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     enc.add_argument("--weights", default=None, help="state dict (timm layout) to load into the encoder")
     enc.add_argument("--tome-r", type=ints, default=(),
                      help="ToMe r values (e.g. 4 or 8,16): add tome(r) and kext(k)+tome(r) (token merging inside the ViT)")
+    add_device_argument(enc)
     enc.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     enc.add_argument("--out", default=None, help="also write the JSON here")
     enc.set_defaults(func=run_encoder)
@@ -50,7 +51,8 @@ def run_encoder(args: argparse.Namespace) -> int:
 
     cfg = BenchConfig(model=args.model, k=args.k, aggressiveness=args.aggressiveness, panoramas=args.panoramas,
                       warmup=args.warmup, repeats=args.repeats, seed=args.seed, data_dir=args.data_dir, bf16=False if args.no_bf16 else {"auto": None, "on": True, "off": False}[args.bf16],
-                      threads=args.threads, weights=args.weights, tome_r=tuple(args.tome_r))
+                      threads=args.threads, weights=args.weights, tome_r=tuple(args.tome_r),
+                      device=getattr(args, "device", "cpu"))
     result = run_bench(cfg, progress=not args.json)
     text = result.to_json()
     if args.out:

@@ -92,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
 def _calibrate(args: argparse.Namespace, group) -> int:
     """One rank's calibration (every rank searches in step; the main rank prints and writes)."""
     from ..calibrate import CalibrationConfig, calibrate, markdown, write_calibration
+    from ..device import canonical
 
     agent, agent_options = resolve_agent(args, ["kext"])
     cfg = CalibrationConfig(world_dir=args.world, max_sr_drop=args.max_sr_drop, relative=args.relative,
@@ -100,7 +101,7 @@ def _calibrate(args: argparse.Namespace, group) -> int:
                             lsh_values=args.lsh_values, tome_values=getattr(args, "tome_values", (0,)), decide=args.decide,
                             agent=agent,
                             agent_options=agent_options, source=args.source,
-                            source_options=dict(args.source_option))
+                            source_options=dict(args.source_option), device=canonical(args.device))
     main = group is None or group.is_main
     logs: list = []
 

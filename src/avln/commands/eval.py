@@ -52,6 +52,11 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--continuous", action="store_true", help="continuous VLN: SGM-predicted views (see avln.continuous)")
     p.add_argument("--sgm", default=None, help="--continuous: SGM checkpoint (default: the shipped one)")
     p.add_argument("--per-path", type=int, default=None, help="--continuous: episodes per path (default: all)")
+    p.add_argument("--image-sgm", default=None, help="--continuous: image SGM checkpoint for base (default: none)")
+    p.add_argument("--compare-agents", default=None,
+                   help="--continuous: agents also run on the same episodes (e.g. ce, the continuous CNN agent)")
+    p.add_argument("--discrete-log", default=None,
+                   help="--continuous: the same agent's discrete .episodes.jsonl, paired on the same episodes")
     p.add_argument("--json", dest="out", default=None,
                    help="write the report JSON here (+ .md table, .png plot, .episodes.jsonl); episodes are logged to "
                         "OUT.partial.jsonl as they finish (see --resume)")
@@ -99,6 +104,7 @@ def image_transform(args: argparse.Namespace):
 
 
 def build_config(args: argparse.Namespace):
+    from ..device import canonical
     from ..evaluation import COMBINATIONS, EvalConfig, MethodParams, expand_runs
 
     methods: list[str] = []
@@ -117,7 +123,8 @@ def build_config(args: argparse.Namespace):
                       params=params, sweeps=sweeps, limit=args.limit, use_bank=not args.online, timing=args.timing,
                       checkpoint=args.checkpoint, seed=args.seed, agent=agent, source=args.source,
                       agent_options=agent_options, source_options=dict(args.source_option),
-                      max_steps=args.max_steps, backend=getattr(args, "backend", "eager"))
+                      max_steps=args.max_steps, backend=getattr(args, "backend", "eager"),
+                      device=canonical(getattr(args, "device", "cpu")))
 
 
 def run_eval(args: argparse.Namespace) -> int:
@@ -137,6 +144,10 @@ def run_eval(args: argparse.Namespace) -> int:
         if procs != 1 or env_world() > 1 or getattr(args, "resume", False):
             raise DataError("--continuous runs in one process and cannot resume yet: drop --procs / --resume "
                             "(and torchrun)")
+        from ..device import canonical
+
+        if canonical(getattr(args, "device", "cpu")) != "cpu":
+            raise DataError("--continuous runs its SGM and encoder on the CPU only: drop --device (or use cpu)")
         from ..continuous import evaluate as ce
 
         return ce.run(args)

@@ -66,6 +66,7 @@ def study_config(args: argparse.Namespace):
         raise DataError(f"--lsh-threshold must be in [0, 1], got {args.lsh_threshold}")
     if overrides.get("aggressiveness", 0.0) < 0:
         raise DataError(f"--aggressiveness must be >= 0, got {args.aggressiveness}")
+    from ..device import canonical
     from ..mechanisms.lsh import DEFAULT_PRESET
 
     caches = tuple(c.strip() for c in (args.lsh_cache or DEFAULT_PRESET).split(",") if c.strip())
@@ -80,7 +81,8 @@ def study_config(args: argparse.Namespace):
     return StudyConfig(world_dir=args.world, lsh_caches=caches, severity=args.severity, split=args.split, limit=args.limit,
                        denoise=args.denoise, checkpoint=args.checkpoint, seed=args.seed,
                        agent=args.agent, agent_options=tuple(sorted(dict(args.agent_option).items())),
-                       params=MethodParams(**overrides), max_steps=args.max_steps, **chosen)
+                       params=MethodParams(**overrides), max_steps=args.max_steps,
+                       device=canonical(getattr(args, "device", "cpu")), **chosen)
 
 
 def run(args: argparse.Namespace) -> int:

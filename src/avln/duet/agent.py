@@ -151,5 +151,6 @@ def duet_factory(ctx: AgentContext) -> AgentBundle:
     """``--agent duet``: the DUET-like agent of ``ctx.checkpoint`` (default: avln/checkpoints/duet.pt) and
     the ViT saved with it (the one its training features came from)."""
     models = load_duet(ctx.checkpoint)
+    device = getattr(ctx, "device", "cpu")
     meta = {"name": "DUET-like (dual-scale graph transformer)", **models.meta}
-    return AgentBundle(DuetAgent(models.agent), backbone=models.vit, meta=meta)
+    return AgentBundle(DuetAgent(models.agent.to(device)), backbone=models.vit.to(device), meta=meta)

@@ -214,14 +214,15 @@ class EarlyExitMixin:
         were computed already (the LSH cache's ``vit1`` probe): block 1 is then not run again.
         """
         n = x.shape[0]
-        thresholds = torch.as_tensor(thresholds, dtype=torch.float32).reshape(-1)
+        # thresholds, exit layers and row indices on the views' device (a GPU run compares them there)
+        thresholds = torch.as_tensor(thresholds, dtype=torch.float32, device=x.device).reshape(-1)
         if thresholds.numel() != n:
             raise ValueError(f"{thresholds.numel()} thresholds for {n} views")
         features = x.new_zeros(n, self.embed_dim)
-        exit_layer = torch.full((n,), self.depth, dtype=torch.int64)
+        exit_layer = torch.full((n,), self.depth, dtype=torch.int64, device=x.device)
         block_rows: list[int] = []
         h = self._begin(self.embed(x)) if start is None else start[0]
-        active = torch.arange(n)
+        active = torch.arange(n, device=x.device)
         thr = thresholds.clone()
         never = bool((thr >= 1.0).all())
         for li, blk in enumerate(self.blocks, start=1):
@@ -341,6 +342,6 @@ def preprocess(images, mean=IMAGENET_MEAN, std=IMAGENET_STD) -> Tensor:
     if t.dtype != torch.uint8 or t.ndim != 4 or t.shape[-1] != 3:
         raise ValueError(f"expected uint8 images of shape (N, H, W, 3), got {tuple(t.shape)} {t.dtype}")
     x = t.permute(0, 3, 1, 2).float().div_(255.0)
-    m = torch.tensor(mean).view(1, 3, 1, 1)
-    s = torch.tensor(std).view(1, 3, 1, 1)
+    m = torch.tensor(mean, device=x.device).view(1, 3, 1, 1)  # on the images' device (a uint8 GPU tensor too)
+    s = torch.tensor(std, device=x.device).view(1, 3, 1, 1)
     return (x - m) / s
