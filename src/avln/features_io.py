@@ -207,7 +207,8 @@ def features_factory(ctx: "AgentContext") -> "AgentBundle":
         columns = int(columns) if columns not in (None, "") else None
     except ValueError:
         raise DataError(f"--features-columns must be an integer, got {columns!r}") from None
-    inner = load_agent(inner_spec, AgentContext(ctx.world_dir, ctx.checkpoint, ctx.image_size, options))
+    inner = load_agent(inner_spec, AgentContext(ctx.world_dir, ctx.checkpoint, ctx.image_size, options,
+                                                device=getattr(ctx, "device", "cpu")))
     dim = inner.backbone.embed_dim if inner.backbone is not None else None
     source = HDF5Features(path, dim=dim, columns=columns)
     meta = {**inner.meta, "features_file": str(path), "features_agent": inner_spec, "features_dim": source.dim,
@@ -360,22 +361,29 @@ def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np
                     connectivity: str | Path, keys: Sequence[Key], method: str, params=None,
                     preprocess: Callable | None = None, preprocessing: Preprocessing | None = None,
                     provenance: Mapping[str, Any] | None = None, progress: bool = True,
-                    group: "Group | None" = None) -> ExportSummary | None:
+                    group: "Group | None" = None, resume: bool = False) -> ExportSummary | None:
     """Encode every (scan, viewpoint) of ``keys`` with ``method`` and write a HAMT/DUET-layout file.
 
     The features are what ``avln eval`` hands an agent at that viewpoint: the same encoder
     (:class:`~avln.encoder.AdaptivePanoramaEncoder` with :func:`~avln.evaluation.method_config`) behind the
     same observer (:class:`~avln.episodes.EncoderObserver`, whose compute accounting fills the sidecar),
-    on the navigable views of the same graphs (:class:`~avln.episodes.GraphEnv`). The file is written
-    next to ``out`` and renamed at the end, so a half-written export never looks finished; the sidecar
-    is written atomically too.
+    on the navigable views of the same graphs (:class:`~avln.episodes.GraphEnv`). The encoder runs where
+    ``backbone`` is (``backbone.to("cuda")`` for a GPU); the file records that device.
+
+    Every viewpoint is appended to a progress log as it is encoded (:mod:`avln.export_log`); the HDF5
+    file is written from that log once all are there (beside ``out``, then renamed, so a half-written
+    export never looks finished; the sidecar atomically too) and the log removed. ``resume``: continue the
+    log a killed export with the same settings left (refused if they differ), encoding only the
+    viewpoints it lacks; the file equals an uninterrupted export's (bar ``created_utc``).
 
     ``group`` (:mod:`avln.distributed`, ``avln features export --procs N`` / torchrun): each rank encodes a
-    contiguous block of ``keys`` and sends its features to rank 0 every :func:`export_chunk` viewpoints
-    (a collective, so no shared file system is needed across nodes); rank 0 alone writes the file and the
-    sidecar, with the one-process contents (a viewpoint's features depend on that viewpoint alone), and
-    returns the summary; the other ranks return None.
+    contiguous block of the viewpoints still to do and sends its features to rank 0 every
+    :func:`export_chunk` viewpoints (a collective, so no shared file system is needed across nodes); rank 0
+    alone keeps the log and writes the file and the sidecar, with the one-process contents (a viewpoint's
+    features depend on that viewpoint alone), and returns the summary; the other ranks return None.
     """
+    import hashlib
+
     import h5py
     import torch
     from tqdm import tqdm
@@ -385,6 +393,7 @@ def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np
     from .encoder import AdaptivePanoramaEncoder
     from .episodes import EncoderObserver, GraphEnv
     from .evaluation import MethodParams, method_config, relevant_params
+    from .export_log import FeatureLog
     from .interfaces import EpisodeStart
 
     params = params or MethodParams()
@@ -402,7 +411,6 @@ def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".partial")
-    per_vp: dict[str, dict] = {}
     settings = {f: getattr(params, f) for f in relevant_params(method)}
     if config.kext is not None:
         settings.update(kext_mode=config.kext.mode, kext_seed=config.kext.seed)
@@ -419,6 +427,7 @@ def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np
         "model": json.dumps({"class": type(backbone).__name__, "embed_dim": int(backbone.embed_dim),
                              "depth": int(backbone.depth)}),
         "weights_sha256": vit_fingerprint(backbone),
+        "device": encoder.device.type,  # cpu or cuda (the same on every rank)
         "torch_version": str(torch.__version__),
         "avln_version": __version__,
         "h5py_version": h5py.__version__,
@@ -449,9 +458,28 @@ def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np
             "exit_layers": list(cost.exit_layers),
         }
 
+    main = group is None or group.is_main
+    # what the log's viewpoints depend on: everything the file records but its creation time, and the viewpoints
+    log_settings = {"command": "avln features export", "file": out.name,
+                    "attrs": {k: v for k, v in attrs.items() if k != "created_utc"},
+                    "viewpoints_sha256": hashlib.sha256("\n".join(names).encode()).hexdigest()}
+    log = FeatureLog(out, log_settings, resume=resume) if main else None
+    done: dict[str, dict] = {}
+    refused: str | None = None
+    if main:
+        try:
+            done = log.open()
+        except DataError as exc:  # told to every rank, so that none waits at a collective for rank 0
+            refused = str(exc)
+    if group is not None:
+        done_names, refused = group.all_gather_object((list(done), refused) if main else None)[0]
+        done = done if main else dict.fromkeys(done_names)
+    if refused is not None:
+        raise DataError(refused)
+    todo = [(key, name) for key, name in zip(keys, names) if name not in done]
+
     def encoded() -> Iterator[list[tuple[str, np.ndarray, dict]]]:
         """Batches of encoded viewpoints, on the main rank (the others encode their share, send, and get [])."""
-        todo = list(zip(keys, names))
         if group is None:
             for (scan, vp), name in todo:
                 yield [encode(scan, vp, name)]
@@ -464,36 +492,35 @@ def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np
             parts = group.all_gather_object(batch)
             yield [x for part in parts for x in part] if group.is_main else []
 
-    main = group is None or group.is_main
     try:
-        f = h5py.File(tmp, "w") if main else None
-        try:
-            bar = tqdm(total=len(keys), desc=f"features ({method})", unit="vp", disable=not (progress and main),
-                       dynamic_ncols=True)
-            for batch in encoded():
-                for name, feats, entry in batch:
-                    ds = f.create_dataset(name, data=feats)
-                    # HAMT's precompute writes these per-viewpoint attributes too; scanId / viewpointId also
-                    # undo the key's ambiguity when ids contain underscores
-                    ds.attrs.update(scanId=entry["scan"], viewpointId=entry["viewpoint"], image_w=w, image_h=h,
-                                    vfov=round(math.degrees(CAMERA_VFOV)))
-                    per_vp[name] = entry
-                bar.update(len(batch))
-            bar.close()
-            if not main:
-                return None
+        bar = tqdm(total=len(keys), initial=len(keys) - len(todo), desc=f"features ({method})", unit="vp",
+                   disable=not (progress and main), dynamic_ncols=True)
+        for batch in encoded():
+            for name, feats, entry in batch:
+                log.append(name, feats, entry)
+            bar.update(len(batch))
+        bar.close()
+        if not main:
+            return None
+        per_vp: dict[str, dict] = {}
+        with h5py.File(tmp, "w") as f:
+            for name, feats, entry in log.rows(names):  # the keys' order, however the ranks sent them
+                ds = f.create_dataset(name, data=feats)
+                # HAMT's precompute writes these per-viewpoint attributes too; scanId / viewpointId also
+                # undo the key's ambiguity when ids contain underscores
+                ds.attrs.update(scanId=entry["scan"], viewpointId=entry["viewpoint"], image_w=w, image_h=h,
+                                vfov=round(math.degrees(CAMERA_VFOV)))
+                per_vp[name] = entry
             f.attrs["viewpoints"] = len(keys)
             f.attrs["feature_dim"] = dim
             for k, v in attrs.items():  # plain str: h5py cannot store str subclasses (torch's TorchVersion)
                 f.attrs[k] = str(v) if isinstance(v, str) else v
-        finally:
-            if f is not None:
-                f.close()
         os.replace(tmp, out)
     finally:
+        if log is not None:
+            log.close()  # kept: a killed or failed export resumes from it
         if main and tmp.exists():
             tmp.unlink()
-    per_vp = {name: per_vp[name] for name in names}  # the keys' order, however the ranks sent them
     rows = list(per_vp.values())
     totals = {
         "viewpoints": len(rows),
@@ -510,6 +537,7 @@ def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np
     from .atomic import atomic_write_text
 
     atomic_write_text(sidecar, json.dumps(doc, indent=1))
+    log.finish()  # the file and its sidecar are on disk: the progress log goes
     return ExportSummary(out, sidecar, len(rows), dim, attrs, totals)
 
 

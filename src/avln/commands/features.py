@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..cli_common import add_world_argument, floats, key_value, strs
+from ..cli_common import add_device_argument, add_world_argument, floats, key_value, strs
 
 if TYPE_CHECKING:
     from ..distributed import Group
@@ -55,7 +55,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--procs", type=int, default=1,
                    help="shard the viewpoints over N processes on this machine (as `avln eval --procs`; under "
                         "torchrun leave it at 1); rank 0 writes the file, with the one-process contents")
-    e.add_argument("--out", required=True, help="the HDF5 file to write (compute goes to OUT.json)")
+    add_device_argument(e)
+    e.add_argument("--out", required=True, help="the HDF5 file to write (compute goes to OUT.json); viewpoints are "
+                                                "logged to OUT.partial.jsonl as they are encoded (see --resume)")
+    e.add_argument("--resume", action="store_true",
+                   help="continue the killed export of the same --out and settings from its progress log (refused if "
+                        "the settings differ); the file equals an uninterrupted export's")
     e.set_defaults(func=run_export)
 
     d = fsub.add_parser("diff", help="per-view cosine and max abs difference of two HAMT/DUET feature files")
@@ -101,6 +106,7 @@ def input_side(backbone) -> int | None:
 def run_export(args: argparse.Namespace) -> int:
     import torch
 
+    from ..device import canonical
     from ..distributed import env_world, launch
     from ..evaluation import method_config
     from ..features_io import export_chunk, refuse_cache
@@ -112,6 +118,7 @@ def run_export(args: argparse.Namespace) -> int:
     if not world.is_dir():
         raise MissingDataError(f"world {world} not found: build it with `avln world build --out {world}`")
     refuse_cache(args.method)  # before any model or panorama is loaded (or any process started)
+    canonical(getattr(args, "device", "cpu"))  # cuda without a GPU too
     method_config(args.method, _export_params(args))  # bad names / values are refused here too
     if getattr(args, "procs", 1) > 1 or env_world() > 1:
         export_chunk()  # a bad AVLN_EXPORT_CHUNK too
@@ -131,7 +138,9 @@ def _export(args: argparse.Namespace, group: "Group | None") -> int:
     import functools
 
     import numpy as np
+    import torch
 
+    from ..device import resolve_device
     from ..features_io import Preprocessing, backbone_from_weights, export_features, scan_viewpoints
     from ..graph import DataError
     from ..models.vit import IMAGENET_MEAN, IMAGENET_STD, preprocess as default_preprocess
@@ -139,6 +148,7 @@ def _export(args: argparse.Namespace, group: "Group | None") -> int:
 
     world = Path(args.world)
     params = _export_params(args)
+    device = resolve_device(getattr(args, "device", "cpu"), group)  # each rank its own GPU under torchrun
     keys = scan_viewpoints(world / "connectivity", scan_list(world, args.split, args.scans))
     if args.limit is not None:
         keys = keys[: max(0, args.limit)]
@@ -155,7 +165,8 @@ def _export(args: argparse.Namespace, group: "Group | None") -> int:
         from ..agents import load_agent
         from ..interfaces import AgentContext
 
-        bundle = load_agent(args.agent, AgentContext(str(world), args.checkpoint, view_size, dict(args.agent_option)))
+        bundle = load_agent(args.agent, AgentContext(str(world), args.checkpoint, view_size, dict(args.agent_option),
+                                                     device=str(device)))
         if bundle.backbone is None:
             raise DataError(f"agent {args.agent!r} reads precomputed features and has no backbone to encode with; "
                             "pass --weights")
@@ -171,6 +182,7 @@ def _export(args: argparse.Namespace, group: "Group | None") -> int:
     if preprocess is None and (args.mean or args.std):
         preprocess = functools.partial(default_preprocess, mean=mean, std=std)
 
+    backbone = backbone.to(device) if isinstance(backbone, torch.nn.Module) else backbone
     side = input_side(backbone)
     panorama, input_size, resize = source.panorama, view_size, "none"
     if side is not None and view_size != (side, side):
@@ -179,7 +191,8 @@ def _export(args: argparse.Namespace, group: "Group | None") -> int:
     prep = Preprocessing(view_size, input_size, resize, None if custom else mean, None if custom else std,
                          getattr(preprocess, "__qualname__", type(preprocess).__name__) if custom else None)
     summary = export_features(args.out, backbone, panorama, world / "connectivity", keys, args.method, params,
-                              preprocess, prep, provenance, progress=not args.no_progress, group=group)
+                              preprocess, prep, provenance, progress=not args.no_progress, group=group,
+                              resume=getattr(args, "resume", False))
     if summary is None:  # not the main rank: rank 0 wrote the file
         return 0
     t = summary.totals
