@@ -82,6 +82,6 @@ def test_image_branch_changes_the_predictions(shipped):
     shuffled = SGMSamples(data.grids, data.cells, data.polar, np.roll(data.views, 1, axis=0), data.headings)
     zeros = SGMSamples(data.grids, data.cells, data.polar, np.zeros_like(data.views), data.headings)
     tv = lambda a, b: 0.5 * np.abs(a - b).sum(1)  # total variation per pose
-    assert tv(p, predict(shipped.unet, shuffled)).mean() > 0.02
-    assert tv(p, predict(shipped.unet, zeros)).mean() > 0.02
-    assert tv(p, predict(load_sgm(DEFAULT_CHECKPOINT), data.grids)).mean() > 0.02
+    assert tv(p, predict(shipped.unet, shuffled)).mean() > 0.05
+    assert tv(p, predict(shipped.unet, zeros)).mean() > 0.05
+    assert tv(p, predict(load_sgm(DEFAULT_CHECKPOINT), data.grids)).mean() > 0.05
