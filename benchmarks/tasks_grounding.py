@@ -161,11 +161,11 @@ def main() -> int:
             print(f"{name}: " + ", ".join(f"{r['label']} SR {r['SR']:.1f} RGS {r['RGS']:.1f} GMACs {r['GMACs']:.1f}"
                                           for r in report["results"]), flush=True)
             (out / "grounding_summary.json").write_text(json.dumps(summary, indent=1, default=str))
+            if args.bank:
+                bank.save(args.bank)
     summary["total_seconds"] = round(time.perf_counter() - t0, 1)
     (out / "grounding_summary.json").write_text(json.dumps(summary, indent=1, default=str))
     (out / "grounding_summary.md").write_text(summary_markdown(summary) + "\n")
-    if args.bank:
-        bank.save(args.bank)
     print(summary_markdown(summary))
     return 0
 
