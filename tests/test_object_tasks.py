@@ -331,12 +331,20 @@ def test_eval_reverie_reports_grounding(world, tmp_path):
     from tiny_setup import untrained_checkpoint
 
     ckpt = untrained_checkpoint(world, tmp_path / "ref.pt")
-    for dataset in ("reverie", "soon"):
+    for dataset in ("soon", "reverie"):
+        if dataset == "reverie":  # ``avln train grounding`` puts a head beside the checkpoint; eval finds it
+            assert main(["train", "grounding", "--world", str(world), "--checkpoint", str(ckpt), "--epochs", "2",
+                         "--threads", "1"]) == 0
+            card = json.loads((tmp_path / "ref_grounding.json").read_text())
+            assert card["samples"]["train"] > 0 and card["recipe"]["epochs"] == 2
         out = tmp_path / f"{dataset}.json"
         assert main(["eval", "--world", str(world), "--dataset", dataset, "--split", "val_unseen", "--limit", "3",
                      "--methods", "base,kext", "--checkpoint", str(ckpt), "--threads", "1", "--json", str(out)]) == 0
         report = json.loads(out.read_text())
-        assert "largest box" in report["agent"]["grounding"]["rule"]  # no head beside this checkpoint
+        if dataset == "soon":
+            assert "largest box" in report["agent"]["grounding"]["rule"]  # no head beside this checkpoint yet
+        else:
+            assert report["agent"]["grounding"]["head"] == str(tmp_path / "ref_grounding.pt")
         base, kext = report["results"]
         assert {"RGS", "RGSPL", "SR"} <= set(base) and "RGS" in kext["paired_vs_base"]
         rows = [json.loads(l) for l in out.with_suffix(".episodes.jsonl").read_text().splitlines()]

@@ -309,7 +309,7 @@ def train_head(cfg: GroundingTrainConfig, out: str | Path | None = None, progres
             loss.backward()
             opt.step()
             sched.step()
-            total += float(loss) * len(y)
+            total += float(loss.detach()) * len(y)
         if progress and (epoch % 10 == 9 or epoch == cfg.epochs - 1):
             print(f"epoch {epoch + 1}: loss {total / n:.3f}, val_seen acc {_accuracy(head, data['val_seen'], lang, pad):.3f}")
     train_s = time.perf_counter() - t1
@@ -326,3 +326,28 @@ def train_head(cfg: GroundingTrainConfig, out: str | Path | None = None, progres
     path = Path(out) if out is not None else head_path(cfg.agent, cfg.checkpoint)
     save_head(path, head.eval(), meta)
     return head, meta
+
+
+def add_arguments(p) -> None:
+    """``avln train grounding``."""
+    d = GroundingTrainConfig(world="")
+    p.add_argument("--world", required=True, help="embedded world with object sidecars and reverie/soon tasks")
+    p.add_argument("--agent", default=d.agent, help="reference, duet or package.module:factory")
+    p.add_argument("--checkpoint", default=None, help="the agent's checkpoint (default: the packaged one)")
+    p.add_argument("--out", default=None, help="head file (default: beside the checkpoint, <stem>_grounding.pt)")
+    p.add_argument("--epochs", type=int, default=d.epochs)
+    p.add_argument("--view-drop", type=float, default=d.view_drop)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--threads", type=int, default=None)
+
+
+def run(args) -> int:
+    import sys
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = GroundingTrainConfig(world=args.world, agent=args.agent, checkpoint=args.checkpoint, epochs=args.epochs,
+                               view_drop=args.view_drop, seed=args.seed, extra={"command": " ".join(sys.argv)})
+    _, meta = train_head(cfg, out=args.out)
+    print(json.dumps({k: meta[k] for k in ("accuracy", "chance", "samples", "train_seconds", "feature_seconds")}))
+    return 0

@@ -1,4 +1,4 @@
-"""``avln train {vit,agent,all,duet,sgm,ce}``: reproduce the shipped checkpoints."""
+"""``avln train {vit,agent,all,finetune,duet,grounding,sgm,ce}``: reproduce the shipped checkpoints."""
 
 from __future__ import annotations
 
@@ -37,6 +37,8 @@ SUBCOMMANDS = {
                  "avln.agent.finetune:add_arguments", "avln.agent.finetune:run"),
     "duet": ("train the DUET-like agent (avln --agent duet) by the same imitation recipe",
              "avln.duet.config:add_arguments", "avln.duet.train:run"),
+    "grounding": ("train an agent's REVERIE/SOON grounding head (agent-only weights, beside its checkpoint)",
+                  "avln.grounding:add_arguments", "avln.grounding:run"),
     "sgm": ("train the scan-only subgoal module", "avln.continuous.train_sgm:add_arguments",
             "avln.continuous.train_sgm:run"),
     "ce": ("train the continuous (VLN-CE-style) agent", "avln.continuous.train_agent:add_arguments",
