@@ -34,7 +34,9 @@ TASK_METRIC = {"reverie": "RGS", "soon": "RGSPL", "cvdn": "GP"}
 FALLBACK = {("r2r", "reference"): "eval_paper_methods.json", ("r2r_last", "reference"): "eval_r2r_last.json",
             ("r2r", "duet"): "duet/eval_paper_methods.json", ("r2r_last", "duet"): "duet/eval_r2r_last.json"}
 PAPER = {"reduction": 2.3, "relative_sr_drop": 0.117}
-METHODS = ("kext", "all")
+#: methods compared with base: k-extension, all three mechanisms with the honest cache (the default), and
+#: with the paper's raw-RGB cache where the report has it (``--lsh-cache honest,paper``)
+METHODS = ("kext", "all", "all_paper_cache")
 
 
 def report_path(task: str, agent: str, results: Path = RESULTS) -> Path | None:
@@ -47,7 +49,10 @@ def report_path(task: str, agent: str, results: Path = RESULTS) -> Path | None:
 
 
 def pick(rows: list[dict], method: str) -> dict | None:
-    """The row of ``method``: its own label, else the honest-cache run of a cache sweep (``all[lsh_cache=honest]``)."""
+    """The row of ``method``: its own label, else the honest-cache run of a cache sweep (``all[lsh_cache=honest]``);
+    ``all_paper_cache`` is ``all[lsh_cache=paper]``."""
+    if method == "all_paper_cache":
+        return next((r for r in rows if r["label"] == "all[lsh_cache=paper]"), None)
     for r in rows:
         if r["label"] == method:
             return r
@@ -137,7 +142,7 @@ def plot(summary: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    markers = {"kext": "o", "all": "s"}
+    markers = {"kext": "o", "all": "s", "all_paper_cache": "^"}
     colours = {"reference": "tab:blue", "duet": "tab:orange"}
     for r in summary["rows"]:
         if r["method"] == "base":

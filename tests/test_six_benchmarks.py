@@ -1,0 +1,54 @@
+"""benchmarks/six_benchmarks.py: which report each (task, agent) row comes from, reductions and relative SR
+drops against each report's own base, the averages beside the paper's, and missing reports said so."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("six_benchmarks", ROOT / "benchmarks" / "six_benchmarks.py")
+six = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(six)
+
+
+def _row(label: str, sr: float, gmacs: float, **extra) -> dict:
+    paired = None if label == "base" else {"SR": {"diff": sr - 50.0, "ci_low": sr - 53.0, "ci_high": sr - 47.0}}
+    return {"label": label, "SR": sr, "OSR": sr + 10, "SPL": sr - 5, "GMACs": gmacs, "episodes": 10,
+            "paired_vs_base": paired, **extra}
+
+
+def _write(path: Path, dataset: str, rows: list[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"config": {"dataset": dataset}, "results": rows}))
+
+
+def test_rows_averages_and_missing_reports(tmp_path):
+    res = tmp_path / "results"
+    _write(res / "eval_paper_methods.json", "r2r", [_row("base", 50.0, 80.0), _row("kext", 49.0, 40.0),
+                                                    _row("all[lsh_cache=honest]", 48.0, 32.0),
+                                                    _row("all[lsh_cache=paper]", 45.0, 16.0)])
+    # a tasks/ report wins over the fallback; cvdn carries GP and its paired interval
+    _write(res / "tasks" / "cvdn_reference.json", "cvdn",
+           [_row("base", 40.0, 100.0, GP=2.0), _row("kext", 40.0, 25.0, GP=1.5,
+                                                     paired_vs_base={"SR": {"diff": 0.0, "ci_low": -1, "ci_high": 1},
+                                                                     "GP": {"diff": -0.5, "ci_low": -0.9, "ci_high": -0.1}}),
+            _row("all", 30.0, 20.0, GP=1.0)])
+    summary = six.collect(res)
+    by = {(r["task"], r["method"]): r for r in summary["rows"]}
+    assert by[("r2r", "all")]["label"] == "all[lsh_cache=honest]" and by[("r2r", "all")]["reduction"] == 2.5
+    assert by[("r2r", "all_paper_cache")]["reduction"] == 5.0
+    assert by[("cvdn", "kext")]["reduction"] == 4.0 and by[("cvdn", "kext")]["paired_GP"]["diff"] == -0.5
+    assert by[("cvdn", "all")]["relative_sr_drop"] == pytest.approx(0.25)
+    avg = summary["averages"]["reference/all"]
+    assert avg["tasks"] == ["r2r", "cvdn"] and avg["reduction"] == pytest.approx((2.5 + 5.0) / 2)
+    assert avg["relative_sr_drop"] == pytest.approx((0.04 + 0.25) / 2) and avg["beats_paper_on_both"] is False
+    assert "reference/all_paper_cache" in summary["averages"]  # only r2r has it
+    assert "r2r_back_reference" in summary["missing"] and "cvdn_reference" not in summary["missing"]
+    md = six.markdown(summary)
+    assert "GP 1.50 m" in md and "-0.5 m [-0.9, -0.1]" in md and "No report (no row)" in md
+    assert six.main(["--results", str(res), "--out", str(tmp_path / "out" / "six"), "--no-plot"]) == 0
+    assert json.loads((tmp_path / "out" / "six.json").read_text())["paper"] == {"reduction": 2.3, "relative_sr_drop": 0.117}
