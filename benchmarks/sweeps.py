@@ -27,12 +27,12 @@ from avln.evaluation import Evaluator, markdown_table, write_report
 
 #: EvalConfig fields a shared Evaluator is built from; runs that differ only in the others share one
 SHARED = ("world_dir", "split", "dataset", "limit", "checkpoint", "seed", "agent", "source", "agent_options",
-          "source_options", "max_steps")
+          "source_options", "max_steps", "backend", "device")
 
 
 def _same_features(a, b) -> bool:
     """Two configs whose feature banks are interchangeable (a viewpoint's features depend on these only)."""
-    fields = ("world_dir", "checkpoint", "agent", "source", "agent_options", "source_options")
+    fields = ("world_dir", "checkpoint", "agent", "source", "agent_options", "source_options", "backend", "device")
     return all(getattr(a, f) == getattr(b, f) for f in fields)
 
 
