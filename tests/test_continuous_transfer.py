@@ -236,3 +236,35 @@ def test_a_step_without_observation_moves_the_same(tiny_world):
         assert obs is not None and none is None and info["collided"] == info2["collided"]
         assert np.allclose(envs[0].position, envs[1].position) and envs[0].heading == envs[1].heading
         envs[0].env.done = envs[1].env.done = False
+
+
+def test_a_decision_without_subgoals_encodes_nothing_even_with_a_cache():
+    """No subgoal, no view: every method returns zero features without rendering (the cache cannot hash
+    zero views; this once crashed a cached run)."""
+    from avln.continuous.agent import Trajectory, encode_views
+    from avln.continuous.encoding import make_encoder
+    from avln.models.vit import vit_tiny
+
+    vit = vit_tiny(img_size=SIZE[0]).eval()
+    for method in ("sgm", "sgm+lsh"):
+        traj = Trajectory("e", [], 0, 0, False)
+        res = encode_views(None, make_encoder(method, vit), [], SIZE, traj)  # env is never asked to render
+        assert float(res.features.abs().sum()) == 0.0 and traj.views_encoded == traj.macs == 0
+
+
+def test_a_resumed_report_keeps_the_runs_it_has(tiny_world, tmp_path, monkeypatch):
+    from avln.continuous import evaluate as ce
+
+    agent = _transferred(_Scripted(), max_decisions=3)
+    part = tmp_path / "r.partial.json"
+    first = ce.evaluate_continuous(tiny_world, ["oracle"], limit=1, agent=agent, progress=False, partial_out=part)
+    ran = []
+    real = ce._run_method
+    monkeypatch.setattr(ce, "_run_method", lambda who, env, eps, label, *a: ran.append(label) or real(who, env, eps, label, *a))
+    again = ce.evaluate_continuous(tiny_world, ["oracle", "random"], limit=1, agent=agent, progress=False,
+                                   resume=ce.read_report(part))
+    assert ran == ["random"] and again["per_episode"]["oracle"] == first["per_episode"]["oracle"]
+    # other episodes: nothing is kept
+    ran.clear()
+    ce.evaluate_continuous(tiny_world, ["oracle"], limit=2, agent=agent, progress=False, resume=ce.read_report(part))
+    assert ran == ["oracle"]

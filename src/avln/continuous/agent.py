@@ -183,8 +183,14 @@ def encode_views(env: WorldEnv, encoder, sub_views: list[int], view_size: tuple[
     render = views_to_render(encoder_method(encoder), views)
     images = {} if images is None else images
     todo = [v for v in render if v not in images]
-    images.update(zip(todo, env.render_views(todo)))
+    if todo:
+        images.update(zip(todo, env.render_views(todo)))
     shown = {v: images[v] for v in render}
+    if not render:  # no subgoal: nothing is rendered or encoded (the cache cannot hash zero views)
+        from ..encoder import PanoramaResult
+
+        return PanoramaResult(torch.zeros(36, encoder.backbone.embed_dim), np.full(36, int(ViewStatus.MASKED)),
+                              np.zeros(36, np.int64), np.ones(36, np.float32), 0)
     res = encode_panorama(encoder, shown, views, view_size)
     if traj is not None:
         counts = res.counts()

@@ -172,14 +172,16 @@ def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS,
                         others: dict[str, tuple[object, Sequence[str]]] | None = None,
                         discrete_log: str | Path | dict[str, str | Path] | None = None,
                         discrete_label: str = "base", stride: int | None = None,
-                        partial_out: str | Path | None = None) -> dict:
+                        partial_out: str | Path | None = None, resume: dict | None = None) -> dict:
     """Run every method (a cached one once per design of ``lsh_cache``) over the split's episodes with
     ``agent`` (a :class:`ContinuousAgent` or a :class:`avln.continuous.transfer.TransferredAgent`; default the
     shipped continuous agent), then ``others`` ({name: (agent, methods)}, runs labelled ``name:method``) on the
     same episodes. Paired: every run against ``base``, every other agent's run against the main agent's
     same method, and with ``discrete_log`` (a path for the main agent, or {agent name: path}, "" = the main
     agent) every run of that agent against its discrete run's same episodes. ``partial_out``: the report so
-    far is written there after every run (a long run killed midway keeps its finished runs).
+    far is written there after every run (a long run killed midway keeps its finished runs); ``resume``
+    (such a report, :func:`read_report`) gives runs already done, which are kept, not run again, when they
+    ran the same episodes.
     Returns {'methods': {label: metrics}, 'per_episode': {label: [row, ...]}, 'paired': {...}, ...}."""
     for m in list(methods) + [m for _, ms in (others or {}).values() for m in ms]:
         if m not in ALL_METHODS:
@@ -205,9 +207,14 @@ def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS,
     envs: dict[tuple, object] = {}
     try:
         for who, label, method, design in runs:
-            size = tuple(who.config.view_size)
-            env = envs.setdefault(size, open_env(world_dir, size))
-            agg, rows = _run_method(who, env, episodes, label, method, design, lsh_threshold, seed, progress, r152)
+            prev = (resume or {}).get("per_episode", {}).get(label)
+            if prev is not None and [r["episode_id"] for r in prev] == [ep.episode_id for ep in episodes]:
+                agg, rows = resume["methods"][label], prev  # finished before the resumed run stopped
+                agg = {k: v for k, v in agg.items() if k != "paired_vs_base"}
+            else:
+                size = tuple(who.config.view_size)
+                env = envs.setdefault(size, open_env(world_dir, size))
+                agg, rows = _run_method(who, env, episodes, label, method, design, lsh_threshold, seed, progress, r152)
             report["methods"][label] = agg
             report["per_episode"][label] = rows
             if partial_out is not None:
@@ -319,6 +326,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md)")
+    parser.add_argument("--resume-from", default=None,
+                        help="a report (e.g. OUT.partial.json of a killed run with the same settings): its runs on the "
+                             "same episodes are kept, the others run")
 
 
 def discrete_logs(text: str | None) -> dict[str, str]:
@@ -377,7 +387,8 @@ def run(args: argparse.Namespace) -> int:
                                  others=others, discrete_log=discrete_logs(getattr(args, "discrete_log", None)),
                                  discrete_label=getattr(args, "discrete_label", None) or "base",
                                  stride=getattr(args, "stride", None),
-                                 partial_out=(Path(args.out).with_suffix(".partial.json") if getattr(args, "out", None) else None))
+                                 partial_out=(Path(args.out).with_suffix(".partial.json") if getattr(args, "out", None) else None),
+                                 resume=read_report(args.resume_from) if getattr(args, "resume_from", None) else None)
     argv = __import__("sys").argv
     prog = "python -m avln.continuous.evaluate" if argv[0].endswith("evaluate.py") else "avln"
     report["command"] = " ".join([prog] + argv[1:])
@@ -388,6 +399,22 @@ def run(args: argparse.Namespace) -> int:
             stale.unlink()
         print(f"wrote {args.out}")
     return 0
+
+
+def read_report(out_json: str | Path) -> dict:
+    """A report written by :func:`write_report`, with its per-episode rows read back from ``.episodes.jsonl``."""
+    path = Path(out_json)
+    if not path.is_file():
+        raise DataError(f"no continuous report {path} to resume from")
+    report = json.loads(path.read_text())
+    rows: dict[str, list[dict]] = {}
+    ep = path.with_suffix(".episodes.jsonl")
+    for line in (ep.read_text().splitlines() if ep.is_file() else []):
+        if line.strip():
+            r = json.loads(line)
+            rows.setdefault(r.pop("label"), []).append(r)
+    report["per_episode"] = rows
+    return report
 
 
 def write_report(report: dict, out_json: str | Path) -> dict[str, Path]:
