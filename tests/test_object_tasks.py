@@ -347,5 +347,7 @@ def test_eval_reverie_reports_grounding(world, tmp_path):
             assert report["agent"]["grounding"]["head"] == str(tmp_path / "ref_grounding.pt")
         base, kext = report["results"]
         assert {"RGS", "RGSPL", "SR"} <= set(base) and "RGS" in kext["paired_vs_base"]
+        header = out.with_suffix(".md").read_text().splitlines()[0]
+        assert "| RGS | RGSPL |" in header and "RGS - base" in header
         rows = [json.loads(l) for l in out.with_suffix(".episodes.jsonl").read_text().splitlines()]
         assert all(r["metrics"]["RGS"] <= r["metrics"]["SR"] for r in rows)

@@ -591,14 +591,21 @@ def markdown_table(report: dict) -> str:
             ("fidelity_median", "hit fidelity (median)", "{:.2f}"),
             ("share_fidelity_ge_0.9", "hits >= 0.9", "{:.2f}"),
             ("wall_ms_per_step", "ms/step", "{:.1f}"), ("wall_speedup", "wall speedup", "{:.2f}x")]
-    lines = ["| " + " | ".join(c[1] for c in cols) + " | SR - base [95% CI] (McNemar p) | views/step (full/exited/cached/masked) |",
-             "|" + "---|" * (len(cols) + 2)]
+    # grounding tasks (REVERIE, SOON): RGS, RGSPL and the paired RGS drop, after SPL
+    grounding = any("RGS" in r for r in report["results"])
+    if grounding:
+        cols[6:6] = [("RGS", "RGS", "{:.1f}"), ("RGSPL", "RGSPL", "{:.1f}")]
+    extra = " RGS - base [95% CI] (McNemar p) |" if grounding else ""
+    lines = ["| " + " | ".join(c[1] for c in cols) + " | SR - base [95% CI] (McNemar p) |" + extra
+             + " views/step (full/exited/cached/masked) |", "|" + "---|" * (len(cols) + 2 + bool(grounding))]
     for r in report["results"]:
         cells = []
         for key, _, fmt in cols:
             v = (r.get("cache") or {}).get(key) if key in CACHE_COLUMNS else r.get(key)
             cells.append("-" if v is None else fmt.format(v))
         cells.append(paired_cell((r.get("paired_vs_base") or {}).get("SR")))
+        if grounding:
+            cells.append(paired_cell((r.get("paired_vs_base") or {}).get("RGS")))
         vps = r["views_per_step"]
         cells.append("/".join(f"{vps[k]:.1f}" for k in ("full", "exited", "cached", "masked")))
         lines.append("| " + " | ".join(cells) + " |")
