@@ -144,6 +144,14 @@ def test_world_build_writes_deterministic_sidecars_and_tasks(world):
         assert generate(world, kind) == generate(world, kind)
     meta = json.loads((world / "world.json").read_text())
     assert set(meta["counts"]["object_tasks"]) == {"reverie", "soon"}
+    # the commands rewrite the same bytes: sidecars and task files depend on the world (and its seed) only
+    from avln.cli import main
+
+    files = [sidecar, world / "reverie" / "REVERIE_val_unseen.json", world / "soon" / "SOON_train.json"]
+    before = [f.read_bytes() for f in files]
+    assert main(["world", "objects", "--world", str(world)]) == 0
+    assert main(["world", "tasks", "--world", str(world), "--kind", "reverie", "--kind", "soon"]) == 0
+    assert [f.read_bytes() for f in files] == before
 
 
 def test_the_sidecar_agrees_with_the_stores_class_maps(world):
