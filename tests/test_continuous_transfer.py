@@ -264,7 +264,10 @@ def test_a_resumed_report_keeps_the_runs_it_has(tiny_world, tmp_path, monkeypatc
     again = ce.evaluate_continuous(tiny_world, ["oracle", "random"], limit=1, agent=agent, progress=False,
                                    resume=ce.read_report(part))
     assert ran == ["random"] and again["per_episode"]["oracle"] == first["per_episode"]["oracle"]
-    # other episodes: nothing is kept
     ran.clear()
-    ce.evaluate_continuous(tiny_world, ["oracle"], limit=2, agent=agent, progress=False, resume=ce.read_report(part))
-    assert ran == ["oracle"]
+    with pytest.raises(Exception, match="other settings"):  # other episodes or settings: refused
+        ce.evaluate_continuous(tiny_world, ["oracle"], limit=2, agent=agent, progress=False, resume=ce.read_report(part))
+    with pytest.raises(Exception, match="lsh_threshold"):
+        ce.evaluate_continuous(tiny_world, ["oracle"], limit=1, agent=agent, progress=False, lsh_threshold=0.9,
+                               resume=ce.read_report(part))
+    assert ran == []

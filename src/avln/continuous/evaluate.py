@@ -201,6 +201,15 @@ def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS,
     image_sgm = getattr(agent, "image_sgm", None)
     if image_sgm is not None:
         report["image_sgm"] = image_sgm.describe()
+    # what every run's episodes depend on besides its method: a resumed report must agree
+    report["settings"] = {"world": str(world_dir), "split": split, "episode_ids": [ep.episode_id for ep in episodes],
+                          "lsh_threshold": lsh_threshold, "seed": seed, "agent": report["agent"],
+                          "view_size": report["view_size"], "max_decisions": agent.config.max_decisions,
+                          "image_sgm": (report.get("image_sgm") or {}).get("validation", {}).get("val_loss"),
+                          "others": sorted(others or {})}
+    if resume is not None and resume.get("settings", report["settings"]) != report["settings"]:
+        diff = sorted(k for k in report["settings"] if resume["settings"].get(k) != report["settings"][k])
+        raise DataError(f"cannot resume from a report with other settings ({', '.join(diff)})")
     runs = [(agent, label, m, d) for label, m, d in method_runs(methods, designs)]
     for name, (other, ms) in (others or {}).items():
         runs += [(other, f"{name}:{label}", m, d) for label, m, d in method_runs(ms, designs)]
@@ -307,6 +316,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "package.module:factory) or 'ce', the continuous CNN agent")
     parser.add_argument("--checkpoint", default=None, help="the agent's checkpoint (default: the shipped one)")
     parser.add_argument("--sgm", default=None, help="scan-only SGM checkpoint (default: the shipped one)")
+    parser.add_argument("--max-decisions", type=int, default=None,
+                        help="decision limit of a transferred agent (default 25, Sim2Sim's; the discrete R2R limit is 15)")
     parser.add_argument("--image-sgm", default=None,
                         help="image SGM checkpoint: predicts base's subgoals from all 36 views (default: base uses the scan-only SGM)")
     parser.add_argument("--compare-agents", default=None,
@@ -347,7 +358,10 @@ def continuous_agent(name: str, args: argparse.Namespace, checkpoint: str | None
         return load_agent(checkpoint or DEFAULT_AGENT_CHECKPOINT, sgm)
     from .transfer import load_transferred
 
-    return load_transferred(name, checkpoint, sgm, getattr(args, "image_sgm", None), args.world)
+    from .transfer import TransferConfig
+
+    cfg = TransferConfig(max_decisions=getattr(args, "max_decisions", None) or TransferConfig.max_decisions)
+    return load_transferred(name, checkpoint, sgm, getattr(args, "image_sgm", None), args.world, cfg)
 
 
 def lsh_threshold_of(args: argparse.Namespace) -> float:
