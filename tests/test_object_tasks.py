@@ -273,7 +273,7 @@ class StopAt:
             if o.viewpoint == self.goal:
                 out.append(Stop())
             else:
-                out.append(Move(next(i for i, c in enumerate(o.candidates) if c.viewpoint > o.viewpoint)))
+                out.append(Move(next((i for i, c in enumerate(o.candidates) if c.viewpoint > o.viewpoint), 0)))
         return out
 
 
@@ -298,6 +298,14 @@ def test_a_grounded_agent_names_an_object_when_it_stops(tmp_path):
     rec, = run_episodes([goal_item("3")], task_for("reverie"), env, GroundedAgent(StopAt("d"), loaded),
                         FeatureObserver(zeros))
     assert rec.stop_object in ("17", "18")
+    # at the step limit the last decision is a stop that names an object (DUET's REVERIE / SOON protocol) ...
+    rec, = run_episodes([goal_item("4")], task_for("reverie", max_steps=4), env, GroundedAgent(StopAt("e")),
+                        FeatureObserver(zeros))
+    assert rec.trajectory == ["a", "b", "c", "d"] and rec.actions[-1] == "stop:17" and rec.metrics["RGS"] == 1.0
+    # ... unless switched off: then the episode is cut on a move and names nothing
+    rec, = run_episodes([goal_item("5")], task_for("reverie", max_steps=3), env,
+                        GroundedAgent(StopAt("e"), stop_at_limit=False), FeatureObserver(zeros))
+    assert rec.trajectory == ["a", "b", "c", "d"] and rec.stop_object is None and rec.metrics["RGS"] == 0.0
     with pytest.raises(DataError, match="not a grounding head"):
         torch.save({"format": "other"}, tmp_path / "bad.pt")
         load_head(tmp_path / "bad.pt")

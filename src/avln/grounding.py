@@ -111,19 +111,32 @@ class GroundingHead(nn.Module):
 class GroundedAgent:
     """Any agent whose episode states carry ``lang`` / ``lang_pad`` (the reference and DUET-like agents),
     naming an object when it stops. Without a head it names the candidate with the largest box (a
-    baseline that reads no language)."""
+    baseline that reads no language).
 
-    def __init__(self, inner, head: GroundingHead | None = None):
-        self.inner, self.head = inner, head
+    ``stop_at_limit``: the episode's last decision is a stop wherever the agent is, as DUET's REVERIE and
+    SOON agents end at their step limit (they name the object at the last node they observed); otherwise
+    an episode cut by the limit ends on a move and names nothing."""
+
+    def __init__(self, inner, head: GroundingHead | None = None, stop_at_limit: bool = True):
+        self.inner, self.head, self.stop_at_limit = inner, head, stop_at_limit
+        self._limits: dict[int, int] = {}  # id(state) -> the episode's step limit
 
     def start(self, episodes: Sequence[EpisodeStart]) -> list[Any]:
-        return self.inner.start(episodes)
+        states = self.inner.start(episodes)
+        for s, e in zip(states, episodes):
+            self._limits[id(s)] = int(e.max_steps)
+        return states
 
     def act(self, states: Sequence[Any], observations: Sequence[StepObservation]) -> list[Action]:
         actions = list(self.inner.act(states, observations))
         for i, (a, s, o) in enumerate(zip(actions, states, observations)):
-            if isinstance(a, Stop) and a.object_id is None and o.objects:
-                actions[i] = Stop(object_id=o.objects[self.pick(s, o)].object_id)
+            last = self.stop_at_limit and o.step >= self._limits.get(id(s), 1 << 30) - 1
+            if last and not isinstance(a, Stop):
+                a = actions[i] = Stop()
+            if isinstance(a, Stop):
+                self._limits.pop(id(s), None)
+                if a.object_id is None and o.objects:
+                    actions[i] = Stop(object_id=o.objects[self.pick(s, o)].object_id)
         return actions
 
     def pick(self, state, obs: StepObservation) -> int:
