@@ -47,10 +47,12 @@ def offnode_fidelity(world_dir: str | Path, cfg: OffNodeConfig = OffNodeConfig()
     from ..models.vit import preprocess as vit_preprocess
     from ..world.store import PanoramaStore
 
-    if backbone is None:
-        from ..agent.checkpoint import load_reference
+    if backbone is None:  # the reference agent's ViT, through the agent registry (no import of avln.agent)
+        from ..agents import load_agent
+        from ..interfaces import AgentContext
 
-        backbone = load_reference(None).vit.eval()
+        bundle = load_agent("reference", AgentContext(str(world_dir)))
+        backbone, preprocess = bundle.backbone.eval(), preprocess or bundle.preprocess
     prep = preprocess or vit_preprocess
     feats = lambda imgs: torch.nn.functional.normalize(backbone.forward_features(prep(imgs)).float(), dim=1)
     store = PanoramaStore(Path(world_dir))
