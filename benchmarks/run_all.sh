@@ -43,7 +43,12 @@ avln calibrate --world worlds/calib --split train --relative --max-sr-drop 0.05 
 # avln eval --world worlds/default --threads 1 --methods base,kext+thresholds+lsh --k 1 --aggressiveness 0.022 --lsh-threshold 0.8 --json "$OUT/eval_calibrated_val_unseen.json"
 # avln eval --world worlds/default --threads 1 --methods base,kext+thresholds+lsh --k 2 --aggressiveness 0.022 --lsh-threshold 0.8 --json "$OUT/eval_calibrated_heldout_val_unseen.json"
 avln robustness --world worlds/default --out "$OUT/robustness" --limit 20 --lsh-cache honest,paper
-python -m avln.continuous.evaluate --world worlds/default --methods base,sgm,sgm+lsh,random,oracle --lsh-cache honest,paper --per-path 1 --threads 1 --json "$OUT/eval_continuous.json"
+python -m avln.continuous.evaluate --world worlds/default --agent ce --methods base,sgm,sgm+lsh,random,oracle --lsh-cache honest,paper --per-path 1 --threads 1 --json "$OUT/eval_continuous.json"
+# continuous VLN with a real baseline (issue 22, session 13): the image SGM, the discrete agents transferred, off-node ViT cost
+python -m avln.continuous.image_sgm --world worlds/default --train-poses 900 --val-poses 200 --epochs 6 --out "$OUT/continuous/sgm_image.pt" --report "$OUT/continuous/sgm_image_train.json"
+python -m avln.continuous.evaluate --world worlds/default --agent reference --image-sgm src/avln/checkpoints/sgm_image.pt --methods sgm,random,oracle,base,sgm+lsh --lsh-cache honest,paper --per-path 1 --stride 4 --compare-agents ce,duet --compare-methods sgm --discrete-log "$OUT/eval_combinations.episodes.jsonl,duet=$OUT/duet/eval_combinations.episodes.jsonl" --threads 1 --json "$OUT/continuous/transfer.json"
+python -m avln.continuous.evaluate --world worlds/default --agent reference --methods sgm --per-path 1 --stride 4 --max-decisions 15 --discrete-log "$OUT/eval_combinations.episodes.jsonl" --threads 1 --json "$OUT/continuous/transfer_15_decisions.json"
+python -m avln.continuous.offnode --world worlds/default --nodes 30 --json "$OUT/continuous/offnode_vit.json"
 # the DUET-like agent (issue 20; session 11): train (needs worlds/pretrain), then its tables in two processes
 [ -f worlds/pretrain/world.json ] || avln world build --preset pretrain --out worlds/pretrain
 avln train duet --world worlds/default --out runs/duet --threads 1 --procs 1 --seed 1 --feat-dropout 0.4 --env-dropout --agent-world worlds/pretrain --teacher-iters 1000 --mixed-iters 2000 --install
