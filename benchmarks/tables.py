@@ -226,7 +226,8 @@ def _agent_name(data: dict) -> str:
 
 
 def _task_name(data: dict) -> str:
-    names = {"r2r": "R2R", "r2r_back": "R2R-Back", "r2r_last": "R2R-Last"}
+    names = {"r2r": "R2R", "r2r_back": "R2R-Back", "r2r_last": "R2R-Last", "cvdn": "CVDN", "reverie": "REVERIE",
+             "soon": "SOON"}
     ds = data.get("config", {}).get("dataset", "r2r")
     return names.get(ds, ds)
 
