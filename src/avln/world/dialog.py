@@ -32,6 +32,7 @@ from ..graph import DataError, NavGraph, parse_connectivity
 from .house import House, Room, load_house
 from .instructions import _cap, _join, _pick, _start, obj_name, path_facts, room_name
 from .navgraph import NavData, NavViewpoint, connectivity_json
+from .tasks import spread_sample
 
 SPLITS = ("train", "val_seen", "val_unseen")
 
@@ -197,22 +198,6 @@ def ndh_instances(game: Game, game_idx: int) -> list[dict]:
     return out
 
 
-def _sample(cands: list, count: int, rng: np.random.Generator, exclude: set) -> list:
-    """Up to ``count`` distinct (start, room) games, rooms spread (each used once before any twice)."""
-    pool = [c for c in cands if (c[0], c[1]) not in exclude]
-    order = rng.permutation(len(pool))
-    chosen, uses = [], {}
-    for limit in (1, 2, 3, 1000):
-        for i in order:
-            c = pool[int(i)]
-            if len(chosen) >= count:
-                break
-            if c in chosen or uses.get(c[1], 0) >= limit:
-                continue
-            chosen.append(c)
-            uses[c[1]] = uses.get(c[1], 0) + 1
-    return chosen
-
 
 def house_seed(world_seed: int, index: int, salt: int = 0) -> int:
     """A seed per (world seed, house index): the dialog games are reproducible on their own."""
@@ -245,7 +230,7 @@ def generate_games(world_dir: str | Path, cfg: DialogConfig | None = None, salt:
         for split, count in plan:
             if salt and split != "val_seen":  # other games, still none of val_seen's (start, room) pairs
                 rng = np.random.default_rng(house_seed(meta["seed"], i, salt))
-            for start, room, path in _sample(cands, count, rng, used):
+            for start, room, path in spread_sample(cands, count, rng, used):
                 used.add((start, room))
                 out[split].append(play_game(house, nav, start, room, path, cfg, rng))
     return out

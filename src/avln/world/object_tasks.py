@@ -27,6 +27,7 @@ from ..graph import DataError, NavGraph, load_graph
 from .house import House, load_house
 from .instructions import reverie_instruction, soon_description
 from .objects import ObjectIndex
+from .tasks import spread_sample
 
 #: an object is a goal from viewpoints that see it this close (metres, camera to box centre)
 GOAL_RANGE = 3.0
@@ -94,22 +95,6 @@ def candidate_episodes(kind: str, graph: NavGraph, rooms: dict[str, int], tgts: 
     return out
 
 
-def sample(cands: list, count: int, rng: np.random.Generator, exclude: set | None = None) -> list:
-    """Up to ``count`` distinct (start, target) episodes, targets spread (each used once before any twice)."""
-    pool = [c for c in cands if not exclude or (c[0], c[1]) not in exclude]
-    order = rng.permutation(len(pool))
-    chosen, uses = [], {}
-    for limit in (1, 2, 3, 100):
-        for i in order:
-            c = pool[int(i)]
-            if len(chosen) >= count:
-                break
-            if c in chosen or uses.get(c[1], 0) >= limit:
-                continue
-            chosen.append(c)
-            uses[c[1]] = uses.get(c[1], 0) + 1
-    return chosen
-
 
 def house_seed(world_seed: int, index: int, kind: str) -> int:
     """A seed per (world seed, house index, task kind): each kind's tasks are reproducible on their own."""
@@ -148,7 +133,7 @@ def generate(world_dir: str | Path, kind: str, cfg: ObjectTaskConfig | None = No
                 else [("val_unseen", cfg.val_unseen_per_house)])
         used: set = set()
         for split, count in plan:
-            for start, obj, path in sample(cands, count, rng, used):
+            for start, obj, path in spread_sample(cands, count, rng, used):
                 used.add((start, obj))
                 o = objs[obj]
                 heading = round(float(rng.uniform(0, 2 * math.pi)), 3)

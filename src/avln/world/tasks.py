@@ -30,6 +30,25 @@ def candidate_pairs(graph: NavGraph, ids: list[str]) -> list[tuple[int, int]]:
     return out
 
 
+def spread_sample(cands: list, count: int, rng: np.random.Generator, exclude: set | None = None) -> list:
+    """Up to ``count`` distinct candidates ``(start, goal, ...)`` in a random order, goals spread: each goal is
+    used once before any is used twice (then three times, then freely). ``exclude`` holds (start, goal) pairs
+    already taken (by another split). Shared by the dialog and object-goal generators."""
+    pool = [c for c in cands if not exclude or (c[0], c[1]) not in exclude]
+    order = rng.permutation(len(pool))
+    chosen, uses = [], {}
+    for limit in (1, 2, 3, 1000):
+        for i in order:
+            c = pool[int(i)]
+            if len(chosen) >= count:
+                break
+            if c in chosen or uses.get(c[1], 0) >= limit:
+                continue
+            chosen.append(c)
+            uses[c[1]] = uses.get(c[1], 0) + 1
+    return chosen
+
+
 def sample_tasks(house: House, nav: NavData, count: int, rng: np.random.Generator, exclude: set | None = None,
                  ) -> list[dict]:
     """Up to ``count`` tasks with distinct (start, goal) pairs, goals spread over the house."""
