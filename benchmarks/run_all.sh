@@ -79,3 +79,14 @@ python benchmarks/encoder_timing_paths.py --world worlds/default --limit 20 --re
 python benchmarks/frontier.py $OUT/eval_paper_methods.json $OUT/eval_k_sweep.json $OUT/eval_a_sweep.json $OUT/eval_combinations.json $OUT/side_views.json $OUT/tome/eval_nav_only_tome_val_unseen.json --title "reference agent, val_unseen (1092)" --json "$OUT/frontier_reference.json"
 python benchmarks/frontier.py $OUT/duet/eval_paper_methods.json $OUT/duet/eval_k_sweep.json $OUT/duet/eval_a_sweep.json $OUT/duet/eval_combinations.json $OUT/duet/eval_lsh_sweep.json $OUT/duet/eval_calibrated_heldout_val_unseen.json $OUT/tome/eval_duet_nav_only_tome_val_unseen.json --title "DUET-like agent, val_unseen (1092)" --json "$OUT/duet/frontier.json"
 # CPU backends (issue 24): see benchmarks/README.md "CPU backends" for its commands
+# the paper's six benchmarks (issue 21, session 13): object sidecars, generated tasks, task fine-tunes, grounding heads, tables
+avln world objects --world worlds/default
+avln world tasks --world worlds/default --kind reverie --kind soon --kind cvdn
+python benchmarks/objects_check.py --scans house00,house05,house20,house30
+avln train finetune --task r2r_back --world worlds/default --out runs/ft_back --features-from runs/duet --agent-world worlds/pretrain --teacher-iters 100 --mixed-iters 150 --eval-every 125 --eval-items 200 --seed 0 --threads 1
+avln train finetune --task cvdn --world worlds/default --out runs/ft_cvdn --features-from runs/duet --agent-world worlds/pretrain --teacher-iters 100 --mixed-iters 150 --eval-every 125 --eval-items 200 --seed 0 --threads 1
+python benchmarks/sweeps.py --threads 1 \
+  "--world worlds/default --dataset r2r_back --checkpoint reference_r2r_back --methods base,kext,all --lsh-cache honest,paper --json $OUT/tasks/r2r_back_reference.json" \
+  "--world worlds/default --dataset cvdn --checkpoint reference_cvdn --methods base,kext,all --lsh-cache honest,paper --json $OUT/tasks/cvdn_reference.json"
+python benchmarks/tasks_grounding.py --world worlds/default --threads 1
+python benchmarks/six_benchmarks.py
