@@ -165,12 +165,14 @@ def agents(rows: list[dict], base: dict | None, agent: str = "") -> list[str]:
             f"{ref['GMACs'] / r['GMACs']:.2f}x | {_paired(r)} | {_hit(r)} | {_fidelity(r)} |" for r in rows]
 
 
-def continuous(methods: dict[str, dict], base: dict | None) -> list[str]:
+def continuous(methods: dict[str, dict], base: dict | None, agent: str = "ce") -> list[str]:
     """`python -m avln.continuous.evaluate` (its report's ``methods``): navigation, encoder compute as the
-    agent's CNN and as ResNet-152 at 480x640 per encoded view, what the cache served, the paired SR
-    difference to base."""
+    agent's own encoder measures it (the continuous CNN agent's CNN, or the transferred discrete agent's
+    ViT-Tiny/112) and as ResNet-152 at 480x640 per encoded view, what the cache served, the paired SR
+    difference to base. Reports from before session 13 have no ``agent``: the CNN agent."""
+    own = "our CNN" if agent == "ce" else f"{agent}'s ViT"
     out = ["| method | TL (m) | NE (m) | OSR | SR | SPL | views encoded / decision | cache hit | hit fidelity median / p10 | "
-           "GMACs (our CNN) | GMACs as ResNet-152 | SR - base, paired [95% CI] |",
+           f"GMACs ({own}) | GMACs as ResNet-152 | SR - base, paired [95% CI] |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, m in methods.items():
         fid = "-" if m.get("fidelity_median") is None else f"{m['fidelity_median']:.2f} / {m['fidelity_p10']:.2f}"
@@ -209,7 +211,7 @@ def render(results: list[Path], style: str = "sweep", base_file: Path | None = N
         elif style == "agents":
             lines += agents(data["results"], base, agent=_agent_name(data))
         elif style == "continuous":
-            lines += continuous(data["methods"], base)
+            lines += continuous(data["methods"], base, data.get("agent", "ce"))
         else:
             lines += STYLES[style](data["results"], base)
     return "\n".join(lines)
