@@ -367,3 +367,88 @@ def test_eval_reverie_reports_grounding(world, tmp_path):
         assert "| RGS | RGSPL |" in header and "RGS - base" in header
         rows = [json.loads(l) for l in out.with_suffix(".episodes.jsonl").read_text().splitlines()]
         assert all(r["metrics"]["RGS"] <= r["metrics"]["SR"] for r in rows)
+
+
+# ------------------------------------------------------------------ object-goal fine-tunes
+
+
+def test_an_empty_split_writes_its_own_empty_file(world, tmp_path):
+    """Regression: the writer named a split's file from its last row, so an empty split overwrote the
+    previous split's file."""
+    import os
+
+    from avln.world.object_tasks import ObjectTaskConfig, write_tasks
+
+    for name in ("houses", "connectivity", "objects", "world.json"):
+        os.symlink((world / name).resolve(), tmp_path / name)
+    meta = json.loads((world / "world.json").read_text())
+    cfg = ObjectTaskConfig(train_per_house=3, val_seen_per_house=0, val_unseen_per_house=0)
+    counts = write_tasks(tmp_path, "reverie", cfg, houses=(list(meta["splits"]["train"]), []))
+    assert counts["train"] > 0 and counts["val_seen"] == counts["val_unseen"] == 0
+    assert len(load_dataset("reverie", "train", tmp_path)) == counts["train"]
+    assert load_dataset("reverie", "val_seen", tmp_path) == []
+
+
+@pytest.mark.parametrize("kind", ["reverie", "soon"])
+def test_generated_object_items_are_new_episodes_of_train_houses(world, kind):
+    from avln.agent.finetune import generated_object_items
+
+    items = generated_object_items(world, kind, 6, salt=1)
+    assert items == generated_object_items(world, kind, 6, salt=1)  # deterministic
+    assert items != generated_object_items(world, kind, 6, salt=2)
+    meta = json.loads((world / "world.json").read_text())
+    own = {(it.scan, it.path[0], it.obj_id) for s in ("train", "val_seen") for it in load_dataset(kind, s, world)}
+    assert items and all(it.dataset == kind and it.scan in meta["splits"]["train"] for it in items)
+    assert not own & {(it.scan, it.path[0], it.obj_id) for it in items}  # validation stays unseen
+    assert len({it.instr_id for it in items}) == len(items)
+    for it in items:
+        assert it.path[-1] in it.extra["end_panos"]
+    with pytest.raises(ValueError, match="salt 0"):
+        generated_object_items(world, kind, 6, salt=0)
+
+
+def test_a_multi_task_trainer_teaches_each_item_its_own_task(world):
+    from avln.agent.finetune import parse_tasks, training_items
+    from avln.agent.train_config import AgentTrainConfig
+    from avln.agent.trainer import Trainer
+    from avln.graph import DataError
+
+    assert parse_tasks("reverie, soon,reverie") == ("reverie", "soon")
+    with pytest.raises(Exception, match="no fine-tune recipe for r2r"):
+        parse_tasks("reverie,r2r")
+    cfg = AgentTrainConfig(task="reverie,soon,cvdn", aug_paths=0)
+    trainer = Trainer(None, [], world / "connectivity", None, cfg)
+    assert trainer.max_steps == 30 and list(trainer.tasks) == ["reverie", "soon", "cvdn"]
+    items = training_items("reverie,soon", world, AgentTrainConfig(task="reverie,soon", aug_paths=2))
+    assert {it.dataset for it in items} == {"reverie", "soon"}
+    eps = trainer.new_episodes(items[:1] + items[-1:])
+    assert [ep.env.max_steps for ep in eps] == [15, 20]  # each item's own step limit
+    for ep, it in zip(eps, (items[0], items[-1])):  # the teacher walks to a viewpoint that sees the target
+        while not ep.env.done:
+            a = ep.task.teacher_action(ep.obs, ep.env.trajectory)
+            if a < 0:
+                break
+            ep.obs = ep.env.step(a)
+        assert ep.env.trajectory[-1] in it.extra["end_panos"]
+    r2r = load_dataset("r2r", "val_seen", world)[0]
+    with pytest.raises(DataError, match="trains for reverie, soon, cvdn"):
+        trainer.task_of(r2r)
+
+
+def test_finetune_for_two_object_tasks_ships_one_checkpoint(world, tmp_path):
+    from tiny_setup import untrained_checkpoint
+
+    from avln.agent.checkpoint import load_reference
+    from avln.cli import main
+
+    init = untrained_checkpoint(world, tmp_path / "ref.pt")
+    out = tmp_path / "run"
+    assert main(["train", "finetune", "--task", "reverie,soon", "--world", str(world), "--init", str(init),
+                 "--out", str(out), "--teacher-iters", "2", "--mixed-iters", "1", "--aug-paths", "1",
+                 "--agent-batch-size", "4", "--eval-every", "100", "--eval-items", "4"]) == 0
+    tuned = load_reference(out / "reference_reverie_soon.pt")
+    card = json.loads((out / "reference_reverie_soon.json").read_text())
+    assert card["task"] == "reverie,soon" and tuned.agent.cfg.max_history == 30
+    assert set(card["paired_vs_base"]) == {f"{t}/{s}" for t in ("reverie", "soon") for s in ("val_seen", "val_unseen")}
+    for t in ("reverie", "soon"):
+        assert card["paired_vs_base"][f"{t}/val_unseen"]["n"] == len(load_dataset(t, "val_unseen", world))

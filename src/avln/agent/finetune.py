@@ -5,7 +5,8 @@ walks to the goal and stops there (1.6-2.0 SR). This fine-tunes it with the R2R 
 same cached feature banks of the shared ViT, the same test-time-like augmentation, teacher then teacher +
 student forcing, :func:`.trainer.train_loop`) on the task's training items, with the task's teacher and
 step limit (:mod:`avln.tasks`: R2R-Back walks to the midstop, then back; CVDN walks towards the target
-room). Before training the agent is grown for 30-step episodes and, for dialogs, for new words
+room; REVERIE / SOON walk to the nearest viewpoint that sees the target). ``--task`` may list several
+tasks (``reverie,soon``): one multi-task fine-tune, each item taught and cut by its own task. Before training the agent is grown for 30-step episodes and, for dialogs, for new words
 (:mod:`.history`; both leave its outputs unchanged). The result ships agent-only
 (:func:`.checkpoint.save_agent_only`) with the base agent's and the fine-tune's SR on the same validation
 episodes, paired.
@@ -26,8 +27,21 @@ import torch
 from ..graph import DataError
 from .train_config import AgentTrainConfig
 
-#: tasks a fine-tune can target, and the dataset each validates on
-TASKS = ("r2r_back", "cvdn")
+#: tasks a fine-tune can target (each validates on its own dataset)
+TASKS = ("r2r_back", "cvdn", "reverie", "soon")
+#: tasks whose text holds words R2R has not (dialogs, object descriptions): the vocabulary grows for them
+NEW_WORD_TASKS = ("cvdn", "reverie", "soon")
+
+
+def parse_tasks(value: str) -> tuple[str, ...]:
+    """``--task``: one task or a comma list of :data:`TASKS`."""
+    from .trainer import task_names
+
+    names = task_names(value)
+    bad = [n for n in names if n not in TASKS]
+    if bad:
+        raise argparse.ArgumentTypeError(f"no fine-tune recipe for {', '.join(bad)}; choose from {', '.join(TASKS)}")
+    return names
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,7 +49,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     add_world_argument(parser, "embedded world directory")
     d = AgentTrainConfig()
-    parser.add_argument("--task", required=True, choices=TASKS)
+    parser.add_argument("--task", required=True, type=parse_tasks,
+                        help=f"task(s) to fine-tune for: one of {', '.join(TASKS)} or a comma list (one multi-task "
+                             "checkpoint)")
+    parser.add_argument("--name", default=None,
+                        help="checkpoint name (default reference_<task>, tasks joined by '_')")
     parser.add_argument("--init", default=None, help="reference checkpoint to start from (default: the shipped one)")
     parser.add_argument("--out", required=True, help="run directory: feature banks (cached) and the checkpoint")
     parser.add_argument("--features-from", default=None,
@@ -47,7 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agent-lr", type=float, default=3e-4)
     parser.add_argument("--warmup", type=int, default=50)
     parser.add_argument("--aug-paths", type=int, default=d.aug_paths,
-                        help="generated paths (r2r_back) or dialog games (cvdn) per train house")
+                        help="generated paths (r2r_back), dialog games (cvdn) or object-goal episodes (reverie, soon) "
+                             "per train house")
     parser.add_argument("--agent-world", action="append", default=[], metavar="DIR")
     parser.add_argument("--agent-world-aug-paths", type=int, default=d.agent_world_aug_paths)
     parser.add_argument("--feature-layers", default="4,6,8,10")
@@ -60,7 +79,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> AgentTrainConfig:
-    return AgentTrainConfig(task=args.task, teacher_iters=args.teacher_iters, mixed_iters=args.mixed_iters,
+    tasks = args.task if isinstance(args.task, tuple) else parse_tasks(args.task)
+    return AgentTrainConfig(task=",".join(tasks), teacher_iters=args.teacher_iters, mixed_iters=args.mixed_iters,
                             batch_size=args.agent_batch_size, lr=args.agent_lr, warmup=args.warmup,
                             aug_paths=args.aug_paths, agent_worlds=tuple(str(w) for w in args.agent_world),
                             agent_world_aug_paths=args.agent_world_aug_paths, eval_every=args.eval_every,
@@ -75,9 +95,16 @@ def task_items(task: str, world: str | Path, split: str) -> list:
 
 
 def training_items(task: str, world: str | Path, cfg: AgentTrainConfig) -> list:
-    """The task's training items: its train split plus ``cfg.aug_paths`` generated paths / games per train
-    house, and each ``cfg.agent_worlds`` world's houses, scans renamed as the R2R recipe does."""
+    """The task's training items: its train split plus ``cfg.aug_paths`` generated paths / games / episodes
+    per train house, and each ``cfg.agent_worlds`` world's houses, scans renamed as the R2R recipe does (the
+    object tasks need the world's object sidecars, so extra worlds without them add none). A comma list of
+    tasks: every task's items, each keeping its ``dataset``."""
     from ..datasets import to_back
+    from .trainer import task_names
+
+    names = task_names(task)
+    if len(names) > 1:
+        return [it for name in names for it in training_items(name, world, cfg)]
 
     if task == "r2r_back":
         from .augment import extra_world_items
@@ -96,7 +123,63 @@ def training_items(task: str, world: str | Path, cfg: AgentTrainConfig) -> list:
             items += generated_ndh_items(w, cfg.agent_world_aug_paths, salt=1 + cfg.seed, all_houses=True, tag=True,
                                          held_out_world=world)
         return items
+    if task in ("reverie", "soon"):
+        items = task_items(task, world, "train")
+        items += generated_object_items(world, task, cfg.aug_paths, salt=1 + cfg.seed)
+        for w in cfg.agent_worlds:
+            if (Path(w) / "objects").is_dir():
+                items += generated_object_items(w, task, cfg.agent_world_aug_paths, salt=1 + cfg.seed,
+                                                all_houses=True, held_out_world=world)
+        return items
     raise DataError(f"no fine-tune recipe for task {task!r}; choose from {TASKS}")
+
+
+def generated_object_items(world: str | Path, kind: str, per_house: int, salt: int, all_houses: bool = False,
+                           held_out_world: str | Path | None = None) -> list:
+    """Extra REVERIE- / SOON-style training items: ``per_house`` episodes per train house drawn with another
+    seed by the world's own generator and writer (:func:`avln.world.object_tasks.write_tasks`, into a
+    scratch folder that links the world's houses, graphs and object sidecars), read back by the dataset
+    loader. Episodes whose (house, start, target) is one of the world's own train / val_seen episodes are
+    left out, so validation stays unseen. ``all_houses``: an extra world's held-out houses too, scans
+    renamed ``<scan>@<tag>`` as the R2R recipe renames an ``--agent-world``'s."""
+    import json
+    import tempfile
+
+    from ..datasets import load_dataset
+    from ..world.object_tasks import ObjectTaskConfig, write_tasks
+
+    if not salt:
+        raise ValueError("salt 0 would redraw the world's own episodes")
+    root = Path(world)
+    meta = json.loads((root / "world.json").read_text())
+    train, unseen = list(meta["splits"]["train"]), list(meta["splits"]["val_unseen"])
+    houses = (train + unseen, []) if all_houses else (train, [])
+    cfg = ObjectTaskConfig(train_per_house=per_house, val_seen_per_house=0, val_unseen_per_house=0)
+    with tempfile.TemporaryDirectory(prefix=f"avln_{kind}_aug_") as tmp:
+        scratch = Path(tmp)
+        for name in ("houses", "connectivity", "objects"):
+            os.symlink((root / name).resolve(), scratch / name)
+        (scratch / "world.json").write_text(json.dumps(meta))
+        write_tasks(scratch, kind, cfg, seed=int(meta["seed"]) * 1009 + 7 * int(salt), houses=houses)
+        items = load_dataset(kind, "train", scratch)
+    own = set()
+    for split in ("train", "val_seen"):
+        try:
+            own |= {(it.scan, it.path[0], it.obj_id) for it in load_dataset(kind, split, root)}
+        except (DataError, FileNotFoundError):
+            pass
+    from dataclasses import replace
+
+    kept = [it for it in items if (it.scan, it.path[0], it.obj_id) not in own]
+    if held_out_world is None:
+        return [replace(it, instr_id=f"aug{salt}_{it.instr_id}") for it in kept]
+    from .augment import tagged_scan, world_tag
+    from .data import check_no_held_out_houses
+
+    check_no_held_out_houses(held_out_world, world, "--agent-world")
+    t = world_tag(world)
+    return [replace(it, scan=tagged_scan(it.scan, t), instr_id=f"aug{salt}_{tagged_scan(it.scan, t)}_{it.instr_id}")
+            for it in kept]
 
 
 def link_banks(src: str | Path, out: Path) -> list[str]:
@@ -117,8 +200,8 @@ def run(args: argparse.Namespace) -> int:
     from .cli_args import feature_layers
     from .history import extend_history, extend_vocabulary
     from .pipeline import ensure_features, with_agent_worlds
-    from .rollouts import evaluate, rollouts
-    from .trainer import Policy, Trainer, train_loop
+    from .rollouts import evaluate, items_task, rollouts
+    from .trainer import Policy, Trainer, task_names, train_loop
 
     cfg = config_from_args(args)
     torch.set_num_threads(cfg.threads)
@@ -133,23 +216,29 @@ def run(args: argparse.Namespace) -> int:
     conn = Path(args.world) / "connectivity"
     if cfg.agent_worlds:
         bank, conn, _ = with_agent_worlds(base.vit, args.world, out, cfg, bank, layers)
+    tasks = task_names(cfg.task)
     items = training_items(cfg.task, args.world, cfg)
-    val = {s: task_items(cfg.task, args.world, s) for s in ("val_seen", "val_unseen")}
+    # validation sets: per split, and per task and split for a multi-task fine-tune ("reverie/val_seen")
+    val = {(s if len(tasks) == 1 else f"{t}/{s}"): task_items(t, args.world, s)
+           for t in tasks for s in ("val_seen", "val_unseen")}
     agent = extend_history(base.agent, args.max_history)
     added = 0
-    if cfg.task == "cvdn":
+    if any(t in NEW_WORD_TASKS for t in tasks):
         agent, added = extend_vocabulary(agent, (it.instruction for it in items))
     print(f"fine-tuning for {cfg.task}: {len(items)} training items, history {base.agent.cfg.max_history} -> "
           f"{agent.cfg.max_history}, {added} words added; data ready in {time.time() - t0:.0f} s")
-    policy = Policy(build=lambda *_: agent, trainer=Trainer, evaluate=partial(evaluate, task=cfg.task))
+    # a multi-task run's validation sets are one task each: evaluate each as its items' task
+    policy = Policy(build=lambda *_: agent, trainer=Trainer,
+                    evaluate=partial(evaluate, task=cfg.task if len(tasks) == 1 else None))
     tuned, summary = train_loop(items, conn, bank, cfg, val, None, None, policy=policy)
     # paired: the base agent and the fine-tune on the same validation episodes, clean features
     final = {}
     for split, its in val.items():
-        recs = {name: rollouts(a, its, conn, bank, desc=f"{name} {split}", task=cfg.task)
+        task = items_task(its)
+        recs = {name: rollouts(a, its, conn, bank, desc=f"{name} {split}", task=task)
                 for name, a in (("base", base.agent), ("finetuned", tuned))}
         row = {}
-        for metric in ("SR", "SPL", "OSR") + (("GP",) if cfg.task == "cvdn" else ()):
+        for metric in ("SR", "SPL", "OSR") + (("GP",) if task == "cvdn" else ()):
             a = np.array([r.metrics[metric] for r in recs["base"]], float)
             b = np.array([r.metrics[metric] for r in recs["finetuned"]], float)
             scale = 1.0 if metric == "GP" else 100.0
@@ -172,8 +261,9 @@ def run(args: argparse.Namespace) -> int:
         "sr": {s: final[s]["SR"]["finetuned"] / 100 for s in final},
     }
     vit_from = "reference" if args.init is None else str(Path(args.init).resolve())
-    ckpt = save_agent_only(out / f"reference_{cfg.task}.pt", tuned, base.vit, meta, vit_from=vit_from)
-    card = out / f"reference_{cfg.task}.json"
+    name = args.name or "reference_" + "_".join(tasks)
+    ckpt = save_agent_only(out / f"{name}.pt", tuned, base.vit, meta, vit_from=vit_from)
+    card = out / f"{name}.json"
     card.write_text(json.dumps({"file": ckpt.name, "sha256": _sha256(ckpt),
                                 "size_mb": round(ckpt.stat().st_size / 1e6, 2), **meta}, indent=2, default=float) + "\n")
     print(f"wrote {ckpt} ({ckpt.stat().st_size / 1e6:.1f} MB) and {card}")

@@ -22,8 +22,8 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from ..graph import NavGraph, load_graph
-from ..tasks import task_for
+from ..graph import DataError, NavGraph, load_graph
+from ..tasks import Task, task_for
 from ..text import Tokenizer
 from .env import STOP, NavEnv, R2RTask
 from .dialog import item_ids
@@ -52,7 +52,21 @@ class Trainer:
         self.rng = np.random.default_rng(cfg.seed if world == 1 else [cfg.seed, rank])
         self.order_rng = self.rng if world == 1 else np.random.default_rng(cfg.seed)
         self.order: list[int] = []
-        self.task = task_for(cfg.task)  # teacher, step limit and metrics of the task trained for
+        #: the tasks trained for (``cfg.task``, a comma list for a multi-task fine-tune): each item's teacher,
+        #: step limit and metrics are its own task's (:meth:`task_of`)
+        self.tasks: dict[str, Task] = {name: task_for(name) for name in task_names(cfg.task)}
+        self.task = next(iter(self.tasks.values()))
+        self.max_steps = max(t.max_steps for t in self.tasks.values())
+
+    def task_of(self, item) -> Task:
+        """The task ``item`` is trained for: the only one, or under a multi-task config its ``dataset``'s."""
+        if len(self.tasks) == 1:
+            return self.task
+        task = self.tasks.get(getattr(item, "dataset", None))
+        if task is None:
+            raise DataError(f"item {getattr(item, 'instr_id', item)!r} is a {getattr(item, 'dataset', None)!r} item; "
+                            f"this run trains for {', '.join(self.tasks)}")
+        return task
 
     def graph(self, scan: str) -> NavGraph:
         return load_graph(self.connectivity_dir, scan)
@@ -77,8 +91,9 @@ class Trainer:
     def new_episodes(self, items: Sequence) -> list[Episode]:
         eps = []
         for it in items:
-            task = R2RTask(it, self.graph(it.scan), self.task)
-            env = NavEnv(self.connectivity_dir, None, self.task.max_steps)
+            spec = self.task_of(it)
+            task = R2RTask(it, self.graph(it.scan), spec)
+            env = NavEnv(self.connectivity_dir, None, spec.max_steps)
             eps.append(Episode(task, env, task.reset(env)))
         return eps
 
@@ -121,7 +136,7 @@ class Trainer:
         eps = self.new_episodes(items)
         lang, pad = self.encode_language(items)
         losses, count = [], 0
-        for _ in range(self.task.max_steps + 1):
+        for _ in range(self.max_steps + 1):
             active = [i for i, ep in enumerate(eps) if not ep.env.done]
             if not active:
                 break
@@ -155,6 +170,16 @@ class Trainer:
             smooth = smooth.sum() if reduce == "sum" else smooth.mean()
             loss = (1 - self.cfg.label_smoothing) * loss + self.cfg.label_smoothing * smooth
         return loss
+
+
+def task_names(spec: str) -> tuple[str, ...]:
+    """The task names of a ``--task`` value: one name or a comma list (order kept, duplicates dropped)."""
+    names = tuple(dict.fromkeys(n.strip() for n in str(spec).split(",") if n.strip()))
+    if not names:
+        raise DataError(f"no task in {spec!r}")
+    for n in names:
+        task_for(n)  # unknown names raise here, with the choices
+    return names
 
 
 def build_agent(items: Sequence, cfg: AgentTrainConfig, img_dim: int, readout: Readout | None = None) -> NavAgent:

@@ -169,18 +169,18 @@ def write_tasks(world_dir: str | Path, kind: str, cfg: ObjectTaskConfig | None =
     counts, pid = {}, 0
     for split, eps in episodes.items():
         rows = []
+        # named before the rows: an empty split must write its own (empty) file, not the previous split's
+        name = f"REVERIE_{split}.json" if kind == "reverie" else f"SOON_{split}.json"
         for ix, ep in enumerate(eps):
             if kind == "reverie":
                 row = {"distance": ep["distance"], "ix": ix, "scan": ep["scan"], "heading": ep["heading"],
                        "path_id": pid, "objId": ep["objId"], "id": f"{pid}_{ep['objId']}", "path": ep["path"],
                        "instructions": ep["instructions"], "end_panos": ep["end_panos"]}
-                name = f"REVERIE_{split}.json"
             else:
                 row = {"id": f"{pid}_{ep['objId']}", "scan": ep["scan"], "start": ep["path"][0],
                        "heading": ep["heading"], "path": ep["path"], "distance": ep["distance"],
                        "target": {"obj_id": ep["objId"], **ep["target"]}, "end_panos": ep["end_panos"],
                        "instructions": ep["instructions"], "description_parts": ep["description_parts"]}
-                name = f"SOON_{split}.json"
             rows.append(row)
             pid += 1
         atomic_write_text(folder / name, json.dumps(rows, indent=1) + "\n")
