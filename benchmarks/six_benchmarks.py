@@ -36,7 +36,11 @@ FALLBACK = {("r2r", "reference"): "eval_paper_methods.json", ("r2r_last", "refer
 PAPER = {"reduction": 2.3, "relative_sr_drop": 0.117}
 #: methods compared with base: k-extension, all three mechanisms with the honest cache (the default), and
 #: with the paper's raw-RGB cache where the report has it (``--lsh-cache honest,paper``)
-METHODS = ("kext", "all", "all_paper_cache")
+METHODS = ("kext", "all", "all_paper_cache", "calibrated")
+#: the calibrated setting: each agent's R2R held-out calibration (``avln calibrate`` on val_seen, applied
+#: unchanged to every task) in its own report, ``tasks/<task>_<agent>_calibrated.json`` (base + that method)
+CALIBRATED_FALLBACK = {("r2r", "reference"): "eval_calibrated_heldout_val_unseen.json",
+                       ("r2r", "duet"): "duet/eval_calibrated_heldout_val_unseen.json"}
 
 
 def report_path(task: str, agent: str, results: Path = RESULTS) -> Path | None:
@@ -46,6 +50,27 @@ def report_path(task: str, agent: str, results: Path = RESULTS) -> Path | None:
         return first
     fb = FALLBACK.get((task, agent))
     return results / fb if fb and (results / fb).is_file() else None
+
+
+def calibrated_path(task: str, agent: str, results: Path = RESULTS) -> Path | None:
+    """Where the (task, agent) calibrated report is, or None."""
+    first = results / "tasks" / f"{task}_{agent}_calibrated.json"
+    if first.is_file():
+        return first
+    fb = CALIBRATED_FALLBACK.get((task, agent))
+    return results / fb if fb and (results / fb).is_file() else None
+
+
+def calibrated_row(data: dict) -> dict | None:
+    """The calibrated method's row of a calibrated report (its one non-base row), relabelled with its
+    parameters, or None."""
+    rows = [r for r in data["results"] if r["label"] != "base"]
+    if len(rows) != 1:
+        return None
+    p = data.get("config", {}).get("params", {})
+    keys = ("k", "aggressiveness", "lsh_threshold", "lsh_cache")
+    return {**rows[0], "label": rows[0]["label"] + "[" + ",".join(f"{k}={p[k]}" for k in keys if p.get(k) is not None)
+            + "]"}
 
 
 def pick(rows: list[dict], method: str) -> dict | None:
@@ -59,24 +84,34 @@ def pick(rows: list[dict], method: str) -> dict | None:
     return next((r for r in rows if r["label"] == f"{method}[lsh_cache=honest]"), None)
 
 
-def task_rows(task: str, agent: str, data: dict, source: str) -> list[dict]:
-    """base / kext / all of one report, each with its reduction, relative SR drop and paired SR interval."""
+def task_rows(task: str, agent: str, data: dict, source: str, calibrated: tuple[dict, str] | None = None) -> list[dict]:
+    """base / kext / all of one report (and the calibrated row of ``calibrated``, (report, path)), each with
+    its reduction, relative SR drop and paired SR interval against its own report's base."""
     base = pick(data["results"], "base")
     if base is None:
         raise SystemExit(f"{source}: no base row")
     metric = TASK_METRIC.get(task)
     out = []
     for method in ("base",) + METHODS:
-        r = pick(data["results"], method)
+        ref, src, rep = base, source, data  # the row's own report: its base, path and config
+        if method == "calibrated":
+            if calibrated is None:
+                continue
+            rep, src = calibrated
+            r, ref = calibrated_row(rep), pick(rep["results"], "base")
+            if r is None or ref is None:
+                raise SystemExit(f"{src}: a calibrated report holds base and one calibrated method")
+        else:
+            r = pick(data["results"], method)
         if r is None:
             continue
         paired = (r.get("paired_vs_base") or {}).get("SR")
-        drop = (base["SR"] - r["SR"]) / base["SR"] if base["SR"] else math.nan
+        drop = (ref["SR"] - r["SR"]) / ref["SR"] if ref["SR"] else math.nan
         row = {"task": task, "agent": agent, "method": method, "label": r["label"], "episodes": r["episodes"],
                "SR": r["SR"], "OSR": r.get("OSR"), "SPL": r["SPL"], "GMACs": r["GMACs"],
-               "GMACs_vit_b16_equiv": r.get("GMACs_vit_b16_equiv"), "reduction": base["GMACs"] / r["GMACs"],
-               "relative_sr_drop": drop, "paired_SR": paired, "source": source,
-               "dataset": data.get("config", {}).get("dataset"), "checkpoint": data.get("config", {}).get("checkpoint")}
+               "GMACs_vit_b16_equiv": r.get("GMACs_vit_b16_equiv"), "reduction": ref["GMACs"] / r["GMACs"],
+               "relative_sr_drop": drop, "paired_SR": paired, "source": src,
+               "dataset": rep.get("config", {}).get("dataset"), "checkpoint": rep.get("config", {}).get("checkpoint")}
         if metric and metric in r:
             row[metric] = r[metric]
             row[f"paired_{metric}"] = (r.get("paired_vs_base") or {}).get(metric)
@@ -92,7 +127,9 @@ def collect(results: Path = RESULTS) -> dict:
             if path is None:
                 missing.append(f"{task}_{agent}")
                 continue
-            rows += task_rows(task, agent, json.loads(path.read_text()), str(path))
+            cpath = calibrated_path(task, agent, results)
+            cal = (json.loads(cpath.read_text()), str(cpath)) if cpath else None
+            rows += task_rows(task, agent, json.loads(path.read_text()), str(path), cal)
     averages = {}
     for agent in AGENTS:
         for method in METHODS:
@@ -142,7 +179,7 @@ def plot(summary: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    markers = {"kext": "o", "all": "s", "all_paper_cache": "^"}
+    markers = {"kext": "o", "all": "s", "all_paper_cache": "^", "calibrated": "D"}
     colours = {"reference": "tab:blue", "duet": "tab:orange"}
     for r in summary["rows"]:
         if r["method"] == "base":

@@ -14,6 +14,12 @@ viewpoint: the difference is what the mechanisms' features cost grounding with n
 Writes ``benchmarks/results/tasks/grounding_summary.{json,md}``.
 
     python benchmarks/tasks_grounding.py --world worlds/default --threads 1 [--limit N]
+        [--checkpoint reference=reference_reverie_soon --checkpoint duet=duet_tasks]
+
+``--checkpoint AGENT=CKPT`` evaluates a task-trained checkpoint of that agent instead of the packaged
+R2R-trained one (its head lives beside it, ``<stem>_grounding.pt``, trained here if missing). Reports go
+to ``<task>_<agent>.json`` either way (the six-benchmark table's task-trained rows); ``--suffix`` names
+them otherwise (``--suffix _r2r_trained``).
 """
 
 from __future__ import annotations
@@ -92,6 +98,9 @@ def main() -> int:
     p.add_argument("--tasks", default=",".join(TASKS))
     p.add_argument("--agents", default=",".join(AGENTS))
     p.add_argument("--retrain", action="store_true")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="AGENT=CKPT",
+                   help="a task-trained checkpoint for AGENT (repeatable); default: the packaged R2R-trained one")
+    p.add_argument("--suffix", default="", help="appended to each report's name (<task>_<agent><suffix>.json)")
     p.add_argument("--bank", default=None, help="HDF5 feature bank to load first / save at the end (a cache)")
     p.add_argument("--out", default=str(OUT))
     args = p.parse_args()
@@ -105,7 +114,13 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     store = PanoramaStore(args.world)
     agents, tasks = args.agents.split(","), args.tasks.split(",")
-    bundles = {a: load_agent(a, AgentContext(args.world)) for a in agents}
+    checkpoints: dict[str, str | None] = {a: None for a in agents}
+    for spec in args.checkpoint:
+        a, sep, ckpt = spec.partition("=")
+        if not sep or a not in checkpoints:
+            raise SystemExit(f"--checkpoint {spec!r}: expected AGENT=CKPT with AGENT one of {', '.join(agents)}")
+        checkpoints[a] = ckpt
+    bundles = {a: load_agent(a, AgentContext(args.world, checkpoints[a])) for a in agents}
     prints = {a: vit_fingerprint(b.backbone) for a, b in bundles.items()}
     if len(set(prints.values())) != 1:
         raise SystemExit(f"the agents' ViTs differ ({prints}): one bank cannot serve both")
@@ -118,10 +133,11 @@ def main() -> int:
     t0 = time.perf_counter()
     heads = {}
     for a in agents:
-        path = head_path(a, None)
+        path = head_path(a, checkpoints[a])
         if args.retrain or not path.is_file():
-            cfg = GroundingTrainConfig(world=args.world, agent=a,
-                                       extra={"command": "python benchmarks/tasks_grounding.py --retrain"})
+            cfg = GroundingTrainConfig(world=args.world, agent=a, checkpoint=checkpoints[a],
+                                       extra={"command": "python benchmarks/tasks_grounding.py --retrain"
+                                              + "".join(f" --checkpoint {c}" for c in args.checkpoint)})
             _, meta = train_head(cfg, out=path, features=full, bundle=bundles[a])
             print(f"{a} head: {json.dumps(meta['accuracy'])} chance {json.dumps(meta['chance'])} "
                   f"({meta['feature_seconds']} s features, {meta['train_seconds']} s training)", flush=True)
@@ -129,6 +145,7 @@ def main() -> int:
     if args.bank and len(bank):  # the goal viewpoints' features survive a crash of the evaluations
         bank.save(args.bank)
     summary: dict = {"world": args.world, "split": args.split, "limit": args.limit, "methods": args.methods,
+                     "checkpoints": checkpoints,
                      "heads": {a: {k: heads[a][k] for k in ("accuracy", "chance", "train_seconds", "feature_seconds",
                                                              "samples", "params")} for a in agents},
                      "runs": {}}
@@ -136,7 +153,7 @@ def main() -> int:
     for task in tasks:
         for a in agents:
             cfg = EvalConfig(args.world, split=args.split, dataset=task, methods=tuple(args.methods.split(",")),
-                             limit=args.limit, agent=a)
+                             limit=args.limit, agent=a, checkpoint=checkpoints[a])
             ev = Evaluator(cfg)
             ev.bank, ev._panos = bank, panos  # one bank and one panorama cache for every run
             captured: dict = {}  # the records (the report's rows drop the per-step view statuses)
@@ -150,7 +167,7 @@ def main() -> int:
             t1 = time.perf_counter()
             report = ev.run()
             report["wall_seconds"] = round(time.perf_counter() - t1, 1)
-            name = f"{task}_{a}" + (f"_limit{args.limit}" if args.limit else "")
+            name = f"{task}_{a}{args.suffix}" + (f"_limit{args.limit}" if args.limit else "")
             write_report(report, out / f"{name}.json")
             views = {lab: summarise_views(target_view_rows(ev, recs, full)) for lab, recs in captured.items()}
             summary["runs"][name] = {
@@ -160,12 +177,12 @@ def main() -> int:
                 "target_view": views, "wall_seconds": report["wall_seconds"]}
             print(f"{name}: " + ", ".join(f"{r['label']} SR {r['SR']:.1f} RGS {r['RGS']:.1f} GMACs {r['GMACs']:.1f}"
                                           for r in report["results"]), flush=True)
-            (out / "grounding_summary.json").write_text(json.dumps(summary, indent=1, default=str))
+            (out / f"grounding_summary{args.suffix}.json").write_text(json.dumps(summary, indent=1, default=str))
             if args.bank:
                 bank.save(args.bank)
     summary["total_seconds"] = round(time.perf_counter() - t0, 1)
-    (out / "grounding_summary.json").write_text(json.dumps(summary, indent=1, default=str))
-    (out / "grounding_summary.md").write_text(summary_markdown(summary) + "\n")
+    (out / f"grounding_summary{args.suffix}.json").write_text(json.dumps(summary, indent=1, default=str))
+    (out / f"grounding_summary{args.suffix}.md").write_text(summary_markdown(summary) + "\n")
     print(summary_markdown(summary))
     return 0
 
@@ -182,7 +199,7 @@ def summary_markdown(summary: dict) -> str:
              "RGS - base [95% CI] | target view at stop (full/exited/cached/masked) | grounding acc. (method / full "
              "features) |", "|" + "---|" * 14]
     for name, run in summary["runs"].items():
-        task, agent = name.split("_")[0], name.split("_")[1]
+        task, agent = name.split("_")[0], "_".join(name.split("_")[1:])
         for label, r in run["results"].items():
             v = run["target_view"].get(label, {})
             shares = "/".join("-" if v.get(s, {}).get("share") is None else f"{100 * v[s]['share']:.0f}%"

@@ -452,3 +452,13 @@ def test_finetune_for_two_object_tasks_ships_one_checkpoint(world, tmp_path):
     assert set(card["paired_vs_base"]) == {f"{t}/{s}" for t in ("reverie", "soon") for s in ("val_seen", "val_unseen")}
     for t in ("reverie", "soon"):
         assert card["paired_vs_base"][f"{t}/val_unseen"]["n"] == len(load_dataset(t, "val_unseen", world))
+
+
+def test_a_packaged_checkpoints_head_lives_beside_it(tmp_path):
+    from avln.agent.checkpoint import default_checkpoint_path
+    from avln.grounding import head_path
+
+    packaged = default_checkpoint_path().parent
+    assert head_path("reference", None) == packaged / "reference_grounding.pt"
+    assert head_path("reference", "reference_cvdn") == packaged / "reference_cvdn_grounding.pt"  # a bare name
+    assert head_path("duet", str(tmp_path / "run" / "duet.pt")) == tmp_path / "run" / "duet_grounding.pt"

@@ -52,3 +52,26 @@ def test_rows_averages_and_missing_reports(tmp_path):
     assert "GP 1.50 m" in md and "-0.5 m [-0.9, -0.1]" in md and "No report (no row)" in md
     assert six.main(["--results", str(res), "--out", str(tmp_path / "out" / "six"), "--no-plot"]) == 0
     assert json.loads((tmp_path / "out" / "six.json").read_text())["paper"] == {"reduction": 2.3, "relative_sr_drop": 0.117}
+
+
+def test_the_calibrated_row_comes_from_its_own_report_against_its_own_base(tmp_path):
+    res = tmp_path / "results"
+    _write(res / "tasks" / "soon_duet.json", "soon", [_row("base", 50.0, 80.0), _row("kext", 49.0, 40.0)])
+    # the calibrated report's base is its own (same episodes, same agent): reduction and drop against it
+    (res / "tasks" / "soon_duet_calibrated.json").write_text(json.dumps({
+        "config": {"dataset": "soon", "params": {"k": 1, "aggressiveness": 0.015, "lsh_threshold": None}},
+        "results": [_row("base", 40.0, 100.0), _row("kext+thresholds", 38.0, 10.0)]}))
+    _write(res / "duet" / "eval_paper_methods.json", "r2r", [_row("base", 50.0, 80.0), _row("kext", 49.0, 40.0)])
+    summary = six.collect(res)
+    by = {(r["task"], r["method"]): r for r in summary["rows"]}
+    cal = by[("soon", "calibrated")]
+    assert cal["label"] == "kext+thresholds[k=1,aggressiveness=0.015]" and cal["reduction"] == 10.0
+    assert cal["relative_sr_drop"] == pytest.approx(0.05) and cal["source"].endswith("soon_duet_calibrated.json")
+    assert by[("soon", "kext")]["reduction"] == 2.0  # the main report's rows keep their own base
+    assert ("r2r", "calibrated") not in by  # no calibrated report for duet/r2r here: no row, no guess
+    assert summary["averages"]["duet/calibrated"]["tasks"] == ["soon"]
+    bad = res / "tasks" / "soon_duet_calibrated.json"
+    bad.write_text(json.dumps({"config": {}, "results": [_row("base", 40.0, 100.0), _row("a", 1.0, 1.0),
+                                                         _row("b", 1.0, 1.0)]}))
+    with pytest.raises(SystemExit, match="one calibrated method"):
+        six.collect(res)

@@ -150,10 +150,13 @@ class GroundedAgent:
 
 
 def head_path(agent: str, checkpoint: str | None) -> Path:
-    """Where an agent's head lives: beside its checkpoint (``<stem>_grounding.pt``), or beside the packaged
-    checkpoint of a built-in agent."""
+    """Where an agent's head lives: beside its checkpoint (``<stem>_grounding.pt``; a bare packaged name such
+    as ``reference_reverie_soon`` resolves to the packaged file), or beside the packaged checkpoint of a
+    built-in agent."""
     if checkpoint is not None:
-        p = Path(checkpoint)
+        from .agent.checkpoint import resolve_checkpoint
+
+        p = resolve_checkpoint(checkpoint)  # a bare name of a packaged checkpoint: beside that file
         return p.with_name(f"{p.stem}_grounding.pt")
     from importlib import resources
 
