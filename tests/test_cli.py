@@ -134,3 +134,13 @@ def test_demo_evaluates_a_stated_subset_by_default(tmp_path, monkeypatch, capsys
         assert seen[-1].limit == limit and seen[-1].out == str(tmp_path / "o" / "eval.json")
         err = capsys.readouterr().err
         assert (f"the first {limit} val_unseen instructions (a subset" in err) == (limit is not None)
+
+
+def test_eval_task_is_the_dataset_option():
+    from avln.cli import build_parser
+
+    args = build_parser().parse_args(["eval", "--world", "w", "--task", "cvdn"])
+    assert args.dataset == "cvdn"
+    assert build_parser().parse_args(["eval", "--world", "w", "--dataset", "soon"]).dataset == "soon"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["eval", "--world", "w", "--task", "r2r_front"])

@@ -13,7 +13,9 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     add_world_argument(p, "world or data directory: connectivity/ and r2r/ annotations (avln world build; or "
                           "../shared/data with --source mattersim)")
     p.add_argument("--split", default="val_unseen")
-    p.add_argument("--dataset", default="r2r", choices=["r2r", "r2r_back", "r2r_last", "cvdn", "reverie", "soon"])
+    p.add_argument("--dataset", "--task", dest="dataset", default="r2r",
+                   choices=["r2r", "r2r_back", "r2r_last", "cvdn", "reverie", "soon"],
+                   help="the task (its dataset, step limit, success rule and metrics; --task is the same option)")
     add_agent_arguments(p)
     p.add_argument("--max-steps", type=int, default=None, help="step limit (default: the task's, 15 for R2R)")
     p.add_argument("--methods", default="base,mue,kext,kext+lsh,kext+thresholds,all",
