@@ -22,19 +22,50 @@ viewpoints: Goal Progress is measured towards the nearest of them), ``target`` (
 oldest first, each as ``role: message`` (our choice; HAMT/VLN-BERT join the same parts with separator tokens).
 
 Object goals (``avln.world.object_tasks``): the embedded world's REVERIE files add ``end_panos``, every
-viewpoint that sees the target within 3 m (kept in ``extra``: success is stopping at one of them); ``soon``
-(``DIR/soon/SOON_<split>.json``, the embedded world only) has a start, a target object, its ``end_panos``
-and coarse-to-fine descriptions, one item per description.
+viewpoint that sees the target within 3 m (kept in ``extra``: success is stopping at one of them).
+
+SOON reads two layouts, told apart per item by its keys (:func:`soon_layout`), into the same fields: one item
+per (path, description), ``extra["end_panos"]`` the goal viewpoints (success: stopping within 3 m of one),
+``obj_id`` the target, ``extra["description_parts"]`` every description's parts in avln's names
+(:data:`SOON_PART_KEYS`), ``extra["target_object"]``.
+
+* avln's (the embedded world's ``SOON_<split>.json``): ``id``, ``start``, ``path``, ``target`` (``obj_id``,
+  ``category``, ...), ``end_panos``, ``instructions`` (strings), ``description_parts``.
+* the public release's (Zhu et al., CVPR 2021), as its own code base (ZhuFengdaaa/SOON) and DUET
+  (cshizhe/VLN-DUET, ``SOON/annotations/bert_enc/<split>_enc.jsonl``) read it: ``bboxes`` (the target's
+  annotation at each viewpoint it was marked from: ``image_id`` = that viewpoint, ``obj_name``, ``scan``,
+  ``target`` with the angles of its centre and corners, ``mouse_left_top`` / ``mouse_right_bottom`` pixels,
+  DUET's ``pseudo_label``), ``instructions`` (DUET: objects ``full`` / ``attr`` / ``relation`` / ``region``
+  / ``nb_region``; the official files: lists of those five strings, ``full`` last), ``path`` (DUET: one
+  path with its ``path_id`` and ``scan``; the official files: several paths, each an item, numbered
+  ``<split index>-<n>`` per file as the SOON code numbers them, the scan taken from the boxes). The goal
+  viewpoints are the boxes' ``image_id`` viewpoints; the instruction is the full description. avln has no use for
+  the boxes' angles and pixels (they are Matterport3D image coordinates) nor DUET's ``instr_encodings``
+  (BERT ids; avln tokenizes itself): they are kept in ``extra["bboxes"]`` / ``extra["instr_encoding"]``,
+  and top-level keys avln does not read are kept in ``extra`` under their names. Public items have no
+  heading (both code bases start evaluation at :data:`SOON_START_HEADING`) and no distance (None); their
+  target id is the boxes' ``obj_id`` where they carry one (avln's public writer adds it,
+  :func:`avln.world.object_tasks.to_public_soon`), else None, so RGS is 0: the release scores grounding
+  by a direction inside the box, which avln's object-id grounding cannot. DUET's SOON success measures
+  the distance to ``path[-1]`` unless the stop is an annotated viewpoint; avln measures it to the nearest
+  annotated viewpoint, so where ``path[-1]`` is annotated every stop DUET counts avln counts too, and a
+  few more. Test items without ``bboxes`` have no goal (``goal`` None, no ``end_panos``).
+
+:func:`annotation_path` finds a SOON split under ``DIR/soon`` as ``SOON_<split>.json`` (either layout),
+``<split>.json`` (the official file names) or DUET's ``bert_enc/<split>_enc_pseudo_obj_label.jsonl`` /
+``bert_enc/<split>_enc.jsonl`` (JSON lines), the first that exists.
 """
 
 from __future__ import annotations
 
+import functools
+import itertools
 import json
 import os
 import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from .graph import DataError, connectivity_path, load_graph
 
@@ -43,8 +74,17 @@ DATASETS = ("r2r", "r2r_last", "r2r_back", "reverie", "cvdn", "soon")
 #: Splits of the public files; the embedded world writes train / val_seen / val_unseen only.
 R2R_SPLITS = ("train", "val_seen", "val_unseen", "test")
 REVERIE_SPLITS = ("train", "val_seen", "val_unseen", "test")  # train: the embedded world's
-#: SOON-style tasks exist on the embedded world only (``avln world tasks --kind soon``)
+#: the embedded world's SOON-style splits (``avln world tasks --kind soon``)
 SOON_SPLITS = ("train", "val_seen", "val_unseen")
+#: the public SOON release's splits; a split's index prefixes the path ids of its official file's paths
+SOON_PUBLIC_SPLITS = ("train", "val_seen_instrs", "val_unseen_instrs", "val_unseen_house", "test")
+#: start heading of public SOON items, which have none (the SOON and DUET evaluations start every episode here)
+SOON_START_HEADING = 1.52
+#: public SOON description parts -> avln's ``description_parts`` names (object attributes, its relations to
+#: neighbouring objects, the room (region) it is in, where that room lies (the neighbouring regions))
+SOON_PART_KEYS = {"attr": "attributes", "relation": "neighbours", "region": "room", "nb_region": "region"}
+#: the official SOON files give each instruction as these five strings, in this order
+SOON_OFFICIAL_PARTS = ("attr", "relation", "region", "nb_region", "full")
 CVDN_SPLITS = ("train", "val_seen", "val_unseen", "test")
 #: NDH dialog roles, in the order a turn pair comes
 CVDN_ROLES = ("navigator", "oracle")
@@ -98,8 +138,22 @@ def annotation_path(name: str, split: str, data_dir: str | Path) -> Path:
     if name == "cvdn":
         return Path(data_dir) / "cvdn" / f"NDH_{split}.json"
     if name == "soon":
-        return Path(data_dir) / "soon" / f"SOON_{split}.json"
+        candidates = soon_annotation_paths(split, data_dir)
+        return next((p for p in candidates if p.is_file()), candidates[0])
     return Path(data_dir) / "r2r" / f"R2R_{split}.json"
+
+
+def soon_public_path(split: str, data_dir: str | Path) -> Path:
+    """DUET's SOON file of ``split`` under ``DIR/soon`` (JSON lines); avln's public writer writes it."""
+    return Path(data_dir) / "soon" / "bert_enc" / f"{split}_enc.jsonl"
+
+
+def soon_annotation_paths(split: str, data_dir: str | Path) -> tuple[Path, ...]:
+    """Where a SOON split may be, in the order :func:`annotation_path` tries them: avln's file name, the
+    official release's, DUET's (which prefers its pseudo-labelled copy, as DUET does)."""
+    root = Path(data_dir) / "soon"
+    return (root / f"SOON_{split}.json", root / f"{split}.json",
+            root / "bert_enc" / f"{split}_enc_pseudo_obj_label.jsonl", soon_public_path(split, data_dir))
 
 
 def _check_name(name: str) -> None:
@@ -108,8 +162,11 @@ def _check_name(name: str) -> None:
 
 
 def _read_json_list(path: Path) -> list:
+    """The items of a JSON list file, or of a JSON-lines file (``.jsonl``: one item per non-blank line)."""
     if not path.is_file():
         raise DataError(f"annotation file not found: {path}")
+    if path.suffix == ".jsonl":
+        return _read_json_lines(path)
     try:
         data = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -117,6 +174,21 @@ def _read_json_list(path: Path) -> list:
     if not isinstance(data, list):
         raise DataError(f"{path}: expected a JSON list of items, got {type(data).__name__}")
     return data
+
+
+def _read_json_lines(path: Path) -> list:
+    try:
+        lines = path.read_text().splitlines()
+    except UnicodeDecodeError as exc:
+        raise DataError(f"{path}: not valid JSON lines ({exc})") from exc
+    items = []
+    for n, line in enumerate(lines, 1):
+        if line.strip():
+            try:
+                items.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                raise DataError(f"{path}: line {n} is not valid JSON ({exc})") from exc
+    return items
 
 
 def _item_label(i: int, raw: Any) -> str:
@@ -183,7 +255,28 @@ def _parse_reverie(raw: dict, split: str) -> list[NavItem]:
     ]
 
 
-def _parse_soon(raw: dict, split: str) -> list[NavItem]:
+def soon_layout(raw: dict) -> str:
+    """``"public"`` (the release's ``bboxes``, or structured instructions on a test item without them) or
+    ``"avln"`` (``target`` / ``end_panos`` / ``start``): which layout a SOON item is in."""
+    if "bboxes" in raw:
+        return "public"
+    if any(key in raw for key in ("target", "end_panos", "start")):
+        return "avln"
+    instructions = raw.get("instructions")
+    if isinstance(instructions, list) and instructions and isinstance(instructions[0], (dict, list)):
+        return "public"
+    raise ValueError("neither avln's SOON layout ('target', 'end_panos') nor the public one ('bboxes')")
+
+
+def _parse_soon(raw: dict, split: str, numbering: Iterator[int] | None = None) -> list[NavItem]:
+    """A SOON item in either layout (see the module docstring). ``numbering`` counts the official files'
+    paths across one file (their path ids); a fresh count when None."""
+    if soon_layout(raw) == "avln":
+        return _parse_soon_avln(raw, split)
+    return _parse_soon_public(raw, split, itertools.count() if numbering is None else numbering)
+
+
+def _parse_soon_avln(raw: dict, split: str) -> list[NavItem]:
     """The embedded world's SOON-style item: a start, a target object (``target.obj_id``), the viewpoints that
     see it within 3 m (``end_panos``: success is stopping within 3 m of one of them) and descriptions."""
     path = _viewpoint_list(raw["path"])
@@ -200,6 +293,91 @@ def _parse_soon(raw: dict, split: str) -> list[NavItem]:
                     heading=float(raw["heading"]), instruction=text, distance=float(raw["distance"]), instr_index=k,
                     dataset="soon", split=split, goal=path[-1], obj_id=int(target["obj_id"]), extra=extra)
             for k, text in enumerate(_instruction_list(raw["instructions"]))]
+
+
+#: top-level keys of a public SOON item that :func:`_parse_soon_public` maps (the others go to ``extra``)
+_SOON_PUBLIC_KEYS = ("scan", "path", "path_id", "heading", "distance", "instructions", "instr_encodings", "bboxes")
+
+
+def _parse_soon_public(raw: dict, split: str, numbering: Iterator[int]) -> list[NavItem]:
+    """A public SOON item (DUET's: one path with its ``path_id``; the official files': several paths,
+    numbered from ``numbering``): one NavItem per (path, description)."""
+    boxes = raw.get("bboxes") or []
+    if not isinstance(boxes, list) or not all(isinstance(b, dict) and isinstance(b.get("image_id"), str)
+                                              for b in boxes):
+        raise ValueError("'bboxes' must be a list of objects, each with an 'image_id' viewpoint")
+    scan = raw["scan"] if "scan" in raw else (boxes[0].get("scan") if boxes else None)
+    if not isinstance(scan, str):
+        raise KeyError("scan (neither the item nor its first box names a scan)")
+    paths = _soon_paths(raw["path"])
+    if "path_id" in raw:
+        path_id = raw["path_id"]
+        if not isinstance(path_id, (int, str)) or isinstance(path_id, bool):
+            raise TypeError(f"path_id must be int or str, got {type(path_id).__name__}")
+        ids: list[int | str] = [path_id] if len(paths) == 1 else [f"{path_id}-{k}" for k in range(len(paths))]
+    else:  # the official files have none: their code numbers the paths "<split index>-<n>" per file
+        prefix = SOON_PUBLIC_SPLITS.index(split) if split in SOON_PUBLIC_SPLITS else split
+        ids = [f"{prefix}-{next(numbering)}" for _ in paths]
+    descriptions = _soon_descriptions(raw["instructions"])
+    encodings = raw.get("instr_encodings")
+    if encodings is not None and (not isinstance(encodings, list) or len(encodings) != len(descriptions)):
+        raise ValueError(f"'instr_encodings' must be a list with one entry per instruction ({len(descriptions)})")
+    end_panos = tuple(dict.fromkeys(b["image_id"] for b in boxes))
+    obj_id = _soon_target_id(boxes)
+    distance = None if raw.get("distance") is None else float(raw["distance"])
+    heading = float(raw.get("heading", SOON_START_HEADING))
+    extra: dict[str, Any] = {k: v for k, v in raw.items() if k not in _SOON_PUBLIC_KEYS}
+    extra["description_parts"] = [{own: d[pub] for pub, own in SOON_PART_KEYS.items() if pub in d}
+                                  for d in descriptions]
+    extra["bboxes"] = list(boxes)
+    if boxes:
+        extra["end_panos"] = end_panos
+    obj_name = boxes[0].get("obj_name") if boxes else None
+    if obj_id is not None or obj_name is not None:
+        extra["target_object"] = {"obj_id": obj_id, **({"category": obj_name} if obj_name is not None else {})}
+    items = []
+    for path, ident in zip(paths, ids):
+        for k, d in enumerate(descriptions):
+            more = {} if encodings is None else {"instr_encoding": encodings[k]}
+            items.append(NavItem(instr_id=f"{ident}_{k}", scan=scan, path_id=ident, path=path, heading=heading,
+                                 instruction=d["full"], distance=distance, instr_index=k, dataset="soon",
+                                 split=split, goal=path[-1] if boxes else None, obj_id=obj_id,
+                                 extra={**extra, **more}))
+    return items
+
+
+def _soon_paths(value: Any) -> list[tuple[str, ...]]:
+    """A public item's ``path``: one viewpoint list (DUET) or a non-empty list of them (the official files)."""
+    if isinstance(value, list) and value and all(isinstance(v, list) for v in value):
+        return [_viewpoint_list(v, "path") for v in value]
+    return [_viewpoint_list(value, "path")]
+
+
+def _soon_descriptions(value: Any) -> list[dict[str, str]]:
+    """A public item's ``instructions`` as dicts with ``full`` (DUET's objects, or the official five strings)."""
+    shape = "a non-empty list of {'full': str, ...} objects or of five-string lists (attr, relation, region, " \
+            "nb_region, full)"
+    if not isinstance(value, list) or not value:
+        raise ValueError(f"'instructions' must be {shape}")
+    out = []
+    for d in value:
+        if isinstance(d, list) and len(d) == len(SOON_OFFICIAL_PARTS):
+            d = dict(zip(SOON_OFFICIAL_PARTS, d))
+        if not isinstance(d, dict) or not isinstance(d.get("full"), str) or \
+                not all(isinstance(d[k], str) for k in SOON_PART_KEYS if k in d):
+            raise ValueError(f"'instructions' must be {shape}")
+        out.append(d)
+    return out
+
+
+def _soon_target_id(boxes: list[dict]) -> int | None:
+    """The target's object id: the one integer ``obj_id`` the boxes carry (None when none carries one)."""
+    ids = {b["obj_id"] for b in boxes if "obj_id" in b}
+    if not ids:
+        return None
+    if len(ids) > 1 or not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
+        raise ValueError(f"the boxes' 'obj_id' must be one integer, got {', '.join(sorted(map(repr, ids)))}")
+    return ids.pop()
 
 
 def dialog_text(target: str, turns: list[dict]) -> str:
@@ -309,10 +487,15 @@ def load_dataset(
     _check_name(name)
     data_dir = Path(data_dir) if data_dir is not None else default_data_dir()
     src = annotation_path(name, split, data_dir)
+    if name == "soon" and not src.is_file():
+        tried = ", ".join(str(p) for p in soon_annotation_paths(split, data_dir))
+        raise DataError(f"annotation file not found for soon split {split!r}: none of {tried}")
     raw_items = _read_json_list(src)
     if name == "r2r_back" and split == "test":
         raise DataError(f"{src}: r2r_back needs ground-truth goals, which split 'test' does not have")
     parse = _PARSERS[name if name in _PARSERS else "r2r"]
+    if name == "soon":  # one count per file: the official files' path ids
+        parse = functools.partial(_parse_soon, numbering=itertools.count())
     derive = _DERIVE.get(name)
     conn_dir = data_dir / "connectivity"
     known_scans: dict[str, bool] = {}
@@ -342,6 +525,7 @@ def load_dataset(
 
 
 def splits_for(name: str) -> tuple[str, ...]:
-    """Public splits of a dataset (the embedded world has train / val_seen / val_unseen of R2R)."""
+    """Public splits of a dataset (the embedded world has train / val_seen / val_unseen of R2R, and of
+    SOON: :data:`SOON_SPLITS`)."""
     _check_name(name)
-    return {"reverie": REVERIE_SPLITS, "cvdn": CVDN_SPLITS, "soon": SOON_SPLITS}.get(name, R2R_SPLITS)
+    return {"reverie": REVERIE_SPLITS, "cvdn": CVDN_SPLITS, "soon": SOON_PUBLIC_SPLITS}.get(name, R2R_SPLITS)
