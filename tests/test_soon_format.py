@@ -1,5 +1,6 @@
 """The public SOON annotation layout (DUET's JSON lines and the official files): hand-built items load to the
-fields the soon task uses, malformed ones are refused naming file and item."""
+fields the soon task uses, malformed ones are refused naming file and item, and the embedded world's SOON
+tasks written in the public layout load to the same items as avln's own files."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import pytest
 
-from avln.datasets import SOON_START_HEADING, load_dataset
+from avln.datasets import SOON_START_HEADING, load_dataset, soon_public_path
 from avln.graph import DataError, NavGraph, Viewpoint
 from avln.interfaces import Stop
 from avln.tasks import task_for
@@ -181,3 +182,48 @@ def test_unreadable_files_and_items_of_neither_layout_are_refused(tmp_path):
                                                        "bboxes": [box("a", scan="zz")]}]})
     with pytest.raises(DataError, match=r"test\.json: item #0: unknown scan 'zz'"):
         load_dataset("soon", "test", root)
+
+
+# ------------------------------------------------------------------ the embedded world's tasks, both layouts
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from tiny_setup import build_tiny_world
+
+    return build_tiny_world(tmp_path_factory.mktemp("soonworld") / "tiny")
+
+
+def test_world_tasks_in_the_public_layout_load_to_the_same_items(world, tmp_path):
+    from avln.cli import main
+
+    own_files = sorted((world / "soon").glob("SOON_*.json"))
+    before = [f.read_bytes() for f in own_files]
+    out = tmp_path / "public"
+    assert main(["world", "tasks", "--world", str(world), "--kind", "soon", "--format", "public",
+                 "--out", str(out)]) == 0
+    assert [f.read_bytes() for f in own_files] == before  # the avln files are not rewritten
+    assert not (out / "soon" / "SOON_train.json").exists()
+    (out / "connectivity").symlink_to(world / "connectivity")
+    for split in ("train", "val_seen", "val_unseen"):
+        lines = soon_public_path(split, out).read_text().splitlines()
+        assert lines and all(set(json.loads(x)) >= {"path_id", "scan", "path", "instructions", "bboxes"} for x in lines)
+        own = load_dataset("soon", split, world, validate=True)
+        public = load_dataset("soon", split, out, validate=True)
+        assert own and public == own  # instr ids, scans, paths, headings, instructions, distances, goals, targets
+        for a, b in zip(own, public):
+            assert b.extra["end_panos"] == a.extra["end_panos"]
+            assert b.extra["description_parts"] == a.extra["description_parts"]
+            assert b.extra["target_object"]["category"] == a.extra["target_object"]["category"]
+    # --out belongs to --format public
+    assert main(["world", "tasks", "--world", str(world), "--kind", "soon", "--out", str(out)]) == 2
+
+
+def test_only_soon_has_a_second_layout(tmp_path):
+    from avln.world.object_tasks import write_tasks
+
+    with pytest.raises(DataError, match="reverie has no second layout"):
+        write_tasks(tmp_path, "reverie", layout="public")
+    with pytest.raises(DataError, match="unknown task file layout"):
+        write_tasks(tmp_path, "soon", layout="duet")
+    assert not list(tmp_path.iterdir())  # refused before anything is generated or written

@@ -45,11 +45,18 @@ TASK_KINDS: dict[str, str] = {"reverie": "avln.world.object_tasks:write_reverie"
 def _tasks(args: argparse.Namespace) -> int:
     import importlib
 
+    from avln.graph import DataError
+
+    if args.out is not None and args.format != "public":
+        raise DataError("--out is for --format public (avln-layout files are written into the world)")
     t0 = time.perf_counter()
     for kind in args.kind:
         module, _, func = TASK_KINDS[kind].partition(":")
-        counts = getattr(importlib.import_module(module), func)(args.world)
-        print(f"{kind}: instructions {counts} in {time.perf_counter() - t0:.1f} s -> {Path(args.world) / kind}")
+        public = kind == "soon" and args.format == "public"  # reverie / cvdn files are in public layouts anyway
+        options = {"layout": "public", "out_dir": args.out} if public else {}
+        counts = getattr(importlib.import_module(module), func)(args.world, **options)
+        where = Path(args.out or args.world) / kind / ("bert_enc" if public else "")
+        print(f"{kind}: instructions {counts} in {time.perf_counter() - t0:.1f} s -> {where}")
     return 0
 
 
@@ -117,6 +124,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--kind", action="append", required=True, choices=sorted(TASK_KINDS),
                    help="reverie (needs `avln world objects` first), soon (likewise), cvdn (dialog games towards a "
                         "room, NDH format); repeatable")
+    t.add_argument("--format", choices=("avln", "public"), default="avln",
+                   help="soon's file layout: avln (soon/SOON_<split>.json, the default) or public (the SOON release's "
+                        "as DUET reads it: soon/bert_enc/<split>_enc.jsonl, without BERT encodings; the avln files "
+                        "are left as they are). reverie and cvdn are always written in their public layouts")
+    t.add_argument("--out", default=None,
+                   help="with --format public: data directory to write under (default: the world); avln reads it "
+                        "as --world once it also has the world's connectivity/")
     t.set_defaults(func=_tasks)
     s = wsub.add_parser("show", help="write one panorama as a 3x12 image")
     s.add_argument("dir")

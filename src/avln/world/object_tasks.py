@@ -10,7 +10,8 @@ start is anywhere more than 3 m (geodesic) from the goal set, the instruction a 
 
 Files: ``<world>/reverie/REVERIE_<split>.json`` in the public REVERIE layout (``id`` = "<path_id>_<objId>",
 ``objId``, ``path``, ``heading``, ``instructions``, ...) plus ``end_panos``; ``<world>/soon/SOON_<split>.json``
-in avln's own layout (read by ``avln.datasets`` as ``soon``).
+in avln's own layout (read by ``avln.datasets`` as ``soon``), or on request the same tasks in the public SOON
+layout as DUET reads it (:func:`to_public_soon`, ``soon/bert_enc/<split>_enc.jsonl``).
 """
 
 from __future__ import annotations
@@ -159,18 +160,13 @@ def generate(world_dir: str | Path, kind: str, cfg: ObjectTaskConfig | None = No
     return out
 
 
-def write_tasks(world_dir: str | Path, kind: str, cfg: ObjectTaskConfig | None = None, seed: int | None = None,
-                houses: tuple[list[str], list[str]] | None = None) -> dict[str, int]:
-    """Generate and write ``kind``'s files (atomically); instructions per split."""
-    root = Path(world_dir)
-    episodes = generate(root, kind, cfg, seed, houses)
-    folder = root / kind
-    folder.mkdir(parents=True, exist_ok=True)
-    counts, pid = {}, 0
+def task_rows(kind: str, episodes: dict[str, list[dict]]) -> dict[str, list[dict]]:
+    """Each split's file rows in avln's layout (REVERIE: the public one plus ``end_panos``); path ids run
+    across the splits in order."""
+    out: dict[str, list[dict]] = {}
+    pid = 0
     for split, eps in episodes.items():
         rows = []
-        # named before the rows: an empty split must write its own (empty) file, not the previous split's
-        name = f"REVERIE_{split}.json" if kind == "reverie" else f"SOON_{split}.json"
         for ix, ep in enumerate(eps):
             if kind == "reverie":
                 row = {"distance": ep["distance"], "ix": ix, "scan": ep["scan"], "heading": ep["heading"],
@@ -183,7 +179,61 @@ def write_tasks(world_dir: str | Path, kind: str, cfg: ObjectTaskConfig | None =
                        "instructions": ep["instructions"], "description_parts": ep["description_parts"]}
             rows.append(row)
             pid += 1
-        atomic_write_text(folder / name, json.dumps(rows, indent=1) + "\n")
+        out[split] = rows
+    return out
+
+
+def to_public_soon(rows: list[dict]) -> list[dict]:
+    """avln-layout SOON rows in the public layout as DUET reads it (``avln.datasets`` reads both the same):
+    ``path_id``, ``scan``, ``path``, ``instructions`` as ``full`` + parts, and one box per goal viewpoint
+    (``image_id``, ``scan``, ``obj_name``). avln adds ``obj_id`` to each box (the release identifies its
+    target by boxes only; grounding here is scored by id), and ``heading`` / ``distance`` (DUET reads a
+    ``heading`` where there is one). The boxes have no angles or pixels and there are no BERT
+    ``instr_encodings``: DUET's own loader needs both, avln's does not."""
+    from ..datasets import SOON_PART_KEYS
+
+    out = []
+    for row in rows:
+        target = row["target"]
+        parts = row.get("description_parts") or [{}] * len(row["instructions"])
+        instructions = [{"full": text, **{pub: p[own] for pub, own in SOON_PART_KEYS.items() if own in p}}
+                        for text, p in zip(row["instructions"], parts)]
+        name = {"obj_name": target["category"]} if "category" in target else {}
+        boxes = [{"image_id": vp, "scan": row["scan"], **name, "obj_id": target["obj_id"]} for vp in row["end_panos"]]
+        out.append({"path_id": row["id"], "scan": row["scan"], "path": row["path"], "heading": row["heading"],
+                    "distance": row["distance"], "instructions": instructions, "bboxes": boxes})
+    return out
+
+
+#: how ``write_tasks`` can write the files: avln's layout, or (soon) the public release's as DUET reads it
+LAYOUTS = ("avln", "public")
+
+
+def write_tasks(world_dir: str | Path, kind: str, cfg: ObjectTaskConfig | None = None, seed: int | None = None,
+                houses: tuple[list[str], list[str]] | None = None, layout: str = "avln",
+                out_dir: str | Path | None = None) -> dict[str, int]:
+    """Generate and write ``kind``'s files (atomically) under ``out_dir`` (default: the world); instructions
+    per split. ``layout="public"`` (soon only) writes DUET's ``soon/bert_enc/<split>_enc.jsonl``
+    (:func:`to_public_soon`) instead of ``soon/SOON_<split>.json``, which it leaves as they are."""
+    from ..datasets import soon_public_path
+
+    if layout not in LAYOUTS:
+        raise DataError(f"unknown task file layout {layout!r} (choose from {', '.join(LAYOUTS)})")
+    if layout == "public" and kind != "soon":
+        raise DataError(f"{kind} has no second layout: its files are in the public {kind.upper()} layout already")
+    root = Path(world_dir)
+    out = Path(out_dir) if out_dir is not None else root
+    rows_by_split = task_rows(kind, generate(root, kind, cfg, seed, houses))
+    counts = {}
+    for split, rows in rows_by_split.items():
+        if layout == "public":
+            target = soon_public_path(split, out)
+            text = "".join(json.dumps(item) + "\n" for item in to_public_soon(rows))
+        else:
+            target = out / kind / f"{'REVERIE' if kind == 'reverie' else 'SOON'}_{split}.json"
+            text = json.dumps(rows, indent=1) + "\n"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(target, text)
         counts[split] = sum(len(r["instructions"]) for r in rows)
     return counts
 
@@ -193,6 +243,6 @@ def write_reverie(world_dir: str | Path) -> dict[str, int]:
     return write_tasks(world_dir, "reverie")
 
 
-def write_soon(world_dir: str | Path) -> dict[str, int]:
-    """``avln world tasks --kind soon``."""
-    return write_tasks(world_dir, "soon")
+def write_soon(world_dir: str | Path, layout: str = "avln", out_dir: str | Path | None = None) -> dict[str, int]:
+    """``avln world tasks --kind soon [--format public] [--out DIR]``."""
+    return write_tasks(world_dir, "soon", layout=layout, out_dir=out_dir)
