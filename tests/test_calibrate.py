@@ -37,7 +37,7 @@ from avln.calibrate import (
 from avln.graph import DataError
 from avln.plots import Z95
 from avln.evaluation import EvalConfig, Evaluator, MethodParams
-from tiny_setup import build_tiny_world, untrained_checkpoint
+from tiny_setup import untrained_checkpoint
 
 BASE_SR, BASE_GMACS = 60.0, 100.0
 
@@ -301,26 +301,21 @@ def _fast_cpu():
 
 
 @pytest.fixture(scope="module")
-def world(_fast_cpu, tmp_path_factory):
-    pytest.importorskip("mujoco")
-    return build_tiny_world(tmp_path_factory.mktemp("tiny_world"))
-
-
-@pytest.fixture(scope="module")
-def checkpoint(world, tmp_path_factory):
+def checkpoint(_fast_cpu, tiny_world, tmp_path_factory):
     """An untrained agent that walks and succeeds on some but not all instructions, so SR budgets could bind."""
-    return untrained_checkpoint(world, tmp_path_factory.mktemp("ckpt") / "ref.pt", limit=LIMIT,
+    return untrained_checkpoint(tiny_world, tmp_path_factory.mktemp("ckpt") / "ref.pt", limit=LIMIT,
                                 accept=lambda s: s["panoramas_per_trajectory"] > 2 and 0 < s["SR"] < 100)
 
 
 @pytest.fixture(scope="module")
-def evaluator(world, checkpoint):
-    return Evaluator(EvalConfig(str(world), split="val_seen", limit=LIMIT, checkpoint=str(checkpoint)), progress=False)
+def evaluator(tiny_world, checkpoint):
+    return Evaluator(EvalConfig(str(tiny_world), split="val_seen", limit=LIMIT, checkpoint=str(checkpoint)),
+                     progress=False)
 
 
 @pytest.mark.parametrize("max_drop", [0.0, 0.34])
-def test_calibrate_on_a_world_respects_the_budget(world, checkpoint, evaluator, max_drop):
-    kw = dict(world_dir=str(world), max_sr_drop=max_drop, limit=LIMIT, checkpoint=str(checkpoint), **SPACE)
+def test_calibrate_on_a_world_respects_the_budget(tiny_world, checkpoint, evaluator, max_drop):
+    kw = dict(world_dir=str(tiny_world), max_sr_drop=max_drop, limit=LIMIT, checkpoint=str(checkpoint), **SPACE)
     report = calibrate(CalibrationConfig(**kw), progress=False, log=lambda m: None, evaluator=evaluator)
     base_sr, recs = report["base"]["SR"], report["records"]
     for r in recs:  # the verdict is the budget applied to the paired interval that run measured
@@ -340,11 +335,11 @@ def test_calibrate_on_a_world_respects_the_budget(world, checkpoint, evaluator, 
     assert grid["chosen"]["GMACs"] <= ch["GMACs"]  # the full grid can only do as well or better
 
 
-def test_cli_end_to_end_and_reproducible_with_avln_eval(world, checkpoint, tmp_path, capsys):
+def test_cli_end_to_end_and_reproducible_with_avln_eval(tiny_world, checkpoint, tmp_path, capsys):
     from avln.cli import main
 
     out = tmp_path / "cal.json"
-    rc = main(["calibrate", "--world", str(world), "--checkpoint", str(checkpoint), "--limit", str(LIMIT),
+    rc = main(["calibrate", "--world", str(tiny_world), "--checkpoint", str(checkpoint), "--limit", str(LIMIT),
                "--max-sr-drop", "0.05", "--k-values", f"1,4,{BASE_K}", "--a-values", "0,0.022", "--lsh-values", "off,0.9",
                "--json", str(out), "--no-progress"])
     report = json.loads(out.read_text())
@@ -362,13 +357,13 @@ def test_cli_end_to_end_and_reproducible_with_avln_eval(world, checkpoint, tmp_p
     assert (chosen["method"], chosen["SR"], chosen["GMACs"]) == (ch["method"], ch["SR"], ch["GMACs"])
 
 
-def test_cli_searches_tome_r_with_the_real_encoder(world, checkpoint, tmp_path):
+def test_cli_searches_tome_r_with_the_real_encoder(tiny_world, checkpoint, tmp_path):
     """``--tome-values 0,2``: the merging setting is measured online (its features are not the bank's),
     priced by its token schedule, and its eval command carries ``--tome-r``."""
     from avln.cli import main
 
     out = tmp_path / "cal_tome.json"
-    assert main(["calibrate", "--world", str(world), "--checkpoint", str(checkpoint), "--limit", str(LIMIT),
+    assert main(["calibrate", "--world", str(tiny_world), "--checkpoint", str(checkpoint), "--limit", str(LIMIT),
                  "--max-sr-drop", "1.0", "--k-values", "2", "--a-values", "0", "--lsh-values", "off",
                  "--tome-values", "0,2", "--json", str(out), "--no-progress"]) == 0
     report = json.loads(out.read_text())
@@ -378,15 +373,15 @@ def test_cli_searches_tome_r_with_the_real_encoder(world, checkpoint, tmp_path):
     assert report["chosen"]["label"] == merged["label"] and "--tome-r 2" in report["chosen"]["eval_command"]
 
 
-def test_calibrate_any_agent_and_reproduce_with_avln_eval(world, tmp_path, monkeypatch, capsys):
+def test_calibrate_any_agent_and_reproduce_with_avln_eval(_fast_cpu, tiny_world, tmp_path, monkeypatch, capsys):
     """--agent: the README's user agent (its own ViT) is calibrated through the same harness, and the chosen
     setting's command names the agent, so avln eval reproduces its numbers."""
     from avln.cli import main
 
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "examples"))
     out = tmp_path / "cal_user.json"
-    rc = main(["calibrate", "--world", str(world), "--agent", "my_agent:make_agent", "--agent-option", "max_moves=3",
-               "--limit", str(LIMIT), "--max-sr-drop", "0.5", "--k-values", f"1,{BASE_K}", "--a-values", "0",
+    rc = main(["calibrate", "--world", str(tiny_world), "--agent", "my_agent:make_agent", "--agent-option",
+               "max_moves=3", "--limit", str(LIMIT), "--max-sr-drop", "0.5", "--k-values", f"1,{BASE_K}", "--a-values", "0",
                "--lsh-values", "off", "--json", str(out), "--no-progress"])
     report = json.loads(out.read_text())
     assert rc == 0 and report["chosen"] is not None
@@ -403,10 +398,10 @@ def test_calibrate_any_agent_and_reproduce_with_avln_eval(world, tmp_path, monke
     assert (chosen["SR"], chosen["GMACs"]) == (ch["SR"], ch["GMACs"])
 
 
-def test_cli_bad_arguments(world, checkpoint, tmp_path, capsys):
+def test_cli_bad_arguments(tiny_world, checkpoint, tmp_path, capsys):
     from avln.cli import main
 
-    common = ["calibrate", "--world", str(world), "--checkpoint", str(checkpoint)]
+    common = ["calibrate", "--world", str(tiny_world), "--checkpoint", str(checkpoint)]
     for extra, words in ((["--max-sr-drop", "5"], "fraction"), (["--max-sr-drop", "-0.1"], "fraction"),
                          (["--max-sr-drop", "0.05", "--limit", "0"], "limit"),
                          (["--max-sr-drop", "0.05", "--k-values=-1,2"], "k values"),

@@ -19,7 +19,6 @@ from avln.cli import main
 from avln.device import canonical, check_backend, device_info, module_device, parse_device, resolve_device
 from avln.distributed import Group
 from avln.graph import DataError
-from tiny_setup import build_tiny_world, untrained_checkpoint
 
 GPU = torch.cuda.is_available()
 needs_gpu = pytest.mark.skipif(not GPU, reason="needs a CUDA GPU (torch.cuda.is_available() is False)")
@@ -86,18 +85,6 @@ def test_module_device_follows_the_parameters():
 # ------------------------------------------------------------------ the tiny world
 
 
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    pytest.importorskip("mujoco")
-    return build_tiny_world(tmp_path_factory.mktemp("tiny_world"))
-
-
-@pytest.fixture(scope="module")
-def checkpoint(world, tmp_path_factory):
-    return untrained_checkpoint(world, tmp_path_factory.mktemp("ckpt") / "ref.pt", limit=4,
-                                accept=lambda s: s["panoramas_per_trajectory"] > 2)
-
-
 def eval_args(world, checkpoint, out, *extra) -> list[str]:
     return ["eval", "--world", str(world), "--checkpoint", str(checkpoint), "--split", "val_seen", "--limit", "4",
             "--methods", "base,kext+thresholds,kext+lsh", "--k", "2", "--aggressiveness", "0.05", "--online",
@@ -114,33 +101,33 @@ def report_without_timing(out: Path) -> dict:
     return strip({**json.loads(out.read_text()), "episode_rows": rows})
 
 
-def test_cpu_is_the_default_and_gives_the_same_report(world, checkpoint, tmp_path):
+def test_cpu_is_the_default_and_gives_the_same_report(tiny_world, walking_checkpoint, tmp_path):
     default, cpu, auto = tmp_path / "default.json", tmp_path / "cpu.json", tmp_path / "auto.json"
-    assert main(eval_args(world, checkpoint, default)) == 0
-    assert main(eval_args(world, checkpoint, cpu, "--device", "cpu")) == 0
+    assert main(eval_args(tiny_world, walking_checkpoint, default)) == 0
+    assert main(eval_args(tiny_world, walking_checkpoint, cpu, "--device", "cpu")) == 0
     a, b = report_without_timing(default), report_without_timing(cpu)
     assert a == b
     assert a["config"]["device"] == "cpu" and a["device"] == {"device": "cpu"}  # the report says where it ran
     if not GPU:  # auto on a CPU-only machine is cpu: the same report again
-        assert main(eval_args(world, checkpoint, auto, "--device", "auto")) == 0
+        assert main(eval_args(tiny_world, walking_checkpoint, auto, "--device", "auto")) == 0
         assert report_without_timing(auto) == a
 
 
-def test_cpu_export_is_the_default_export(world, checkpoint, tmp_path):
+def test_cpu_export_is_the_default_export(tiny_world, walking_checkpoint, tmp_path):
     files = {}
     for name, extra in (("default", []), ("cpu", ["--device", "cpu"])):
         files[name] = tmp_path / f"{name}.hdf5"
-        assert main(["features", "export", "--world", str(world), "--checkpoint", str(checkpoint), "--method",
-                     "kext+thresholds", "--k", "2", "--aggressiveness", "0.05", "--limit", "5", "--threads", "1",
-                     "--no-progress", "--out", str(files[name]), *extra]) == 0
+        assert main(["features", "export", "--world", str(tiny_world), "--checkpoint", str(walking_checkpoint),
+                     "--method", "kext+thresholds", "--k", "2", "--aggressiveness", "0.05", "--limit", "5",
+                     "--threads", "1", "--no-progress", "--out", str(files[name]), *extra]) == 0
     with h5py.File(files["default"], "r") as a, h5py.File(files["cpu"], "r") as b:
         assert list(a) == list(b) and all(np.array_equal(a[k][...], b[k][...]) for k in a)
         assert a.attrs["device"] == b.attrs["device"] == "cpu"
 
 
 @no_gpu
-def test_every_encoding_command_refuses_cuda_without_a_gpu(world, checkpoint, tmp_path, capsys):
-    common = ["--world", str(world), "--checkpoint", str(checkpoint), "--device", "cuda"]
+def test_every_encoding_command_refuses_cuda_without_a_gpu(tiny_world, walking_checkpoint, tmp_path, capsys):
+    common = ["--world", str(tiny_world), "--checkpoint", str(walking_checkpoint), "--device", "cuda"]
     commands = [
         ["eval", *common, "--split", "val_seen", "--limit", "1", "--methods", "base", "--json", str(tmp_path / "e.json")],
         ["eval", *common, "--split", "val_seen", "--limit", "1", "--methods", "base", "--procs", "2"],
@@ -236,13 +223,13 @@ def _same(a, b) -> bool:
 
 @needs_gpu
 @pytest.mark.parametrize("agent", ["reference", "duet"])
-def test_a_tiny_world_eval_on_cuda_gives_the_cpus_metrics(world, checkpoint, tmp_path, agent):
+def test_a_tiny_world_eval_on_cuda_gives_the_cpus_metrics(tiny_world, walking_checkpoint, tmp_path, agent):
     """The whole harness on the GPU (encoder, online exits, the cache, the agent) walks the CPU's episodes."""
-    ckpt = checkpoint if agent == "reference" else untrained_duet(world, tmp_path / "duet.pt")
+    ckpt = walking_checkpoint if agent == "reference" else untrained_duet(tiny_world, tmp_path / "duet.pt")
     reports = {}
     for device in ("cpu", "cuda"):
         out = tmp_path / f"{device}.json"
-        assert main(eval_args(world, ckpt, out, "--agent", agent, "--device", device)) == 0
+        assert main(eval_args(tiny_world, ckpt, out, "--agent", agent, "--device", device)) == 0
         reports[device] = report_without_timing(out)
     cpu, gpu = reports["cpu"], reports["cuda"]
     assert gpu["device"]["device"].startswith("cuda:") and gpu["config"]["device"] == "cuda"

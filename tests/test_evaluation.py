@@ -25,28 +25,17 @@ from avln.plots import Z95
 from matplotlib.image import imread
 from avln.graph import NavGraph, Viewpoint
 from avln.metrics import dtw, episode_metrics, ndtw
-from tiny_setup import build_tiny_world, untrained_checkpoint
 
 pytest.importorskip("mujoco")
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    return build_tiny_world(tmp_path_factory.mktemp("tiny_world"))
-
-
-@pytest.fixture(scope="module")
-def checkpoint(world, tmp_path_factory):
-    return untrained_checkpoint(world, tmp_path_factory.mktemp("ckpt") / "ref.pt")
 
 
 PARAMS = MethodParams(k=2, aggressiveness=0.02, mue_threshold=0.97, lsh_threshold=0.85)
 
 
 @pytest.fixture(scope="module")
-def evaluator(world, checkpoint):
-    cfg = EvalConfig(str(world), split="val_unseen", methods=("base", "kext", "kext+thresholds", "mue", "all"),
-                     params=PARAMS, limit=4, checkpoint=str(checkpoint))
+def evaluator(tiny_world, tiny_checkpoint):
+    cfg = EvalConfig(str(tiny_world), split="val_unseen", methods=("base", "kext", "kext+thresholds", "mue", "all"),
+                     params=PARAMS, limit=4, checkpoint=str(tiny_checkpoint))
     return Evaluator(cfg, progress=False)
 
 
@@ -102,11 +91,10 @@ def test_vit1_cache_metric_banked_equals_online_and_pays_for_its_probes(evaluato
 
 
 @pytest.fixture(scope="module")
-def walking_evaluator(world, tmp_path_factory):
+def walking_evaluator(tiny_world, walking_checkpoint):
     """An untrained agent that walks rather than stopping at once, so the episode's cache has a history."""
-    path = untrained_checkpoint(world, tmp_path_factory.mktemp("walk") / "ref.pt", limit=4,
-                                accept=lambda s: s["panoramas_per_trajectory"] > 2)
-    return Evaluator(EvalConfig(str(world), split="val_seen", limit=4, checkpoint=str(path)), progress=False)
+    return Evaluator(EvalConfig(str(tiny_world), split="val_seen", limit=4, checkpoint=str(walking_checkpoint)),
+                     progress=False)
 
 
 @pytest.mark.parametrize("name", ["kext+thresholds", "mue", "all", "kext+lsh"])
@@ -209,17 +197,18 @@ def test_summary_sr_standard_error_is_binomial_over_episodes(evaluator):
     assert again["SR_se"] == pytest.approx(100 * math.sqrt(0.25 * 0.75 / 4))
 
 
-def test_eval_cli_end_to_end(world, checkpoint, tmp_path, capsys):
+def test_eval_cli_end_to_end(tiny_world, tiny_checkpoint, tmp_path, capsys):
     from avln.cli import main
 
     out = tmp_path / "r.json"
-    rc = main(["eval", "--world", str(world), "--methods", "base,kext", "--k", "1,3", "--limit", "2",
-               "--checkpoint", str(checkpoint), "--json", str(out)])
+    rc = main(["eval", "--world", str(tiny_world), "--methods", "base,kext", "--k", "1,3", "--limit", "2",
+               "--checkpoint", str(tiny_checkpoint), "--json", str(out)])
     assert rc == 0
     labels = [r["label"] for r in json.loads(out.read_text())["results"]]
     assert labels == ["base", "kext[k=1]", "kext[k=3]"]
-    assert main(["eval", "--world", str(tmp_path / "nope"), "--checkpoint", str(checkpoint)]) == 2
-    assert main(["eval", "--world", str(world), "--methods", "kext+bogus", "--checkpoint", str(checkpoint)]) == 2
+    assert main(["eval", "--world", str(tmp_path / "nope"), "--checkpoint", str(tiny_checkpoint)]) == 2
+    assert main(["eval", "--world", str(tiny_world), "--methods", "kext+bogus", "--checkpoint",
+                 str(tiny_checkpoint)]) == 2
 
 
 def test_method_names_and_sweeps():

@@ -15,19 +15,9 @@ import pytest
 import avln.episodes as episodes
 from avln.cli import main
 from avln.export_log import FeatureLog, log_path, read
-from tiny_setup import build_tiny_world, sigkill_when_logged, untrained_checkpoint
+from tiny_setup import sigkill_when_logged
 
 pytest.importorskip("mujoco")
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    return build_tiny_world(tmp_path_factory.mktemp("tiny_world"))
-
-
-@pytest.fixture(scope="module")
-def checkpoint(world, tmp_path_factory):
-    return untrained_checkpoint(world, tmp_path_factory.mktemp("ckpt") / "ref.pt")
 
 
 def export_args(world, checkpoint, out, *extra) -> list[str]:
@@ -58,13 +48,13 @@ def assert_same_export(a: Path, b: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def reference(world, checkpoint, tmp_path_factory):
+def reference(tiny_world, tiny_checkpoint, tmp_path_factory):
     """An uninterrupted export, and its whole progress log (kept, as if killed just before the file)."""
     out = tmp_path_factory.mktemp("ref") / "f.hdf5"
     mp = pytest.MonkeyPatch()
     mp.setattr(FeatureLog, "finish", lambda self: None)
     try:
-        assert main(export_args(world, checkpoint, out)) == 0
+        assert main(export_args(tiny_world, tiny_checkpoint, out)) == 0
     finally:
         mp.undo()
     log = log_path(out).read_bytes()
@@ -90,49 +80,49 @@ def counting_encodes(monkeypatch) -> list[int]:
     return seen
 
 
-def test_uninterrupted_export_leaves_no_log(world, checkpoint, tmp_path):
+def test_uninterrupted_export_leaves_no_log(tiny_world, tiny_checkpoint, tmp_path):
     out = tmp_path / "f.hdf5"
-    assert main(export_args(world, checkpoint, out, "--limit", "3")) == 0
+    assert main(export_args(tiny_world, tiny_checkpoint, out, "--limit", "3")) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.hdf5", "f.hdf5.json"]
 
 
-def test_sigkilled_export_resumes_to_the_uninterrupted_file(world, checkpoint, reference, tmp_path, capsys,
+def test_sigkilled_export_resumes_to_the_uninterrupted_file(tiny_world, tiny_checkpoint, reference, tmp_path, capsys,
                                                             monkeypatch):
     ref, _, n = reference
     out = tmp_path / "f.hdf5"
     log = log_path(out)
-    sigkill_when_logged(export_args(world, checkpoint, out), log, 1 + 3, 120)  # header + 3 viewpoints
+    sigkill_when_logged(export_args(tiny_world, tiny_checkpoint, out), log, 1 + 3, 120)  # header + 3 viewpoints
     assert not out.exists()
     kept = read(log)
     assert 3 <= len(kept.rows) < n  # killed part way
     seen = counting_encodes(monkeypatch)
-    assert main(export_args(world, checkpoint, out, "--resume")) == 0
+    assert main(export_args(tiny_world, tiny_checkpoint, out, "--resume")) == 0
     assert f"resuming: {len(kept.rows)} viewpoint(s)" in capsys.readouterr().err
     assert len(seen) == n - len(kept.rows)  # only what the log lacked was encoded
     assert_same_export(ref, out)
     assert not log.exists()
 
 
-def test_a_cut_short_last_line_is_encoded_again(world, checkpoint, reference, tmp_path, capsys, monkeypatch):
+def test_a_cut_short_last_line_is_encoded_again(tiny_world, tiny_checkpoint, reference, tmp_path, capsys, monkeypatch):
     ref, full, n = reference
     lines = full.split(b"\n")
     out = tmp_path / "f.hdf5"
     log_path(out).write_bytes(b"\n".join(lines[:5]) + b"\n" + lines[5][: len(lines[5]) // 2])  # 4 whole + half
     seen = counting_encodes(monkeypatch)
-    assert main(export_args(world, checkpoint, out, "--resume")) == 0
+    assert main(export_args(tiny_world, tiny_checkpoint, out, "--resume")) == 0
     err = capsys.readouterr().err
     assert "resuming: 4 viewpoint(s)" in err and "1 line(s) cut short or unreadable, encoded again" in err
     assert len(seen) == n - 4
     assert_same_export(ref, out)
 
 
-def test_a_damaged_line_before_the_last_is_refused(world, checkpoint, reference, tmp_path, capsys):
+def test_a_damaged_line_before_the_last_is_refused(tiny_world, tiny_checkpoint, reference, tmp_path, capsys):
     _, full, _ = reference
     lines = full.split(b"\n")
     lines[2] = lines[2][:100] + b"#" + lines[2][101:]  # not a cut: a changed byte mid-file
     out = tmp_path / "f.hdf5"
     log_path(out).write_bytes(b"\n".join(lines))
-    assert main(export_args(world, checkpoint, out, "--resume")) == 2
+    assert main(export_args(tiny_world, tiny_checkpoint, out, "--resume")) == 2
     assert "line 3 is unreadable but not the last one" in capsys.readouterr().err
     assert not out.exists()
 
@@ -142,11 +132,12 @@ def test_a_damaged_line_before_the_last_is_refused(world, checkpoint, reference,
     (["--method", "kext"], "attrs.method: 'kext+thresholds' in the log, 'kext' now"),
     (["--limit", "4"], "viewpoints_sha256"),
 ])
-def test_resume_with_other_settings_is_refused(world, checkpoint, reference, tmp_path, capsys, change, expect):
+def test_resume_with_other_settings_is_refused(tiny_world, tiny_checkpoint, reference, tmp_path, capsys, change,
+                                               expect):
     _, full, _ = reference
     out = tmp_path / "f.hdf5"
     log_path(out).write_bytes(full)
-    args = export_args(world, checkpoint, out, "--resume")
+    args = export_args(tiny_world, tiny_checkpoint, out, "--resume")
     flag, value = change
     if flag in args:
         args[args.index(flag) + 1] = value
@@ -159,23 +150,23 @@ def test_resume_with_other_settings_is_refused(world, checkpoint, reference, tmp
     assert not out.exists()
 
 
-def test_without_resume_an_old_log_is_started_afresh(world, checkpoint, reference, tmp_path, monkeypatch):
+def test_without_resume_an_old_log_is_started_afresh(tiny_world, tiny_checkpoint, reference, tmp_path, monkeypatch):
     ref, full, n = reference
     out = tmp_path / "f.hdf5"
     log_path(out).write_bytes(full[: len(full) // 2])
     seen = counting_encodes(monkeypatch)
-    assert main(export_args(world, checkpoint, out)) == 0
+    assert main(export_args(tiny_world, tiny_checkpoint, out)) == 0
     assert len(seen) == n
     assert_same_export(ref, out)
 
 
-def test_two_processes_resume_a_one_process_log(world, checkpoint, reference, tmp_path, monkeypatch):
+def test_two_processes_resume_a_one_process_log(tiny_world, tiny_checkpoint, reference, tmp_path, monkeypatch):
     """Rank 0 reads the log and tells the others what is done; each encodes its block of the rest."""
     ref, full, n = reference
     out = tmp_path / "f.hdf5"
     lines = full.split(b"\n")
     log_path(out).write_bytes(b"\n".join(lines[:4]) + b"\n")  # header + 3 viewpoints
     monkeypatch.setenv("AVLN_EXPORT_CHUNK", "2")
-    assert main(export_args(world, checkpoint, out, "--resume", "--procs", "2")) == 0
+    assert main(export_args(tiny_world, tiny_checkpoint, out, "--resume", "--procs", "2")) == 0
     assert_same_export(ref, out)
     assert not log_path(out).exists()

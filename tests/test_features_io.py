@@ -29,16 +29,13 @@ EXIT_A = 0.05  # rank thresholds that exit views of the untrained tiny ViT, so e
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
+def setup(tiny_world, walking_checkpoint, tmp_path_factory):
     """Tiny world, an untrained agent that walks (so trajectories are worth comparing), the reference
     models, and two exports: plain features (base) and kext+thresholds."""
-    from tiny_setup import build_tiny_world, untrained_checkpoint
-
     from avln.agent.checkpoint import load_reference
 
     root = tmp_path_factory.mktemp("features_io")
-    world = build_tiny_world(root / "w")
-    ckpt = untrained_checkpoint(world, root / "ref.pt", limit=4, accept=lambda s: s["panoramas_per_trajectory"] > 2)
+    world, ckpt = tiny_world, walking_checkpoint
     common = ["--world", str(world), "--checkpoint", str(ckpt), "--no-progress"]
     files = {}
     for name, extra in (("base", ["--method", "base"]),

@@ -286,12 +286,10 @@ def test_protocol_conformance(tmp_path):
     assert isinstance(cost_model(cnn), CostModel) and cost_model(cnn).flop_counter_flops(1) == 2 * cnn.cnn.macs(32, 32)
 
 
-def test_world_store_is_a_labelled_source(tmp_path):
-    pytest.importorskip("mujoco")
+def test_world_store_is_a_labelled_source(tiny_world):
     from avln.world.store import PanoramaStore
-    from tiny_setup import build_tiny_world
 
-    store = PanoramaStore(build_tiny_world(tmp_path / "w"))
+    store = PanoramaStore(tiny_world)
     assert isinstance(store, PanoramaSource) and isinstance(store, LabelledPanoramaSource)
 
 
@@ -337,14 +335,6 @@ def readme_example() -> str:
 
 def test_readme_example_is_examples_my_agent():
     assert readme_example() == (ROOT / "examples" / "my_agent.py").read_text()
-
-
-@pytest.fixture(scope="module")
-def tiny_world(tmp_path_factory):
-    pytest.importorskip("mujoco")
-    from tiny_setup import build_tiny_world
-
-    return build_tiny_world(tmp_path_factory.mktemp("harness_world"))
 
 
 def test_user_agent_with_its_own_backbone_runs_every_method(tiny_world, tmp_path, monkeypatch):

@@ -10,24 +10,12 @@ import pytest
 import avln.evaluation as evaluation
 from avln.cli import main
 from avln.resume import EpisodeLog, partial_path, read_log
-from tiny_setup import build_tiny_world, run_keeping_partial_log, sigkill_when_logged, untrained_checkpoint
+from tiny_setup import run_keeping_partial_log, sigkill_when_logged
 
 pytest.importorskip("mujoco")
 
 #: per-episode fields that are wall time, not results
 TIMING = ("encoder_seconds", "agent_seconds")
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    return build_tiny_world(tmp_path_factory.mktemp("tiny_world"))
-
-
-@pytest.fixture(scope="module")
-def checkpoint(world, tmp_path_factory):
-    """An agent that walks (so each episode's LSH cache has a history to hit)."""
-    return untrained_checkpoint(world, tmp_path_factory.mktemp("ckpt") / "ref.pt", limit=4,
-                                accept=lambda s: s["panoramas_per_trajectory"] > 2)
 
 
 def eval_args(world, checkpoint, out, *extra) -> list[str]:
@@ -41,19 +29,19 @@ def episodes(out: Path) -> list[dict]:
 
 
 @pytest.fixture(scope="module")
-def reference(world, checkpoint, tmp_path_factory):
+def reference(tiny_world, walking_checkpoint, tmp_path_factory):
     """An uninterrupted run: its report and episodes."""
     out = tmp_path_factory.mktemp("ref") / "eval.json"
-    assert main(eval_args(world, checkpoint, out)) == 0
+    assert main(eval_args(tiny_world, walking_checkpoint, out)) == 0
     assert not partial_path(out).exists()  # the report is written: the partial log is gone
     return json.loads(out.read_text()), episodes(out)
 
 
 @pytest.fixture(scope="module")
-def full_log(world, checkpoint, tmp_path_factory):
+def full_log(tiny_world, walking_checkpoint, tmp_path_factory):
     """The partial log of a whole run, kept (as if the run were killed just before writing its report)."""
     out = tmp_path_factory.mktemp("kept") / "eval.json"
-    run_keeping_partial_log(eval_args(world, checkpoint, out))
+    run_keeping_partial_log(eval_args(tiny_world, walking_checkpoint, out))
     return partial_path(out).read_bytes()
 
 
@@ -70,17 +58,17 @@ def counting_run_episodes(monkeypatch) -> list[int]:
     return ran
 
 
-def test_sigkilled_run_resumes_to_the_uninterrupted_report(world, checkpoint, reference, tmp_path, capsys,
-                                                           monkeypatch):
+def test_sigkilled_run_resumes_to_the_uninterrupted_report(tiny_world, walking_checkpoint, reference, tmp_path,
+                                                           capsys, monkeypatch):
     out = tmp_path / "eval.json"
     log = partial_path(out)
-    sigkill_when_logged(eval_args(world, checkpoint, out), log, 1 + 5, 120)  # header + 5 episodes
+    sigkill_when_logged(eval_args(tiny_world, walking_checkpoint, out), log, 1 + 5, 120)  # header + 5 episodes
     assert not out.exists()
     kept = read_log(log)
     assert 5 <= len(kept.rows) < 12  # 2 methods x 6 episodes: killed half-way
     ran = counting_run_episodes(monkeypatch)
     capsys.readouterr()
-    assert main(eval_args(world, checkpoint, out, "--resume")) == 0
+    assert main(eval_args(tiny_world, walking_checkpoint, out, "--resume")) == 0
     assert f"resuming: {len(kept.rows)} episode records" in capsys.readouterr().err
     assert sum(ran) == 12 - len(kept.rows)  # only what the log lacked was run
     report, rows = reference
@@ -90,8 +78,8 @@ def test_sigkilled_run_resumes_to_the_uninterrupted_report(world, checkpoint, re
 
 
 @pytest.mark.parametrize("damage", ["cut", "garbage"])
-def test_a_cut_short_or_unreadable_last_line_is_run_again(world, checkpoint, reference, full_log, tmp_path,
-                                                          capsys, monkeypatch, damage):
+def test_a_cut_short_or_unreadable_last_line_is_run_again(tiny_world, walking_checkpoint, reference, full_log,
+                                                          tmp_path, capsys, monkeypatch, damage):
     out = tmp_path / "eval.json"
     lines = full_log.split(b"\n")[:-1]
     assert len(lines) == 1 + 12
@@ -100,7 +88,7 @@ def test_a_cut_short_or_unreadable_last_line_is_run_again(world, checkpoint, ref
     partial_path(out).write_bytes(b"\n".join(kept) + b"\n" + last)
     ran = counting_run_episodes(monkeypatch)
     capsys.readouterr()
-    assert main(eval_args(world, checkpoint, out, "--resume")) == 0
+    assert main(eval_args(tiny_world, walking_checkpoint, out, "--resume")) == 0
     err = capsys.readouterr().err
     assert "resuming: 7 episode records" in err and "1 line(s) cut short or unreadable, run again" in err
     assert sum(ran) == 12 - 7
@@ -108,12 +96,12 @@ def test_a_cut_short_or_unreadable_last_line_is_run_again(world, checkpoint, ref
     assert json.loads(out.read_text()) == report and episodes(out) == rows
 
 
-def test_a_damaged_line_before_the_last_is_refused(world, checkpoint, full_log, tmp_path, capsys):
+def test_a_damaged_line_before_the_last_is_refused(tiny_world, walking_checkpoint, full_log, tmp_path, capsys):
     out = tmp_path / "eval.json"
     lines = full_log.split(b"\n")[:-1]
     lines[4] = lines[4][:20]
     partial_path(out).write_bytes(b"\n".join(lines) + b"\n")
-    assert main(eval_args(world, checkpoint, out, "--resume")) == 2
+    assert main(eval_args(tiny_world, walking_checkpoint, out, "--resume")) == 2
     assert "line 5 is unreadable but not the last one" in capsys.readouterr().err
 
 
@@ -125,10 +113,11 @@ def test_a_damaged_line_before_the_last_is_refused(world, checkpoint, full_log, 
     (["--limit", "5"], "config.limit: 6 in the log, 5 now"),
     (["--corruption", "motion_blur"], "image_transform.corruption: None in the log, 'motion_blur' now"),
 ])
-def test_resume_with_other_settings_is_refused(world, checkpoint, full_log, tmp_path, capsys, change, expect):
+def test_resume_with_other_settings_is_refused(tiny_world, walking_checkpoint, full_log, tmp_path, capsys, change,
+                                               expect):
     out = tmp_path / "eval.json"
     partial_path(out).write_bytes(full_log)
-    args = eval_args(world, checkpoint, out, "--resume")
+    args = eval_args(tiny_world, walking_checkpoint, out, "--resume")
     for flag, value in zip(change[::2], change[1::2]):  # replace the flag's value, or add the flag
         if flag in args:
             args[args.index(flag) + 1] = value
@@ -141,24 +130,23 @@ def test_resume_with_other_settings_is_refused(world, checkpoint, full_log, tmp_
     assert partial_path(out).read_bytes() == full_log  # refused before touching it
 
 
-def test_another_checkpoint_is_refused_and_resume_needs_a_report_path(world, checkpoint, full_log, tmp_path,
-                                                                     capsys):
+def test_another_checkpoint_is_refused_and_resume_needs_a_report_path(tiny_world, walking_checkpoint, tiny_checkpoint,
+                                                                      full_log, tmp_path, capsys):
     out = tmp_path / "eval.json"
     partial_path(out).write_bytes(full_log)
-    other = untrained_checkpoint(world, tmp_path / "other.pt")  # another agent (seed 0), another file
-    assert main(eval_args(world, other, out, "--resume")) == 2
+    assert main(eval_args(tiny_world, tiny_checkpoint, out, "--resume")) == 2  # another agent (seed 0), another file
     assert "checkpoint_sha256" in capsys.readouterr().err
-    args = eval_args(world, checkpoint, out, "--resume")
+    args = eval_args(tiny_world, walking_checkpoint, out, "--resume")
     i = args.index("--json")
     assert main(args[:i] + args[i + 2:]) == 2
     assert "--resume continues the partial log of a report" in capsys.readouterr().err
 
 
-def test_without_resume_a_stale_log_is_replaced(world, checkpoint, tmp_path):
+def test_without_resume_a_stale_log_is_replaced(tiny_world, walking_checkpoint, tmp_path):
     out = tmp_path / "eval.json"
     partial_path(out).write_text("not a log\n")
     (tmp_path / "eval.partial.rank1.jsonl").write_text("left by a 2-process run\n")
-    args = eval_args(world, checkpoint, out)
+    args = eval_args(tiny_world, walking_checkpoint, out)
     args[args.index("--limit") + 1] = "2"
     assert main(args) == 0
     assert json.loads(out.read_text())["results"][0]["episodes"] == 2
@@ -185,11 +173,11 @@ def test_reports_are_written_atomically(reference, tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in paths.values())
 
 
-def test_a_cut_calibration_resumes_to_the_same_decision(world, checkpoint, tmp_path, capsys, monkeypatch):
+def test_a_cut_calibration_resumes_to_the_same_decision(tiny_world, walking_checkpoint, tmp_path, capsys, monkeypatch):
     """avln calibrate logs its runs' episodes too; resumed from a cut log it asks for the same runs (the
     search is deterministic), reads the logged episodes and reaches the same report."""
     def calibrate(out, *extra):
-        return main(["calibrate", "--world", str(world), "--checkpoint", str(checkpoint), "--limit", "4",
+        return main(["calibrate", "--world", str(tiny_world), "--checkpoint", str(walking_checkpoint), "--limit", "4",
                      "--max-sr-drop", "0.05", "--k-values", "1,2", "--a-values", "0", "--lsh-values", "off,0.9",
                      "--no-progress", "--json", str(out), *extra])
 

@@ -12,7 +12,7 @@ import pytest
 import avln.evaluation as evaluation
 from avln.cli import main
 from avln.resume import partial_path, read_log
-from tiny_setup import build_tiny_world, run_keeping_partial_log, sigkill_when_logged, untrained_checkpoint
+from tiny_setup import run_keeping_partial_log, sigkill_when_logged
 
 pytest.importorskip("mujoco")
 
@@ -23,15 +23,9 @@ RUNS, LIMIT = 16, 2
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    return build_tiny_world(tmp_path_factory.mktemp("tiny_world"))
-
-
-@pytest.fixture(scope="module")
-def checkpoint(world, tmp_path_factory):
-    """An agent that walks (so each episode's LSH cache has a history to hit)."""
-    return untrained_checkpoint(world, tmp_path_factory.mktemp("ckpt") / "ref.pt", limit=LIMIT,
-                                accept=lambda s: s["panoramas_per_trajectory"] > 2)
+def checkpoint(walking_checkpoints):
+    """An agent that walks on the study's episodes (so each episode's LSH cache has a history to hit)."""
+    return walking_checkpoints(LIMIT)
 
 
 def study_args(world, checkpoint, out, *extra) -> list[str]:
@@ -56,11 +50,11 @@ def log_of(out: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def one_process(world, checkpoint, tmp_path_factory):
+def one_process(tiny_world, checkpoint, tmp_path_factory):
     """The one-process study: its report (less wall times), its markdown and its whole episode log (kept,
     as if the study were killed just before writing its report)."""
     out = tmp_path_factory.mktemp("one") / "rob"
-    run_keeping_partial_log(study_args(world, checkpoint, out))
+    run_keeping_partial_log(study_args(tiny_world, checkpoint, out))
     report = results(out)
     assert len(report["results"]) == RUNS
     low = next(r for r in report["results"] if r["condition"] == "low_lighting-s3" and r["method"] == "all")
@@ -70,21 +64,21 @@ def one_process(world, checkpoint, tmp_path_factory):
     return report, (out / "robustness.md").read_text(), log
 
 
-def test_two_processes_give_the_one_process_study(world, checkpoint, one_process, tmp_path):
+def test_two_processes_give_the_one_process_study(tiny_world, checkpoint, one_process, tmp_path):
     out = tmp_path / "rob"
-    assert main(study_args(world, checkpoint, out, "--procs", "2")) == 0
+    assert main(study_args(tiny_world, checkpoint, out, "--procs", "2")) == 0
     report, md, _ = one_process
     assert results(out) == report  # SR, GMACs, cache statistics, pixel shifts, relative metrics
     assert (out / "robustness.md").read_text() == md
     assert not list(out.glob("*.partial*")) and not list(out.glob(".*tmp*"))
 
 
-def test_sigkilled_study_resumes_to_the_uninterrupted_report(world, checkpoint, one_process, tmp_path, capsys,
+def test_sigkilled_study_resumes_to_the_uninterrupted_report(tiny_world, checkpoint, one_process, tmp_path, capsys,
                                                              monkeypatch):
     out = tmp_path / "rob"
     log = log_of(out)
     # past the clean runs into the corrupted ones, so both kinds come from the log
-    sigkill_when_logged(study_args(world, checkpoint, out), log, 1 + 20, 150)
+    sigkill_when_logged(study_args(tiny_world, checkpoint, out), log, 1 + 20, 150)
     assert not (out / "robustness.json").exists()
     kept = read_log(log)
     assert 20 <= len(kept.rows) < RUNS * LIMIT
@@ -96,7 +90,7 @@ def test_sigkilled_study_resumes_to_the_uninterrupted_report(world, checkpoint, 
     real = evaluation.run_episodes
     monkeypatch.setattr(evaluation, "run_episodes", lambda items, *a, **kw: ran.append(len(items)) or real(items, *a, **kw))
     capsys.readouterr()
-    assert main(study_args(world, checkpoint, out, "--resume")) == 0
+    assert main(study_args(tiny_world, checkpoint, out, "--resume")) == 0
     err = capsys.readouterr().err
     assert f"resuming: {len(kept.rows)} episode records" in err and "cut short or unreadable, run again" in err
     assert sum(ran) == RUNS * LIMIT - len(kept.rows)  # only what the log lacked was run
@@ -109,11 +103,11 @@ def test_sigkilled_study_resumes_to_the_uninterrupted_report(world, checkpoint, 
     (["--corruptions", "motion_blur"], "study.corruptions: ['low_lighting'] in the log, ['motion_blur'] now"),
     (["--k", "1"], "study.params.k: 4 in the log, 1 now"),
 ])
-def test_resume_with_other_settings_is_refused(world, checkpoint, one_process, tmp_path, capsys, change, expect):
+def test_resume_with_other_settings_is_refused(tiny_world, checkpoint, one_process, tmp_path, capsys, change, expect):
     out = tmp_path / "rob"
     out.mkdir()
     log_of(out).write_bytes(one_process[2])
-    args = study_args(world, checkpoint, out, "--resume")
+    args = study_args(tiny_world, checkpoint, out, "--resume")
     flag, value = change
     if flag in args:
         args[args.index(flag) + 1] = value
@@ -133,13 +127,13 @@ def _export(world, checkpoint, out, *extra) -> Path:
     return out
 
 
-def test_feature_export_on_two_processes_writes_the_one_process_file(world, checkpoint, tmp_path, monkeypatch):
+def test_feature_export_on_two_processes_writes_the_one_process_file(tiny_world, checkpoint, tmp_path, monkeypatch):
     import h5py
 
-    one = _export(world, checkpoint, tmp_path / "one" / "f.hdf5")
+    one = _export(tiny_world, checkpoint, tmp_path / "one" / "f.hdf5")
     # 2 viewpoints per gather: rank 0's 4 viewpoints take 2 rounds, rank 1's 5 take 3 (it sends alone last)
     monkeypatch.setenv("AVLN_EXPORT_CHUNK", "2")
-    two = _export(world, checkpoint, tmp_path / "two" / "f.hdf5", "--procs", "2")
+    two = _export(tiny_world, checkpoint, tmp_path / "two" / "f.hdf5", "--procs", "2")
     with h5py.File(one, "r") as a, h5py.File(two, "r") as b:
         assert list(a) == list(b) and len(a) == 9
         for key in a:

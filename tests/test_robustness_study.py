@@ -19,7 +19,6 @@ from avln.robustness import CORRUPTIONS, CorruptionConfig, corruption_figure
 from avln.datasets import load_dataset
 from avln.world.store import PanoramaStore
 from matplotlib.image import imread
-from tiny_setup import build_tiny_world, untrained_checkpoint
 from avln.compute import ViTCost
 from avln.geometry import NUM_VIEWS
 from avln.robustness_study import (
@@ -53,15 +52,10 @@ def _fast_cpu():
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    return build_tiny_world(tmp_path_factory.mktemp("tiny_world"))
-
-
-@pytest.fixture(scope="module")
-def checkpoint(world, tmp_path_factory):
-    """An untrained agent that walks rather than stopping at once, so the LSH cache has a history."""
-    return untrained_checkpoint(world, tmp_path_factory.mktemp("ckpt") / "ref.pt", limit=LIMIT,
-                                accept=lambda s: s["panoramas_per_trajectory"] > 2)
+def checkpoint(walking_checkpoints):
+    """An untrained agent that walks rather than stopping at once on the study's episodes, so the LSH cache
+    has a history."""
+    return walking_checkpoints(LIMIT)
 
 
 def _study(world, checkpoint, **kw) -> StudyConfig:
@@ -70,15 +64,15 @@ def _study(world, checkpoint, **kw) -> StudyConfig:
 
 
 @pytest.fixture(scope="module")
-def proto(world, checkpoint):
-    cfg = EvalConfig(str(world), split="val_seen", params=PARAMS, max_steps=STEPS, limit=LIMIT,
+def proto(tiny_world, checkpoint):
+    cfg = EvalConfig(str(tiny_world), split="val_seen", params=PARAMS, max_steps=STEPS, limit=LIMIT,
                      checkpoint=str(checkpoint))
     return Evaluator(cfg, progress=False)
 
 
 @pytest.fixture(scope="module")
-def study(world, checkpoint, proto):
-    cfg = _study(world, checkpoint, corruptions=("low_lighting", "motion_blur"), denoise="median5")
+def study(tiny_world, checkpoint, proto):
+    cfg = _study(tiny_world, checkpoint, corruptions=("low_lighting", "motion_blur"), denoise="median5")
     return cfg, run_study(cfg, progress=False, log=lambda msg: None, evaluator=proto)
 
 
@@ -236,11 +230,11 @@ def _first_start_panorama(world_dir: str, split: str) -> tuple[np.ndarray, str]:
         return store.panorama(item.scan, item.path[0]), f"{item.scan}/{item.path[0]}"
 
 
-def test_cli_end_to_end(world, checkpoint, tmp_path, capsys):
+def test_cli_end_to_end(tiny_world, checkpoint, tmp_path, capsys):
     from avln.cli import main
 
     out = tmp_path / "rob"
-    rc = main(["robustness", "--world", str(world), "--out", str(out), "--limit", "1", "--max-steps", "2",
+    rc = main(["robustness", "--world", str(tiny_world), "--out", str(out), "--limit", "1", "--max-steps", "2",
                "--split", "val_seen", "--checkpoint", str(checkpoint), "--no-progress"])
     assert rc == 0
     report = json.loads((out / "robustness.json").read_text())
@@ -248,17 +242,17 @@ def test_cli_end_to_end(world, checkpoint, tmp_path, capsys):
     assert {(r["condition"], r["method"]) for r in report["results"]} >= {(f"{c}-s3", "all") for c in CORRUPTIONS}
     assert report["config"]["severity"] == 3 and report["config"]["params"]["k"] == MethodParams().k
     assert (out / "robustness.md").is_file() and not (out / "corruptions_median5.png").exists()
-    pano, where = _first_start_panorama(str(world), "val_seen")
+    pano, where = _first_start_panorama(str(tiny_world), "val_seen")
     assert report["figure_panorama"] == where
     assert np.array_equal(imread(out / "corruptions.png"), imread(corruption_figure(pano, 3, tmp_path / "c.png", seed=0)))
     captured = capsys.readouterr()
     assert "Table 2" in captured.out and "estimate" in captured.err
 
 
-def test_cli_bad_arguments(world, checkpoint, tmp_path, capsys):
+def test_cli_bad_arguments(tiny_world, checkpoint, tmp_path, capsys):
     from avln.cli import main
 
-    common = ["robustness", "--world", str(world), "--out", str(tmp_path / "x"), "--checkpoint", str(checkpoint)]
+    common = ["robustness", "--world", str(tiny_world), "--out", str(tmp_path / "x"), "--checkpoint", str(checkpoint)]
     for extra, words in ((["--severity", "6"], "severity"), (["--limit", "0"], "limit"),
                          (["--denoise", "gauss"], "denoiser"), (["--k=-1"], "--k"),
                          (["--lsh-threshold", "1.5"], "--lsh-threshold"), (["--lsh-cache", "grey"], "LSH cache")):
@@ -266,10 +260,10 @@ def test_cli_bad_arguments(world, checkpoint, tmp_path, capsys):
         assert words in capsys.readouterr().err
     assert main(["robustness", "--world", str(tmp_path / "nope"), "--out", str(tmp_path / "x")]) == 2
     assert "avln world build" in capsys.readouterr().err
-    assert main(["robustness", "--world", str(world), "--out", str(tmp_path / "x"),
+    assert main(["robustness", "--world", str(tiny_world), "--out", str(tmp_path / "x"),
                  "--checkpoint", str(tmp_path / "missing.pt")]) == 2
     assert "checkpoint not found" in capsys.readouterr().err
-    for argv in (["robustness", "--world", str(world)], common + ["--severity", "high"]):
+    for argv in (["robustness", "--world", str(tiny_world)], common + ["--severity", "high"]):
         with pytest.raises(SystemExit) as exc:  # argparse: missing --out, non-integer severity
             main(argv)
         assert exc.value.code == 2

@@ -295,14 +295,11 @@ pytest.importorskip("mujoco")
 
 
 @pytest.fixture(scope="module")
-def evaluator(tmp_path_factory):
-    from tiny_setup import build_tiny_world, untrained_checkpoint
-
+def evaluator(tiny_world, tiny_checkpoint):
     from avln.evaluation import EvalConfig, Evaluator
 
-    world = build_tiny_world(tmp_path_factory.mktemp("tome_world"))
-    ckpt = untrained_checkpoint(world, tmp_path_factory.mktemp("ckpt") / "ref.pt")
-    return Evaluator(EvalConfig(str(world), split="val_unseen", limit=3, checkpoint=str(ckpt)), progress=False)
+    return Evaluator(EvalConfig(str(tiny_world), split="val_unseen", limit=3, checkpoint=str(tiny_checkpoint)),
+                     progress=False)
 
 
 def _same_run(a, b):

@@ -1,5 +1,7 @@
 """Shared set-up for tests that run the evaluation harness: a tiny embedded world and an untrained
-reference checkpoint (tiny ViT + small agent). Not a test module; imported by test files."""
+reference checkpoint (tiny ViT + small agent), and helpers for the resume tests. Not a test module;
+imported by test files and by tests/conftest.py (whose session fixtures build the world and checkpoints
+once, through these functions)."""
 
 from __future__ import annotations
 
@@ -16,11 +18,36 @@ def build_tiny_world(out: Path, seed: int = 5) -> Path:
     return out
 
 
+def copy_world(world: Path, out: Path) -> Path:
+    """A copy of ``world`` at ``out`` (a test that writes into its world works on one)."""
+    import shutil
+
+    shutil.copytree(world, out, dirs_exist_ok=True)
+    return out
+
+
+def tree_digest(root: Path) -> str:
+    """SHA-256 of every file under ``root``: relative paths and bytes."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for f in sorted(p for p in root.rglob("*") if p.is_file()):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def walks(summary: dict) -> bool:
+    """An ``accept`` for :func:`untrained_checkpoint`: the agent walks rather than stopping at once (more
+    than 2 panoramas per trajectory), so each episode's LSH cache has a history to hit."""
+    return summary["panoramas_per_trajectory"] > 2
+
+
 def untrained_checkpoint(world: Path, path: Path, accept: Callable[[dict], bool] | None = None,
                          limit: int = 2, seeds: range = range(1, 12)) -> Path:
     """Save an untrained agent (seed 0); with ``accept``, the first agent init seed whose clean base run
     on val_seen (first ``limit`` instructions) ``accept``s its summary, else seed 0. Seeds are probed by
-    swapping the agent of one Evaluator (the feature bank depends on the ViT only)."""
+    swapping the agent of one Evaluator (the feature bank depends on the ViT only), on one torch thread (so
+    the seed chosen does not depend on the caller's thread count)."""
     from avln.agent.adapter import ReferenceAgent
     from avln.agent.checkpoint import save_reference
     from avln.agent.model import AgentConfig, NavAgent
@@ -41,13 +68,18 @@ def untrained_checkpoint(world: Path, path: Path, accept: Callable[[dict], bool]
     save_reference(path, vit, agent(0), {"note": "untrained, for tests", "seed": 0}, fp16=False)
     if accept is None:
         return path
-    probe = Evaluator(EvalConfig(str(world), split="val_seen", limit=limit, checkpoint=str(path)), progress=False)
-    for seed in seeds:
-        probe.agent = ReferenceAgent(agent(seed))
-        summary, _ = probe.evaluate("base", MethodParams(), online=False)
-        if accept(summary):
-            save_reference(path, vit, probe.agent.model, {"note": "untrained, for tests", "seed": seed}, fp16=False)
-            break
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        probe = Evaluator(EvalConfig(str(world), split="val_seen", limit=limit, checkpoint=str(path)), progress=False)
+        for seed in seeds:
+            probe.agent = ReferenceAgent(agent(seed))
+            summary, _ = probe.evaluate("base", MethodParams(), online=False)
+            if accept(summary):
+                save_reference(path, vit, probe.agent.model, {"note": "untrained, for tests", "seed": seed}, fp16=False)
+                break
+    finally:
+        torch.set_num_threads(threads)
     return path
 
 
