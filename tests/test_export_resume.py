@@ -15,7 +15,7 @@ import pytest
 import avln.episodes as episodes
 from avln.cli import main
 from avln.export_log import FeatureLog, log_path, read
-from tiny_setup import sigkill_when_logged
+from tiny_setup import assert_resume_refused, sigkill_when_logged, with_settings
 
 pytest.importorskip("mujoco")
 
@@ -134,19 +134,10 @@ def test_a_damaged_line_before_the_last_is_refused(tiny_world, tiny_checkpoint, 
 ])
 def test_resume_with_other_settings_is_refused(tiny_world, tiny_checkpoint, reference, tmp_path, capsys, change,
                                                expect):
-    _, full, _ = reference
     out = tmp_path / "f.hdf5"
-    log_path(out).write_bytes(full)
-    args = export_args(tiny_world, tiny_checkpoint, out, "--resume")
-    flag, value = change
-    if flag in args:
-        args[args.index(flag) + 1] = value
-    else:
-        args += [flag, value]
-    assert main(args) == 2
-    err = capsys.readouterr().err
-    assert "was written by an export with other settings" in err and expect in err
-    assert log_path(out).read_bytes() == full  # refused before touching it
+    args = with_settings(export_args(tiny_world, tiny_checkpoint, out, "--resume"), change)
+    assert_resume_refused(args, log_path(out), reference[1], capsys, "was written by an export with other settings",
+                          expect)
     assert not out.exists()
 
 

@@ -10,7 +10,7 @@ import pytest
 import avln.evaluation as evaluation
 from avln.cli import main
 from avln.resume import EpisodeLog, partial_path, read_log
-from tiny_setup import run_keeping_partial_log, sigkill_when_logged
+from tiny_setup import assert_resume_refused, run_keeping_partial_log, sigkill_when_logged, with_settings
 
 pytest.importorskip("mujoco")
 
@@ -116,18 +116,9 @@ def test_a_damaged_line_before_the_last_is_refused(tiny_world, walking_checkpoin
 def test_resume_with_other_settings_is_refused(tiny_world, walking_checkpoint, full_log, tmp_path, capsys, change,
                                                expect):
     out = tmp_path / "eval.json"
-    partial_path(out).write_bytes(full_log)
-    args = eval_args(tiny_world, walking_checkpoint, out, "--resume")
-    for flag, value in zip(change[::2], change[1::2]):  # replace the flag's value, or add the flag
-        if flag in args:
-            args[args.index(flag) + 1] = value
-        else:
-            args += [flag, value]
-    assert main(args) == 2
-    err = capsys.readouterr().err
-    assert "was written by a run with other settings" in err and expect in err
-    assert "run without --resume to start afresh" in err
-    assert partial_path(out).read_bytes() == full_log  # refused before touching it
+    args = with_settings(eval_args(tiny_world, walking_checkpoint, out, "--resume"), change)
+    assert_resume_refused(args, partial_path(out), full_log, capsys, "was written by a run with other settings", expect,
+                          "run without --resume to start afresh")
 
 
 def test_another_checkpoint_is_refused_and_resume_needs_a_report_path(tiny_world, walking_checkpoint, tiny_checkpoint,

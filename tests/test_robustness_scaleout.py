@@ -12,7 +12,7 @@ import pytest
 import avln.evaluation as evaluation
 from avln.cli import main
 from avln.resume import partial_path, read_log
-from tiny_setup import run_keeping_partial_log, sigkill_when_logged
+from tiny_setup import assert_resume_refused, run_keeping_partial_log, sigkill_when_logged, with_settings
 
 pytest.importorskip("mujoco")
 
@@ -105,18 +105,8 @@ def test_sigkilled_study_resumes_to_the_uninterrupted_report(tiny_world, checkpo
 ])
 def test_resume_with_other_settings_is_refused(tiny_world, checkpoint, one_process, tmp_path, capsys, change, expect):
     out = tmp_path / "rob"
-    out.mkdir()
-    log_of(out).write_bytes(one_process[2])
-    args = study_args(tiny_world, checkpoint, out, "--resume")
-    flag, value = change
-    if flag in args:
-        args[args.index(flag) + 1] = value
-    else:
-        args += [flag, value]
-    assert main(args) == 2
-    err = capsys.readouterr().err
-    assert "was written by a run with other settings" in err and expect in err
-    assert log_of(out).read_bytes() == one_process[2]  # refused before touching it
+    args = with_settings(study_args(tiny_world, checkpoint, out, "--resume"), change)
+    assert_resume_refused(args, log_of(out), one_process[2], capsys, "was written by a run with other settings", expect)
     assert not (out / "robustness.json").exists()
 
 

@@ -99,6 +99,31 @@ def run_keeping_partial_log(argv: list[str]) -> None:
         mp.undo()
 
 
+def with_settings(argv: list[str], change: list[str]) -> list[str]:
+    """``argv`` with each flag of ``change`` (flag, value, flag, value, ...) given its value: replaced where
+    ``argv`` has the flag, else added."""
+    argv = list(argv)
+    for flag, value in zip(change[::2], change[1::2]):
+        if flag in argv:
+            argv[argv.index(flag) + 1] = value
+        else:
+            argv += [flag, value]
+    return argv
+
+
+def assert_resume_refused(argv: list[str], log: Path, logged: bytes, capsys, *says: str) -> None:
+    """``avln ARGV`` (a ``--resume`` with other settings than its partial ``log``'s, which holds ``logged``)
+    is refused: status 2, an error that says each of ``says``, and the log not touched."""
+    from avln.cli import main
+
+    log.parent.mkdir(parents=True, exist_ok=True)
+    log.write_bytes(logged)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert all(s in err for s in says), err
+    assert log.read_bytes() == logged  # refused before touching it
+
+
 def sigkill_when_logged(argv: list[str], log: Path, lines: int, timeout_s: float) -> None:
     """Run ``python -m avln ARGV`` in a subprocess and SIGKILL it once its per-episode ``log`` has ``lines``
     lines (header included); fails if the run ends on its own first."""
