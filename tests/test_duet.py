@@ -339,7 +339,7 @@ def test_teacher_forcing_follows_the_shortest_path(grid):
     cfg = small_cfg()
     trainer = DuetTrainer(build_duet(items, cfg, int(bank.data.shape[-1])), items, conn, bank, cfg)
     for it in items[:8]:
-        r = _Rollout(trainer.env, it)
+        r = _Rollout(trainer.env, it, trainer.task_of(it))
         path = r.ep.graph.shortest_path(it.path[0], it.goal)
         for want in path[1:] + [None]:
             step = trainer._observe(r, augment=False)

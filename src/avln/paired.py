@@ -232,3 +232,17 @@ def paired_se(discordant_fraction: float, n: int, difference: float = 0.0) -> fl
     if n < 1:
         raise ValueError(f"n must be at least 1, got {n!r}")
     return math.sqrt((f - difference * difference) / n)
+
+
+def paired_metrics(base: Sequence[Mapping[str, float]], tuned: Sequence[Mapping[str, float]],
+                   metrics: Sequence[str], scale: Mapping[str, float] | None = None) -> dict[str, dict]:
+    """Per metric, two agents' per-episode metric dicts on the same episodes: both means and the paired
+    difference (``tuned`` minus ``base``, :func:`paired_difference`), in percent for SR-like fractions
+    (``scale``, default 100 for every metric but GP, a distance in metres)."""
+    out = {}
+    for m in metrics:
+        s = (scale or {}).get(m, 1.0 if m == "GP" else 100.0)
+        a = np.array([r[m] for r in base], float) * s
+        b = np.array([r[m] for r in tuned], float) * s
+        out[m] = {"base": float(a.mean()), "finetuned": float(b.mean()), "difference": paired_difference(a, b)}
+    return out

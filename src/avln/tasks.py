@@ -83,21 +83,27 @@ class Task:
             out.update(grounding_metrics(out, getattr(item, "obj_id", None), None if stop is None else stop.object_id))
         return out
 
-    def teacher_action(self, graph: NavGraph, viewpoint: str, candidates, item, trajectory: Sequence[str] = ()) -> int:
-        """Candidate index of the next hop of the shortest path to the goal (a goal region: to its nearest
-        viewpoint from here), or STOP_ACTION at the goal. An item with a ``midstop`` (R2R-Back) is walked to
-        the midstop first, until ``trajectory`` (the viewpoints visited so far) holds it, then to the goal."""
+    def teacher_goal(self, graph: NavGraph, viewpoint: str, item, trajectory: Sequence[str] = ()) -> str | None:
+        """The viewpoint the teacher heads for from ``viewpoint`` now, or None (STOP) at the goal: the one place
+        both agents' teachers (:meth:`teacher_action`, the DUET-like map expert) take it from. An item with a
+        ``midstop`` (R2R-Back) heads for the midstop until ``trajectory`` (the viewpoints visited so far) holds
+        it, then for the goal; a goal region (CVDN, object goals with a goal set) for its nearest viewpoint."""
         midstop = getattr(item, "midstop", None)
         if midstop is not None and midstop != viewpoint and midstop not in trajectory:
-            goal = midstop
-        elif self.uses_region(item):
+            return midstop
+        if self.uses_region(item):
             region = self.region(item)
             if viewpoint in region:
-                return STOP_ACTION
-            goal = min(region, key=lambda g: graph.distance(viewpoint, g))
-        else:
-            goal = self.goal(item)
-        if viewpoint == goal:
+                return None
+            return min(region, key=lambda g: graph.distance(viewpoint, g))
+        goal = self.goal(item)
+        return None if viewpoint == goal else goal
+
+    def teacher_action(self, graph: NavGraph, viewpoint: str, candidates, item, trajectory: Sequence[str] = ()) -> int:
+        """Candidate index of the next hop of the shortest path to :meth:`teacher_goal`, or STOP_ACTION at the
+        goal."""
+        goal = self.teacher_goal(graph, viewpoint, item, trajectory)
+        if goal is None:
             return STOP_ACTION
         nxt = graph.shortest_path(viewpoint, goal)[1]
         for i, c in enumerate(candidates):

@@ -155,16 +155,17 @@ def _format_of(path: Path) -> Any:
 
 
 def save_agent_only(path: str | Path, agent: NavAgent, vit: VisionTransformer, meta: Mapping[str, Any] | None = None,
-                    vit_from: str = "reference") -> Path:
+                    vit_from: str = "reference", fmt: str = AGENT_ONLY_FORMAT, key: str = "agent") -> Path:
     """The policy alone (fp16), with the fingerprint of the ViT whose features it was trained on and the
     checkpoint holding that ViT (``vit_from``: the shipped reference by default): a task fine-tune ships in
-    ~2 MB instead of repeating the 11 MB ViT."""
+    ~2 MB instead of repeating the 11 MB ViT. ``fmt`` / ``key``: another agent's agent-only format and the
+    name its policy goes under (the DUET-like agent's, :func:`avln.duet.agent.save_duet_agent_only`)."""
     from ..bank import vit_fingerprint
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"format": AGENT_ONLY_FORMAT, "vit_fingerprint": vit_fingerprint(vit), "vit_from": str(vit_from),
-                "agent_config": agent.cfg.to_dict(), "agent": half_state(agent),
+    torch.save({"format": fmt, "vit_fingerprint": vit_fingerprint(vit), "vit_from": str(vit_from),
+                f"{key}_config": agent.cfg.to_dict(), key: half_state(agent),
                 "tokenizer": agent.tokenizer.state_dict(),
                 "meta": json.loads(json.dumps(dict(meta or {}), default=str))}, path)
     return path

@@ -7,18 +7,22 @@ clamped one did at every length (bit-identical logits, tested) and a fine-tune c
 (a checkpoint filter, as DUET/HAMT extend position tables when loading; a sinusoidal fallback would change
 the agent before any training). :func:`extend_vocabulary` appends words a new task uses (dialog words) as
 new embedding rows initialised to the UNK row, which is what those words read as before: old ids keep
-their rows, so instructions made only of old words encode as before.
+their rows, so instructions made only of old words encode as before. It grows any policy built as
+``Policy(cfg, tokenizer)`` with a ``cfg.vocab_size`` and a ``word_embed`` table (the DUET-like one too,
+whose step table grows through :func:`extend_position_rows`: :func:`avln.duet.finetune.extend_steps`).
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Iterable
+from typing import Iterable, TypeVar
 
 import torch
 
 from ..text import UNK_ID, Tokenizer, split_words
 from .model import NavAgent
+
+P = TypeVar("P", bound=torch.nn.Module)
 
 
 def extend_history(agent: NavAgent, max_history: int) -> NavAgent:
@@ -41,9 +45,9 @@ def extend_position_rows(weight: torch.Tensor, rows: int) -> torch.Tensor:
     return torch.cat([weight, extra], dim=0)
 
 
-def extend_vocabulary(agent: NavAgent, texts: Iterable[str], min_count: int = 2) -> tuple[NavAgent, int]:
-    """A copy of ``agent`` whose vocabulary also holds the words of ``texts`` seen ``min_count`` times
-    (new rows = the UNK row); returns it and the number of words added."""
+def extend_vocabulary(agent: P, texts: Iterable[str], min_count: int = 2) -> tuple[P, int]:
+    """A copy of ``agent`` (the reference or the DUET-like policy) whose vocabulary also holds the words of
+    ``texts`` seen ``min_count`` times (new rows = the UNK row); returns it and the number of words added."""
     from collections import Counter
 
     counts = Counter(w for t in texts for w in split_words(t))
@@ -55,6 +59,6 @@ def extend_vocabulary(agent: NavAgent, texts: Iterable[str], min_count: int = 2)
     state = {k: v.clone() for k, v in agent.state_dict().items()}
     emb = state["word_embed.weight"]
     state["word_embed.weight"] = torch.cat([emb, emb[UNK_ID:UNK_ID + 1].expand(len(new), -1)], dim=0)
-    grown = NavAgent(replace(agent.cfg, vocab_size=len(tok)), tok)
+    grown = type(agent)(replace(agent.cfg, vocab_size=len(tok)), tok)
     grown.load_state_dict(state)
     return grown.train(agent.training), len(new)

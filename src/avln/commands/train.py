@@ -1,4 +1,4 @@
-"""``avln train {vit,agent,all,finetune,duet,grounding,sgm,ce}``: reproduce the shipped checkpoints."""
+"""``avln train {vit,agent,all,finetune,duet,duet-finetune,grounding,sgm,ce}``: reproduce the shipped checkpoints."""
 
 from __future__ import annotations
 
@@ -37,6 +37,8 @@ SUBCOMMANDS = {
                  "avln.agent.finetune:add_arguments", "avln.agent.finetune:run"),
     "duet": ("train the DUET-like agent (avln --agent duet) by the same imitation recipe",
              "avln.duet.config:add_arguments", "avln.duet.train:run"),
+    "duet-finetune": ("fine-tune the shipped DUET-like agent for R2R-Back, CVDN, REVERIE, SOON (one multi-task, "
+                      "agent-only checkpoint)", "avln.duet.finetune:add_arguments", "avln.duet.finetune:run"),
     "grounding": ("train an agent's REVERIE/SOON grounding head (agent-only weights, beside its checkpoint)",
                   "avln.grounding:add_arguments", "avln.grounding:run"),
     "sgm": ("train the scan-only subgoal module", "avln.continuous.train_sgm:add_arguments",

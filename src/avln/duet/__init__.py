@@ -5,5 +5,7 @@ map and global Jump actions). ``avln train duet`` trains it with the reference a
 * :mod:`.map`: the episode's topological map (visited / frontier nodes, observed edges, the expert);
 * :mod:`.model`: the policy (local branch, global graph-aware branch, fusion gate);
 * :mod:`.agent`: the :class:`~avln.interfaces.Agent` adapter, checkpoint I/O and ``duet_factory``;
-* :mod:`.train`: the training recipe on :func:`avln.agent.trainer.train_loop`.
+* :mod:`.train`: the training recipe on :func:`avln.agent.trainer.train_loop`;
+* :mod:`.finetune`: ``avln train duet-finetune``, one multi-task fine-tune (R2R-Back, CVDN, REVERIE, SOON)
+  shipped agent-only (``avln eval --agent duet --checkpoint duet_tasks``).
 """

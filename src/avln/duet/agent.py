@@ -5,7 +5,13 @@ Each episode keeps a :class:`~avln.duet.map.TopoMap`; at every decision the agen
 (the panorama the harness encoded where it stands, and the candidates) and picks STOP or a frontier node.
 A frontier node among the current candidates is a :class:`~avln.interfaces.Move` (one edge); any other is a
 :class:`~avln.interfaces.Jump` (the environment walks the shortest observed path there, as the map does;
-one decision, the whole path in TL). The agent never targets a visited node, so every panorama the harness encodes is a node's first.
+one decision, the whole path in TL). The agent never targets a visited node, so every panorama the harness
+encodes is a node's first, unless its config allows revisits (``DuetConfig.revisit``: a task fine-tune that
+must walk back, R2R-Back), when a visited node is a Move or a Jump like any other.
+
+A task fine-tune (``avln train duet-finetune``) ships agent-only (:func:`save_duet_agent_only`: the policy
+without the ViT, which is the base checkpoint's); :func:`load_duet` reads both kinds, and bare names of
+files in ``avln/checkpoints`` (``--checkpoint duet_tasks``).
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import torch
 
 from ..interfaces import Action, AgentBundle, AgentContext, EpisodeStart, Jump, Move, StepObservation, Stop
 from ..agent.adapter import batch_language
+from ..agent.dialog import start_ids
 from ..text import Tokenizer
 from .map import TopoMap
 from .model import DuetConfig, DuetOutput, DuetPolicy, DuetStep, collate, make_step, upgrade_state
@@ -57,7 +64,7 @@ class DuetAgent:
 
     def start(self, episodes: Sequence[EpisodeStart]) -> list[DuetState]:
         m = self.model
-        ids = [m.tokenizer.encode(e.text, m.cfg.max_instr_len) for e in episodes]
+        ids = [start_ids(m.tokenizer, e, m.cfg.max_instr_len) for e in episodes]  # dialogs: as training reads them
         dev = m.word_embed.weight.device
         was = m.training
         m.eval()
@@ -101,7 +108,7 @@ class DuetAgent:
         nodes = self.choose(states, steps, self.scores(states, steps))
         actions = []
         for s, o, node in zip(states, observations, nodes):
-            if node is not None and s.map.nodes[node].visited:
+            if node is not None and s.map.nodes[node].visited and not self.model.cfg.revisit:
                 raise RuntimeError(f"episode {o.episode_id}: the policy chose visited node {node!r}")
             if node is not None and o.known_nodes and node not in o.known_nodes:
                 raise RuntimeError(f"episode {o.episode_id}: map node {node!r} is not known to the environment")
@@ -135,16 +142,59 @@ def save_duet(path: str | Path, vit, policy: DuetPolicy, meta: Mapping[str, Any]
     return write_checkpoint(path, FORMAT, vit, "duet", policy, meta, fp16)
 
 
-def load_duet(path: str | Path | None = None, map_location: str | torch.device = "cpu") -> DuetModels:
-    """Load a DUET-like checkpoint (``avln train duet``); both models in eval mode, fp32."""
-    from ..agent.checkpoint import _float_state, read_checkpoint
+#: agent-only DUET-like checkpoints (task fine-tunes): the policy, its config and vocabulary; the ViT is the
+#: base checkpoint's (``vit_from``), checked by fingerprint
+AGENT_ONLY_FORMAT = "avln-duet-agent-only-1"
 
-    path = Path(path) if path is not None else default_checkpoint_path()
+
+def save_duet_agent_only(path: str | Path, policy: DuetPolicy, vit, meta: Mapping[str, Any] | None = None,
+                         vit_from: str = CHECKPOINT_NAME) -> Path:
+    """The policy alone (fp16), as :func:`avln.agent.checkpoint.save_agent_only` ships the reference agent's
+    fine-tunes: a few MB instead of repeating the 11 MB ViT of ``vit_from`` (a file in avln/checkpoints or
+    a path)."""
+    from ..agent.checkpoint import save_agent_only
+
+    return save_agent_only(path, policy, vit, meta, vit_from=vit_from, fmt=AGENT_ONLY_FORMAT, key="duet")
+
+
+def resolve_duet_checkpoint(path: str | Path | None) -> Path:
+    """``path``; the shipped duet.pt when None; ``avln/checkpoints/<name>.pt`` for a bare name that is no file."""
+    from ..agent.checkpoint import resolve_checkpoint
+
+    return default_checkpoint_path() if path is None else resolve_checkpoint(path)
+
+
+def load_duet(path: str | Path | None = None, map_location: str | torch.device = "cpu") -> DuetModels:
+    """Load a DUET-like checkpoint (``avln train duet``) or an agent-only fine-tune of one (with the ViT of
+    the checkpoint it names, refused if that is not the ViT it was trained on); both models in eval mode,
+    fp32."""
+    from ..agent.checkpoint import _float_state, _format_of, read_checkpoint
+
+    path = resolve_duet_checkpoint(path)
+    if _format_of(path) == AGENT_ONLY_FORMAT:
+        return _load_agent_only(path, map_location)
     state, vit = read_checkpoint(path, FORMAT, "DUET-like", "train one with `avln train duet`, then pass it "
                                  "with --checkpoint", "a reference checkpoint goes with --agent reference", map_location)
     policy = DuetPolicy(DuetConfig(**state["duet_config"]), Tokenizer.from_state_dict(state["tokenizer"]))
     policy.load_state_dict(upgrade_state(_float_state(state["duet"])))
     return DuetModels(vit, policy.eval(), dict(state.get("meta", {})))
+
+
+def _load_agent_only(path: Path, map_location) -> DuetModels:
+    from ..agent.checkpoint import _float_state, _format_of
+    from ..bank import vit_fingerprint
+    from ..graph import DataError
+
+    state = torch.load(path, map_location=map_location, weights_only=True)
+    source = resolve_duet_checkpoint(state.get("vit_from") or None)
+    if _format_of(source) == AGENT_ONLY_FORMAT:
+        raise DataError(f"{path}: its ViT checkpoint {source} is agent-only too")
+    base = load_duet(source, map_location)
+    if vit_fingerprint(base.vit) != state["vit_fingerprint"]:
+        raise DataError(f"{path}: trained on features of another ViT than {source}'s")
+    policy = DuetPolicy(DuetConfig(**state["duet_config"]), Tokenizer.from_state_dict(state["tokenizer"]))
+    policy.load_state_dict(_float_state(state["duet"]))
+    return DuetModels(base.vit, policy.eval(), dict(state.get("meta", {})))
 
 
 def duet_factory(ctx: AgentContext) -> AgentBundle:

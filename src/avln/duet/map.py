@@ -15,8 +15,9 @@ computes them. Positions are dead-reckoned from the candidates' absolute heading
 distances (the start node is the origin); nothing is read from the navigation graph.
 
 Encoding is counted by the harness, not here: the episode loop encodes the panorama where the agent stands
-at every decision, and the DUET-like policy only ever targets frontier nodes, so every encoded panorama is
-a node's first (``encoded`` lists them, in order, for tests and accounting).
+at every decision (``encoded`` lists them, in order, for tests and accounting). The DUET-like policy
+targets frontier nodes only, so every encoded panorama is a node's first, unless ``DuetConfig.revisit``
+lets it return to visited nodes (R2R-Back): a revisit's panorama is averaged into the node's feature.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ class TopoMap:
     nodes: dict[str, MapNode] = field(default_factory=dict)  # insertion order = order of discovery
     edges: dict[str, dict[str, float]] = field(default_factory=dict)
     current: str = ""
-    #: viewpoints whose panorama the agent was given, one per decision (each a first visit for DUET)
+    #: viewpoints whose panorama the agent was given, one per decision (first visits unless it revisits)
     encoded: list[str] = field(default_factory=list)
     dim: int = 0
     _dist: np.ndarray | None = field(default=None, repr=False)
@@ -183,21 +184,24 @@ class TopoMap:
         return np.stack(angles).astype(np.float32), np.array(dists, np.float32)
 
 
-def expert_node(topo: TopoMap, graph, goal: str) -> str | None:
-    """DUET's shortest-path expert over the map: ``None`` (STOP) at the goal, else the frontier node that
-    minimises (map distance from here + true distance to the goal). When the next hop of the graph's
-    shortest path (the reference agent's teacher, ``NavGraph.shortest_path``) is a frontier node it is that
-    minimum, and it wins ties, so the global and the local targets agree; other ties go to the nearer
-    node, then the earlier discovered one."""
-    if topo.current == goal:
+def expert_node(topo: TopoMap, graph, goal: str | None, revisit: bool = False) -> str | None:
+    """DUET's shortest-path expert over the map towards ``goal`` (:meth:`avln.tasks.Task.teacher_goal`; None
+    = STOP): ``None`` at the goal, else the frontier node that minimises (map distance from here + true
+    distance to the goal). When the next hop of the graph's shortest path (the reference agent's teacher,
+    ``NavGraph.shortest_path``) is a frontier node it is that minimum, and it wins ties, so the global and the
+    local targets agree; other ties go to the nearer node, then the earlier discovered one. With ``revisit``
+    and a visited goal (R2R-Back's way back) visited nodes are targets too: the next hop when the map holds
+    it, else the same minimum over every node but the current one."""
+    if goal is None or topo.current == goal:
         return None
-    frontier = topo.frontier()
-    if not frontier:
+    back = revisit and goal in topo.nodes and topo.nodes[goal].visited
+    targets = [v for v, n in topo.nodes.items() if v != topo.current and (back or not n.visited)]
+    if not targets:
         return None
     nxt = graph.shortest_path(topo.current, goal)[1]
-    if nxt in topo.nodes and not topo.nodes[nxt].visited:
+    if nxt in topo.nodes and (back or not topo.nodes[nxt].visited):
         return nxt
     here = topo.distances()[topo.ids.index(topo.current)]
     ix = {v: i for i, v in enumerate(topo.ids)}
-    return min(frontier, key=lambda v: (round(float(here[ix[v]]) + graph.distance(v, goal), 6), float(here[ix[v]]),
-                                        ix[v]))
+    return min(targets, key=lambda v: (round(float(here[ix[v]]) + graph.distance(v, goal), 6), float(here[ix[v]]),
+                                       ix[v]))

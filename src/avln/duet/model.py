@@ -11,11 +11,14 @@ Per decision:
   :mod:`avln.duet.map`) and a global STOP token; node tokens carry the node's feature, its direction and
   distances from the agent, its kind and visit step. Self-attention is biased per head by a learned
   function of the pairwise shortest-path distance in the map (DUET's graph-aware attention); tokens
-  cross-attend to the language. It scores STOP and every node; only frontier nodes are actions;
+  cross-attend to the language. It scores STOP and every node; only frontier nodes are actions (visited
+  ones too under ``DuetConfig.revisit``);
 * **dynamic fusion**: a gate ``g = sigmoid(W [global STOP; local STOP])`` mixes the two: STOP gets
   ``g * global + (1 - g) * local``, a frontier node that is a candidate gets its local score, any other
   frontier gets the local scores of the candidates that lead back to visited nodes, summed (DUET's
-  "backtrack" score), exactly as DUET fuses its branches. Visited nodes are masked.
+  "backtrack" score), exactly as DUET fuses its branches. Visited nodes are masked, unless
+  ``DuetConfig.revisit``: then a visited candidate gets its own local score and any other visited node the
+  backtrack score, as a frontier that is no candidate does (the current node stays masked).
 
 View features that are all zeros are *missing* (views the adaptive encoder did not compute): they get the
 reference agent's learned "missing" embedding, through the very :class:`avln.agent.model.ViewEmbedding`
@@ -60,6 +63,9 @@ class DuetConfig:
     max_instr_len: int = 80
     max_steps: int = 16  # visit-step embeddings (R2R's limit is 15)
     dist_scale: float = 5.0  # map distances enter the attention bias in units of this many metres
+    #: visited nodes (not the current one) are actions too: a task that returns (R2R-Back) must walk back;
+    #: off (DUET's rule, the shipped R2R policy) only frontier nodes are
+    revisit: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -179,7 +185,8 @@ def collate(steps: Sequence[DuetStep], episode: Sequence[int] | None = None) -> 
 @dataclass
 class DuetOutput:
     """Logits of one batch. ``fused`` / ``global_``: (N, 1 + G), column 0 = STOP, column 1 + j = node j
-    (only frontier nodes finite in ``fused``); ``local``: (N, 1 + C), column 0 = STOP; ``gate``: (N,)."""
+    (only the nodes that are actions finite: frontier nodes, and visited ones under ``revisit``); ``local``:
+    (N, 1 + C), column 0 = STOP; ``gate``: (N,)."""
 
     fused: Tensor
     global_: Tensor
@@ -337,19 +344,22 @@ class DuetPolicy(nn.Module):
 
         # dynamic fusion (DUET): gate from both STOP tokens; local scores mapped onto the map's nodes
         gate = torch.sigmoid(self.gate(torch.cat([y[:, 0], x[:, 0]], dim=-1))).squeeze(-1)  # (N,)
-        frontier = torch.cat([false, (b.node_kind == FRONTIER) & b.node_mask], dim=1)
+        targets = b.node_kind == FRONTIER
+        if self.cfg.revisit:  # visited nodes too (VISITED excludes the current node, CURRENT)
+            targets = targets | (b.node_kind == VISITED)
+        actions = torch.cat([false, targets & b.node_mask], dim=1)  # the node columns that are actions
         loc = local[:, 1:]
         back = torch.where(b.cand_mask & b.cand_visited, loc, torch.zeros_like(loc)).sum(1)  # (N,)
         mapped = back[:, None].expand(n, 1 + g_len).clone()
         mapped[:, 0] = local[:, 0]
-        forward_cands = b.cand_mask & ~b.cand_visited
+        forward_cands = b.cand_mask if self.cfg.revisit else b.cand_mask & ~b.cand_visited
         cols = torch.where(forward_cands, b.cand_node + 1, torch.full_like(b.cand_node, 1 + g_len))
         mapped = torch.cat([mapped, torch.zeros(n, 1, device=dev)], dim=1)
         mapped = mapped.scatter(1, cols, torch.where(forward_cands, loc, torch.zeros_like(loc)))[:, :-1]
         g = gate[:, None]
-        fused = (g * global_.masked_fill(~frontier & ~_stop_col(n, g_len, dev), 0.0)
-                 + (1 - g) * mapped).masked_fill(~(frontier | _stop_col(n, g_len, dev)), -math.inf)
-        return DuetOutput(fused, global_.masked_fill(~(frontier | _stop_col(n, g_len, dev)), -math.inf), local, gate)
+        fused = (g * global_.masked_fill(~actions & ~_stop_col(n, g_len, dev), 0.0)
+                 + (1 - g) * mapped).masked_fill(~(actions | _stop_col(n, g_len, dev)), -math.inf)
+        return DuetOutput(fused, global_.masked_fill(~(actions | _stop_col(n, g_len, dev)), -math.inf), local, gate)
 
 
 def _stop_col(n: int, g_len: int, device) -> Tensor:

@@ -27,15 +27,12 @@ import torch.nn.functional as F
 from ..agent.trainer import Policy, Trainer
 from ..episodes import FeatureObserver, GraphEnv, mean_metrics, run_episodes
 from ..interfaces import Stop
-from ..tasks import STOP_ACTION, task_for
+from ..tasks import STOP_ACTION, Task, task_for
 from ..text import Tokenizer
 from .agent import DuetAgent, node_action
 from .config import DuetTrainConfig, config_from_args
 from .map import TopoMap, expert_node
 from .model import DuetConfig, DuetPolicy, DuetStep, collate, make_step
-
-R2R = task_for("r2r")
-
 
 def build_duet(items: Sequence, cfg: DuetTrainConfig, img_dim: int, readout=None) -> DuetPolicy:
     if getattr(cfg, "readout", "off") != "off" or readout is not None:
@@ -48,24 +45,30 @@ def build_duet(items: Sequence, cfg: DuetTrainConfig, img_dim: int, readout=None
 
 
 def rollouts(agent: DuetPolicy, items: Sequence, connectivity_dir: str | Path, features, batch_size: int = 64,
-             desc: str | None = None):
-    """Greedy batched R2R episodes through the harness's loop with ``features(scan, vp) -> (36, D)``."""
-    return run_episodes(list(items), R2R, GraphEnv(connectivity_dir), DuetAgent(agent), FeatureObserver(features),
+             desc: str | None = None, task: str | None = "r2r"):
+    """Greedy batched episodes of ``task`` (default R2R; None: the items' own ``dataset``, which must be one)
+    through the harness's loop with ``features(scan, vp) -> (36, D)``, in the order of ``items``."""
+    from ..agent.rollouts import items_task
+
+    items = list(items)
+    task = items_task(items) if task is None else task
+    return run_episodes(items, task_for(task), GraphEnv(connectivity_dir), DuetAgent(agent), FeatureObserver(features),
                         batch_size=batch_size, progress=desc)
 
 
 def evaluate(agent: DuetPolicy, items: Sequence, connectivity_dir: str | Path, features, batch_size: int = 64,
-             desc: str | None = None) -> dict[str, float]:
-    records = rollouts(agent, items, connectivity_dir, features, batch_size, desc)
+             desc: str | None = None, task: str | None = "r2r") -> dict[str, float]:
+    records = rollouts(agent, items, connectivity_dir, features, batch_size, desc, task)
     return {**mean_metrics(records), "n": len(records)}
 
 
 class _Rollout:
-    """One training episode in the harness's environment, with the agent's map."""
+    """One training episode of ``task`` (its start and step limit) in the harness's environment, with the
+    agent's map."""
 
-    def __init__(self, env: GraphEnv, item):
-        self.item = item
-        self.ep = env.reset(item, R2R.start(item))
+    def __init__(self, env: GraphEnv, item, task: Task):
+        self.item, self.task = item, task
+        self.ep = env.reset(item, task.start(item))
         self.map = TopoMap(self.ep.viewpoint)
 
     @property
@@ -74,8 +77,9 @@ class _Rollout:
 
 
 class DuetTrainer(Trainer):
-    """Teacher and student forcing of the DUET-like policy; batching, augmentation and item order are the
-    reference :class:`~avln.agent.trainer.Trainer`'s."""
+    """Teacher and student forcing of the DUET-like policy; batching, augmentation, item order and each item's
+    task (:meth:`~avln.agent.trainer.Trainer.task_of`: start, step limit, teacher's goal) are the reference
+    :class:`~avln.agent.trainer.Trainer`'s."""
 
     def __init__(self, *args, **kw):
         super().__init__(*args, **kw)
@@ -88,11 +92,15 @@ class DuetTrainer(Trainer):
         return make_step(r.map, pano, ep.candidates, ep.heading, ep.elevation, self.agent.cfg.max_steps)
 
     def _targets(self, r: _Rollout, step: DuetStep) -> tuple[int, int, str | None]:
-        """(fused / global column, local column, expert node): column 0 = STOP."""
-        ep = r.ep
-        node = expert_node(r.map, ep.graph, R2R.goal(r.item))
+        """(fused / global column, local column, expert node): column 0 = STOP. Both targets head for the
+        task's teacher goal (:meth:`avln.tasks.Task.teacher_goal`: R2R-Back's midstop first, a region's
+        nearest viewpoint)."""
+        ep, task = r.ep, r.task
+        goal = task.teacher_goal(ep.graph, ep.viewpoint, r.item, ep.trajectory)
+        node = expert_node(r.map, ep.graph, goal, revisit=self.agent.cfg.revisit)
         g = 0 if node is None else 1 + step.node_ids.index(node)
-        a = R2R.teacher_action(ep.graph, ep.viewpoint, ep.candidates, r.item) if ep.candidates else STOP_ACTION
+        a = (task.teacher_action(ep.graph, ep.viewpoint, ep.candidates, r.item, ep.trajectory) if ep.candidates
+             else STOP_ACTION)
         return g, 0 if a == STOP_ACTION else 1 + a, node
 
     def duet_loss(self, out, g_targets: Sequence[int], l_targets: Sequence[int], reduce: str) -> torch.Tensor:
@@ -108,7 +116,7 @@ class DuetTrainer(Trainer):
         """Walk the expert's choices (the shortest path); every decision in one forward pass."""
         steps, gt, lt, owner = [], [], [], []
         for i, it in enumerate(items):
-            r = _Rollout(self.env, it)
+            r = _Rollout(self.env, it, self.task_of(it))
             while not r.done:
                 step = self._observe(r)
                 g, l, node = self._targets(r, step)
@@ -125,7 +133,7 @@ class DuetTrainer(Trainer):
 
     def student_terms(self, items: Sequence) -> tuple[torch.Tensor, int]:
         """Follow actions sampled from the fused scores (Moves and Jumps); supervise with the expert."""
-        rolls = [_Rollout(self.env, it) for it in items]
+        rolls = [_Rollout(self.env, it, self.task_of(it)) for it in items]
         lang, pad = self.encode_language(items)
         losses, count = [], 0
         while True:
@@ -222,16 +230,21 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def check(world: str | Path, checkpoint: Path, split: str = "val_unseen", limit: int = 20) -> dict:
-    """SR of the first ``limit`` instructions of ``split`` through ``avln eval --agent duet --methods base``
-    (the harness, the checkpoint's own ViT): recorded in the card, so a loaded checkpoint can be checked."""
+def check(world: str | Path, checkpoint: Path, split: str = "val_unseen", limit: int = 20,
+          dataset: str = "r2r") -> dict:
+    """SR of the first ``limit`` instructions of ``dataset``'s ``split`` through ``avln eval --agent duet
+    --methods base`` (the harness, the checkpoint's own ViT): recorded in the card, so a loaded checkpoint
+    can be checked."""
     from ..evaluation import EvalConfig, Evaluator, MethodParams
 
-    ev = Evaluator(EvalConfig(str(world), split=split, limit=limit, agent="duet", checkpoint=str(checkpoint)),
-                   progress=False)
+    ev = Evaluator(EvalConfig(str(world), split=split, limit=limit, agent="duet", checkpoint=str(checkpoint),
+                              dataset=dataset), progress=False)
     summary, _ = ev.evaluate("base", MethodParams(), online=False)
+    task = "" if dataset == "r2r" else f" --dataset {dataset}"
+    if Path(checkpoint).name != "duet.pt":
+        task += f" --checkpoint {Path(checkpoint).stem}"
     return {"split": split, "limit": limit, "episodes": summary["episodes"], "SR": summary["SR"],
-            "command": f"avln eval --world {world} --split {split} --limit {limit} --agent duet --methods base"}
+            "command": f"avln eval --world {world}{task} --split {split} --limit {limit} --agent duet --methods base"}
 
 
 def save(out: Path, vit, agent: DuetPolicy, meta: dict, install: bool = False) -> Path:
