@@ -6,11 +6,9 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import pytest
 
-from tiny_setup import build_tiny_world
 
 from avln.cli import main as cli_main
 from avln.datasets import dialog_text, load_dataset
@@ -19,36 +17,32 @@ from avln.world.dialog import DialogConfig, generate_games, generated_ndh_items,
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory) -> Path:
-    return build_tiny_world(tmp_path_factory.mktemp("dialog_world"))
+def written(tiny_world_copy) -> dict:
+    assert cli_main(["world", "tasks", "--world", str(tiny_world_copy), "--kind", "cvdn"]) == 0
+    return {s: json.loads((tiny_world_copy / "cvdn" / f"NDH_{s}.json").read_text())
+            for s in ("train", "val_seen", "val_unseen")}
 
 
-@pytest.fixture(scope="module")
-def written(world) -> dict:
-    assert cli_main(["world", "tasks", "--world", str(world), "--kind", "cvdn"]) == 0
-    return {s: json.loads((world / "cvdn" / f"NDH_{s}.json").read_text()) for s in ("train", "val_seen", "val_unseen")}
-
-
-def test_games_are_deterministic_from_the_world_seed(world, written):
-    first = (world / "cvdn" / "NDH_val_unseen.json").read_bytes()
-    write_ndh(world)
-    assert (world / "cvdn" / "NDH_val_unseen.json").read_bytes() == first
-    again = generate_games(world)
+def test_games_are_deterministic_from_the_world_seed(tiny_world_copy, written):
+    first = (tiny_world_copy / "cvdn" / "NDH_val_unseen.json").read_bytes()
+    write_ndh(tiny_world_copy)
+    assert (tiny_world_copy / "cvdn" / "NDH_val_unseen.json").read_bytes() == first
+    again = generate_games(tiny_world_copy)
     rows = [r for g in again["val_unseen"] for r in ndh_instances(g, 0)]
     assert [r["dialog_history"] for r in rows] == [r["dialog_history"] for r in written["val_unseen"]]
     # another salt draws other games (extra training data)
-    extra = generated_ndh_items(world, 3, salt=7)
+    extra = generated_ndh_items(tiny_world_copy, 3, salt=7)
     assert extra and {it.path for it in extra} != {tuple(r["planner_path"]) for r in written["train"]}
 
 
-def test_every_path_is_a_shortest_path_into_the_target_room(world, written):
-    meta = json.loads((world / "world.json").read_text())
+def test_every_path_is_a_shortest_path_into_the_target_room(tiny_world_copy, written):
+    meta = json.loads((tiny_world_copy / "world.json").read_text())
     assert all(written[s] for s in written)
     for split, rows in written.items():
         houses = meta["splits"]["val_unseen" if split == "val_unseen" else "train"]
         for r in rows:
             assert r["scan"] in houses
-            g = load_graph(world / "connectivity", r["scan"])
+            g = load_graph(tiny_world_copy / "connectivity", r["scan"])
             region = set(r["end_panos"])
             player, planner = r["player_path"], r["planner_path"]
             for path in (player, planner):
@@ -68,15 +62,15 @@ def test_val_seen_games_are_not_train_games(written):
     assert not pairs(written["train"]) & pairs(written["val_seen"])
 
 
-def test_the_ndh_loader_reads_the_generated_files(world, written):
+def test_the_ndh_loader_reads_the_generated_files(tiny_world_copy, written):
     for split, rows in written.items():
-        items = load_dataset("cvdn", split, world, validate=True)
+        items = load_dataset("cvdn", split, tiny_world_copy, validate=True)
         assert len(items) == len(rows)
         for it, r in zip(items, rows):
             assert it.path == tuple(r["planner_path"]) and it.extra["end_panos"] == tuple(r["end_panos"])
             assert it.extra["player_path"] == tuple(r["player_path"]) and it.heading == r["start_pano"]["heading"]
             assert it.instruction == dialog_text(r["target"], r["dialog_history"])
-    ids = [it.instr_id for s in written for it in load_dataset("cvdn", s, world)]
+    ids = [it.instr_id for s in written for it in load_dataset("cvdn", s, tiny_world_copy)]
     assert len(ids) == len(set(ids))  # game indices are unique across splits
 
 
@@ -118,31 +112,31 @@ def test_a_long_dialog_keeps_its_newest_turns():
     assert "left" not in words and len(ids) <= 16  # the oldest answer went, whole
 
 
-def test_dialog_config_bounds_the_games(world):
+def test_dialog_config_bounds_the_games(tiny_world_copy):
     cfg = DialogConfig(train_per_house=2, val_seen_per_house=1, val_unseen_per_house=2, lookahead=(1, 1))
-    games = generate_games(world, cfg)
+    games = generate_games(tiny_world_copy, cfg)
     for g in games["train"] + games["val_unseen"]:
         assert len(g.exchanges) == len(g.path) - 1  # one step per answer
         assert len(g.path) - 1 >= cfg.min_steps
 
 
 @pytest.mark.parametrize("task", ["cvdn", "r2r_back"])
-def test_finetune_grows_the_agent_and_ships_it_agent_only(world, written, tmp_path, task):
+def test_finetune_grows_the_agent_and_ships_it_agent_only(tiny_world_copy, written, tmp_path, task):
     from tiny_setup import untrained_checkpoint
 
     from avln.agent.checkpoint import load_reference
 
-    init = untrained_checkpoint(world, tmp_path / "ref.pt")
+    init = untrained_checkpoint(tiny_world_copy, tmp_path / "ref.pt")
     out = tmp_path / "run"
-    assert cli_main(["train", "finetune", "--task", task, "--world", str(world), "--init", str(init), "--out", str(out),
-                     "--teacher-iters", "2", "--mixed-iters", "1", "--aug-paths", "1", "--agent-batch-size", "4",
-                     "--eval-every", "100", "--eval-items", "4"]) == 0
+    assert cli_main(["train", "finetune", "--task", task, "--world", str(tiny_world_copy), "--init", str(init),
+                     "--out", str(out), "--teacher-iters", "2", "--mixed-iters", "1", "--aug-paths", "1",
+                     "--agent-batch-size", "4", "--eval-every", "100", "--eval-items", "4"]) == 0
     tuned = load_reference(out / f"reference_{task}.pt")  # the ViT comes from --init, checked by fingerprint
     base = load_reference(init)
     assert tuned.agent.cfg.max_history == 30 and base.agent.cfg.max_history == 16
     assert (len(tuned.agent.tokenizer) > len(base.agent.tokenizer)) == (task == "cvdn")  # dialog words added
     card = json.loads((out / f"reference_{task}.json").read_text())
     paired = card["paired_vs_base"]["val_unseen"]
-    assert paired["n"] == len(load_dataset(task, "val_unseen", world))
+    assert paired["n"] == len(load_dataset(task, "val_unseen", tiny_world_copy))
     assert ("GP" in paired) == (task == "cvdn") and paired["SR"]["difference"]["n"] == paired["n"]
     assert (out / f"reference_{task}.pt").stat().st_size < (init.stat().st_size)
