@@ -10,7 +10,8 @@ from typing import Callable
 
 import pytest
 
-from tiny_setup import build_tiny_world, copy_world, tree_digest, untrained_checkpoint, walks
+from tiny_setup import (build_few_paths_world, build_tiny_world, copy_world, need_rendering, tree_digest,
+                        untrained_checkpoint, walks)
 
 
 @pytest.fixture(scope="session")
@@ -33,6 +34,15 @@ def tiny_world(_read_only, tmp_path_factory) -> Path:
     """The tiny world (preset "tiny", seed 5: 3 houses, 32 px panoramas); read-only."""
     pytest.importorskip("mujoco")
     return _read_only(build_tiny_world(tmp_path_factory.mktemp("tiny_world")))
+
+
+@pytest.fixture(scope="session")
+def continuous_world(_read_only, tmp_path_factory) -> Path:
+    """The continuous-environment tests' world (:func:`tiny_setup.build_few_paths_world`); skips where
+    nothing can be rendered; read-only."""
+    need_rendering()
+    path = tmp_path_factory.mktemp("continuous_world")
+    return _read_only(build_few_paths_world(path))  # where rendering works, a failed build is a failure
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,6 @@
 """Continuous agent: encoder composition (no world needed) and episodes end to end on a tiny world."""
 
-import dataclasses
 import math
-import os
 
 import numpy as np
 import pytest
@@ -105,32 +103,6 @@ def test_policy_masks_missing_candidates_and_carries_state():
 
 
 # ----------------------------------------------------------------------------------------- on a world
-def need_rendering() -> None:
-    """Skip (only) when this machine cannot render: MuJoCo is not installed, or it has no OpenGL backend
-    (no EGL / OSMesa). Probed on an empty model, so nothing but the GL context can fail here."""
-    try:
-        import avln.world.continuous  # noqa: F401  (imports MuJoCo, after choosing its GL backend)
-    except ModuleNotFoundError as exc:
-        if exc.name != "mujoco":
-            raise
-        pytest.skip("MuJoCo is not installed")
-    import mujoco
-
-    try:
-        mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8).close()
-    except (ImportError, RuntimeError, mujoco.FatalError) as exc:  # the GL backend's library or context
-        pytest.skip(f"no OpenGL rendering here (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): {exc}")
-
-
-@pytest.fixture(scope="module")
-def tiny_world(tmp_path_factory):
-    need_rendering()
-    from avln.world.build import WorldConfig, build_world
-
-    out = tmp_path_factory.mktemp("ce_world")
-    cfg = dataclasses.replace(WorldConfig.from_preset("tiny", workers=1), train_paths=2, val_seen_paths=1, val_unseen_paths=2)
-    build_world(cfg, out, progress=False)  # where rendering works, a failed build is a failure
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -147,13 +119,13 @@ def tiny_agent():
                            CrossModalPolicy(PolicyConfig(len(tok), cnn.feature_dim)), tok, cfg)
 
 
-def test_controller_reaches_a_neighbouring_viewpoint(tiny_world):
+def test_controller_reaches_a_neighbouring_viewpoint(continuous_world):
     from avln.continuous.controller import actions_to, go_to
     from avln.continuous.env import Action, load_episodes, open_env
 
     assert actions_to(math.radians(-44), 1.0) == [Action.TURN_LEFT] * 3 + [Action.FORWARD] * 4
-    env = open_env(tiny_world, SIZE)
-    ep = load_episodes(tiny_world, "train")[0]
+    env = open_env(continuous_world, SIZE)
+    ep = load_episodes(continuous_world, "train")[0]
     env.reset(ep)
     target = env.graph.position(ep.path[1])[:2]
     app = go_to(env, target)
@@ -171,12 +143,12 @@ def test_controller_reaches_a_neighbouring_viewpoint(tiny_world):
     env.close()
 
 
-def test_episode_end_to_end_and_compute(tiny_world, tiny_agent):
+def test_episode_end_to_end_and_compute(continuous_world, tiny_agent):
     from avln.continuous.env import load_episodes, open_env
     from avln.continuous.evaluate import episode_metrics
 
-    env = open_env(tiny_world, SIZE)
-    ep = load_episodes(tiny_world, "val_unseen")[0]
+    env = open_env(continuous_world, SIZE)
+    ep = load_episodes(continuous_world, "val_unseen")[0]
     trajs, requested, encoders = {}, {}, {}
     for method in ("base", "sgm", "sgm+lsh", "sgm+lsh:paper"):
         name, _, design = method.partition(":")
@@ -215,14 +187,14 @@ def test_episode_end_to_end_and_compute(tiny_world, tiny_agent):
     env.close()
 
 
-def test_episode_metrics_on_known_trajectories(tiny_world):
+def test_episode_metrics_on_known_trajectories(continuous_world):
     """Staying at the start and walking the reference path, where NE, SR, OSR, TL and SPL are known."""
     from avln.continuous.agent import Trajectory
     from avln.continuous.env import load_episodes, open_env
     from avln.continuous.evaluate import SUCCESS_DISTANCE, episode_metrics
 
-    env = open_env(tiny_world, SIZE)
-    ep = load_episodes(tiny_world, "val_unseen")[0]
+    env = open_env(continuous_world, SIZE)
+    ep = load_episodes(continuous_world, "val_unseen")[0]
     env.reset(ep)
     shortest = env.geodesic_to_goal()
     assert shortest > SUCCESS_DISTANCE  # so staying put fails and the two cases differ
@@ -242,10 +214,11 @@ def test_episode_metrics_on_known_trajectories(tiny_world):
     env.close()
 
 
-def test_evaluate_continuous_report(tiny_world, tiny_agent):
+def test_evaluate_continuous_report(continuous_world, tiny_agent):
     from avln.continuous.evaluate import evaluate_continuous
 
-    rep = evaluate_continuous(tiny_world, ["sgm", "random"], "val_unseen", limit=1, agent=tiny_agent, progress=False)
+    rep = evaluate_continuous(continuous_world, ["sgm", "random"], "val_unseen", limit=1, agent=tiny_agent,
+                              progress=False)
     assert rep["episodes"] == 1 and set(rep["methods"]) == {"sgm", "random"}
     m = rep["methods"]["sgm"]
     for k in ("TL", "NE", "OSR", "SR", "SPL", "GMACs", "GMACs_R152", "views_per_decision"):
@@ -254,12 +227,12 @@ def test_evaluate_continuous_report(tiny_world, tiny_agent):
     # ResNet-152 cost counted by hand and at our CNN's cost
     from avln.continuous.env import load_episodes, open_env
 
-    env = open_env(tiny_world, SIZE)
+    env = open_env(continuous_world, SIZE)
     enc = make_encoder("sgm", tiny_agent.backbone)
     counts = []
     real_encode = enc.encode
     enc.encode = lambda images, navigable, bank=None: counts.append(len(set(navigable))) or real_encode(images, navigable, bank)
-    traj = tiny_agent.run_episode(env, load_episodes(tiny_world, "val_unseen", limit=1)[0], enc)
+    traj = tiny_agent.run_episode(env, load_episodes(continuous_world, "val_unseen", limit=1)[0], enc)
     env.close()
     views = sum(counts)
     assert 0 < views <= 5 * traj.decisions and m["decisions"] == traj.decisions == len(counts)
@@ -267,22 +240,22 @@ def test_evaluate_continuous_report(tiny_world, tiny_agent):
     assert m["GMACs_R152"] == pytest.approx(views * _resnet152_macs_by_hand(480, 640) / 1e9, rel=1e-12)
     assert m["GMACs"] == pytest.approx(views * tiny_agent.backbone.cost_model().macs_per_view / 1e9, rel=1e-12)
     with pytest.raises(ValueError):
-        evaluate_continuous(tiny_world, ["kext"], agent=tiny_agent)
+        evaluate_continuous(continuous_world, ["kext"], agent=tiny_agent)
 
 
 # --------------------------------------------- the report: cache designs, hit fidelity, paired vs base
 @pytest.fixture(scope="module")
-def design_reports(tiny_world, tiny_agent):
+def design_reports(continuous_world, tiny_agent):
     """The same methods and episodes with both cache designs in one call, and with the default design alone."""
     from avln.continuous.evaluate import evaluate_continuous
 
     # two instructions of each of the two paths, so the oracle's paired differences vary over episodes
-    run = lambda cache: evaluate_continuous(tiny_world, ["base", "sgm", "sgm+lsh", "oracle"], "val_unseen",
+    run = lambda cache: evaluate_continuous(continuous_world, ["base", "sgm", "sgm+lsh", "oracle"], "val_unseen",
                                             per_path=2, agent=tiny_agent, progress=False, lsh_cache=cache)
     return run("honest,paper"), run("honest")
 
 
-def test_each_cache_design_is_a_labelled_run(design_reports, tiny_world, tiny_agent):
+def test_each_cache_design_is_a_labelled_run(design_reports, continuous_world, tiny_agent):
     from avln.continuous.evaluate import evaluate_continuous, lsh_designs, markdown
     from avln.graph import DataError
 
@@ -303,14 +276,14 @@ def test_each_cache_design_is_a_labelled_run(design_reports, tiny_world, tiny_ag
     assert lsh_designs(("paper", " honest", "paper")) == ["paper", "honest"]
     for bad in ("grey", "honest,grey", "", ","):
         with pytest.raises(DataError, match="LSH cache design"):
-            evaluate_continuous(tiny_world, ["sgm"], agent=tiny_agent, lsh_cache=bad)
+            evaluate_continuous(continuous_world, ["sgm"], agent=tiny_agent, lsh_cache=bad)
     from avln.cli import main
 
     # through the avln command: a one-line error and status 2, before any checkpoint is read
-    assert main(["eval", "--continuous", "--world", str(tiny_world), "--lsh-cache", "honest,grey"]) == 2
+    assert main(["eval", "--continuous", "--world", str(continuous_world), "--lsh-cache", "honest,grey"]) == 2
 
 
-def test_uncached_runs_do_not_change_with_the_designs(design_reports, tiny_world, tiny_agent):
+def test_uncached_runs_do_not_change_with_the_designs(design_reports, continuous_world, tiny_agent):
     """base and sgm are what they were with one design, and what the episode loop alone gives them;
     the honest run of two designs is the one-design run."""
     from avln.continuous.env import load_episodes, open_env
@@ -320,10 +293,10 @@ def test_uncached_runs_do_not_change_with_the_designs(design_reports, tiny_world
     drop = lambda m: {k: v for k, v in m.items() if k != "seconds"}
     for a, b in (("base", "base"), ("sgm", "sgm"), ("oracle", "oracle"), ("sgm+lsh[honest]", "sgm+lsh")):
         assert drop(two["methods"][a]) == drop(one["methods"][b]) and two["per_episode"][a] == one["per_episode"][b]
-    env = open_env(tiny_world, SIZE)
+    env = open_env(continuous_world, SIZE)
     for name in ("base", "sgm"):
         enc, sr, gmacs = make_encoder(name, tiny_agent.backbone), [], []
-        for ep in load_episodes(tiny_world, "val_unseen", per_path=2):
+        for ep in load_episodes(continuous_world, "val_unseen", per_path=2):
             t = tiny_agent.run_episode(env, ep, enc)
             env.reset(ep)
             sr.append(episode_metrics(env, t, env.geodesic_to_goal())["SR"])
@@ -334,13 +307,13 @@ def test_uncached_runs_do_not_change_with_the_designs(design_reports, tiny_world
     env.close()
 
 
-def test_hit_fidelity_is_the_served_embedding_against_the_view_encoded_afresh(tiny_world, tiny_agent):
+def test_hit_fidelity_is_the_served_embedding_against_the_view_encoded_afresh(continuous_world, tiny_agent):
     from avln.continuous.env import load_episodes, open_env
     from avln.continuous.evaluate import evaluate_continuous
     from avln.encoder import ViewStatus
 
-    env = open_env(tiny_world, SIZE)
-    ep = load_episodes(tiny_world, "val_unseen", limit=1)[0]
+    env = open_env(continuous_world, SIZE)
+    ep = load_episodes(continuous_world, "val_unseen", limit=1)[0]
     enc, fresh = make_encoder("sgm+lsh", tiny_agent.backbone, lsh_cache="paper"), make_encoder("sgm", tiny_agent.backbone)
     expected, real_encode = [], enc.encode
 
@@ -357,7 +330,7 @@ def test_hit_fidelity_is_the_served_embedding_against_the_view_encoded_afresh(ti
     env.close()
     assert len(traj.hit_fidelity) == traj.views_cached == len(expected) > 0
     np.testing.assert_allclose(traj.hit_fidelity, expected, atol=1e-5)
-    rep = evaluate_continuous(tiny_world, ["sgm+lsh"], "val_unseen", limit=1, agent=tiny_agent, progress=False,
+    rep = evaluate_continuous(continuous_world, ["sgm+lsh"], "val_unseen", limit=1, agent=tiny_agent, progress=False,
                               lsh_cache="paper")
     m = rep["methods"]["sgm+lsh"]
     assert m["fidelity_hits"] == len(expected) and m["views_cached"] == traj.views_cached
@@ -409,7 +382,7 @@ def test_paired_vs_base_pairs_rows_by_episode_id():
         paired_vs_base({"base": base, "sgm": other[1:]})
 
 
-def test_an_explicit_lsh_threshold_reaches_the_cache_unchanged(tiny_world, tiny_agent, tmp_path, monkeypatch):
+def test_an_explicit_lsh_threshold_reaches_the_cache_unchanged(continuous_world, tiny_agent, tmp_path, monkeypatch):
     """Through both parsers: not given -> the continuous 0.95; given (even the discrete default 0.85) -> as
     given, in the report and in the cache that ran; a sweep or a value outside (0, 1] -> DataError."""
     import argparse
@@ -423,7 +396,7 @@ def test_an_explicit_lsh_threshold_reaches_the_cache_unchanged(tiny_world, tiny_
     monkeypatch.setattr(ce, "load_agent", lambda *a, **k: tiny_agent)
     for extra, want in (([], CE_LSH_THRESHOLD), (["--lsh-threshold", "0.85"], 0.85), (["--lsh-threshold", "0.9"], 0.9)):
         out = tmp_path / f"r{len(extra)}_{want}.json"
-        argv = ["eval", "--continuous", "--world", str(tiny_world), "--methods", "sgm+lsh", "--limit", "1",
+        argv = ["eval", "--continuous", "--world", str(continuous_world), "--methods", "sgm+lsh", "--limit", "1",
                 "--threads", "1", "--json", str(out)] + extra
         assert main(argv) == 0
         rep = json.loads(out.read_text())

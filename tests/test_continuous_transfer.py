@@ -117,19 +117,6 @@ def test_subgoal_map_names_merges_and_paths():
 SIZE = (32, 32)
 
 
-@pytest.fixture(scope="module")
-def tiny_world(tmp_path_factory):
-    from test_continuous_agent import need_rendering
-
-    need_rendering()
-    from avln.world.build import WorldConfig, build_world
-
-    out = tmp_path_factory.mktemp("transfer_world")
-    cfg = dataclasses.replace(WorldConfig.from_preset("tiny", workers=1), train_paths=2, val_seen_paths=1, val_unseen_paths=2)
-    build_world(cfg, out, progress=False)
-    return out
-
-
 class _Recording:
     """Wraps an agent; keeps every observation it was given."""
 
@@ -173,7 +160,7 @@ def _transferred(inner, max_decisions: int = 4):
     return TransferredAgent(bundle, load_sgm(DEFAULT_CHECKPOINT), TransferConfig(view_size=SIZE, max_decisions=max_decisions))
 
 
-def test_transferred_agent_sees_the_views_its_method_encodes(tiny_world):
+def test_transferred_agent_sees_the_views_its_method_encodes(continuous_world):
     """base: all 36 views encoded; sgm / sgm+lsh: exactly the candidates' views, other rows zero (the agent's
     missing view); candidates on the views of their subgoals; compute counted per view."""
     from avln.agent.adapter import ReferenceAgent
@@ -186,8 +173,8 @@ def test_transferred_agent_sees_the_views_its_method_encodes(tiny_world):
     torch.manual_seed(1)
     ref = ReferenceAgent(NavAgent(AgentConfig(vocab_size=len(tok), hidden=32, heads=2, lang_layers=1, xmodal_layers=1,
                                               visited_flag=True), tok).eval())
-    env = open_env(tiny_world, SIZE)
-    ep = load_episodes(tiny_world, "val_unseen")[0]
+    env = open_env(continuous_world, SIZE)
+    ep = load_episodes(continuous_world, "val_unseen")[0]
     for method in ("base", "sgm", "sgm+lsh"):
         rec = _Recording(ref)
         agent = _transferred(rec)
@@ -206,12 +193,12 @@ def test_transferred_agent_sees_the_views_its_method_encodes(tiny_world):
         assert traj.macs > 0 and traj.vitb16_macs > traj.macs
 
 
-def test_a_jump_walks_the_map_back(tiny_world):
+def test_a_jump_walks_the_map_back(continuous_world):
     from avln.continuous.encoding import make_encoder
     from avln.continuous.env import load_episodes, open_env
 
-    env = open_env(tiny_world, SIZE)
-    ep = load_episodes(tiny_world, "val_unseen")[0]
+    env = open_env(continuous_world, SIZE)
+    ep = load_episodes(continuous_world, "val_unseen")[0]
     script = _Scripted()
     agent = _transferred(script)
     traj = agent.run_episode(env, ep, make_encoder("sgm", agent.backbone))
@@ -221,13 +208,13 @@ def test_a_jump_walks_the_map_back(tiny_world):
     assert np.linalg.norm(np.asarray(traj.positions[-1]) - start) < 0.5 < max(np.linalg.norm(np.asarray(p) - start) for p in traj.positions)
 
 
-def test_a_step_without_observation_moves_the_same(tiny_world):
+def test_a_step_without_observation_moves_the_same(continuous_world):
     """``step(observe=False)`` (what the controller uses) leaves the agent where ``step()`` does."""
     from avln.continuous.env import load_episodes, open_env
     from avln.world.continuous import Action
 
-    ep = load_episodes(tiny_world, "val_unseen")[0]
-    envs = [open_env(tiny_world, SIZE), open_env(tiny_world, SIZE)]
+    ep = load_episodes(continuous_world, "val_unseen")[0]
+    envs = [open_env(continuous_world, SIZE), open_env(continuous_world, SIZE)]
     for e in envs:
         e.reset(ep)
     for act in [Action.FORWARD, Action.TURN_LEFT, Action.FORWARD, Action.FORWARD, Action.TURN_RIGHT, Action.FORWARD] * 3:
@@ -252,22 +239,23 @@ def test_a_decision_without_subgoals_encodes_nothing_even_with_a_cache():
         assert float(res.features.abs().sum()) == 0.0 and traj.views_encoded == traj.macs == 0
 
 
-def test_a_resumed_report_keeps_the_runs_it_has(tiny_world, tmp_path, monkeypatch):
+def test_a_resumed_report_keeps_the_runs_it_has(continuous_world, tmp_path, monkeypatch):
     from avln.continuous import evaluate as ce
 
     agent = _transferred(_Scripted(), max_decisions=3)
     part = tmp_path / "r.partial.json"
-    first = ce.evaluate_continuous(tiny_world, ["oracle"], limit=1, agent=agent, progress=False, partial_out=part)
+    first = ce.evaluate_continuous(continuous_world, ["oracle"], limit=1, agent=agent, progress=False, partial_out=part)
     ran = []
     real = ce._run_method
     monkeypatch.setattr(ce, "_run_method", lambda who, env, eps, label, *a: ran.append(label) or real(who, env, eps, label, *a))
-    again = ce.evaluate_continuous(tiny_world, ["oracle", "random"], limit=1, agent=agent, progress=False,
+    again = ce.evaluate_continuous(continuous_world, ["oracle", "random"], limit=1, agent=agent, progress=False,
                                    resume=ce.read_report(part))
     assert ran == ["random"] and again["per_episode"]["oracle"] == first["per_episode"]["oracle"]
     ran.clear()
     with pytest.raises(Exception, match="other settings"):  # other episodes or settings: refused
-        ce.evaluate_continuous(tiny_world, ["oracle"], limit=2, agent=agent, progress=False, resume=ce.read_report(part))
+        ce.evaluate_continuous(continuous_world, ["oracle"], limit=2, agent=agent, progress=False,
+                               resume=ce.read_report(part))
     with pytest.raises(Exception, match="lsh_threshold"):
-        ce.evaluate_continuous(tiny_world, ["oracle"], limit=1, agent=agent, progress=False, lsh_threshold=0.9,
+        ce.evaluate_continuous(continuous_world, ["oracle"], limit=1, agent=agent, progress=False, lsh_threshold=0.9,
                                resume=ce.read_report(part))
     assert ran == []

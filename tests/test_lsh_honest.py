@@ -8,8 +8,6 @@ surface and MAC accounting, and the byte budget and eviction over a 30-step epis
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 import torch
@@ -20,24 +18,9 @@ from avln.graph import DataError
 from avln.mechanisms.kext import KExtConfig
 from avln.mechanisms.lsh import DEFAULT_PRESET, PRESETS, LSHCache, LSHConfig, flip_masks, thumbnails
 from avln.models.vit import vit_tiny
+from tiny_setup import need_rendering
 
 SIZE = 112  # the embedded world's views
-
-
-def need_rendering() -> None:
-    """Skip (only) when MuJoCo or an OpenGL backend is missing (as tests/test_continuous_agent.py)."""
-    try:
-        import avln.world.render  # noqa: F401  (imports MuJoCo, after choosing its GL backend)
-    except ModuleNotFoundError as exc:
-        if exc.name != "mujoco":
-            raise
-        pytest.skip("MuJoCo is not installed")
-    import mujoco
-
-    try:
-        mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8).close()
-    except (ImportError, RuntimeError, mujoco.FatalError) as exc:
-        pytest.skip(f"no OpenGL rendering here (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): {exc}")
 
 
 @pytest.fixture(scope="module")

@@ -18,6 +18,40 @@ def build_tiny_world(out: Path, seed: int = 5) -> Path:
     return out
 
 
+def build_few_paths_world(out: Path) -> Path:
+    """The tiny preset's houses (seed 0) with 2 train, 1 val_seen and 2 val_unseen paths per house (one
+    build worker): the continuous-environment tests' world, where every episode is a rendered walk."""
+    import dataclasses
+
+    from avln.world import WorldConfig, build_world
+
+    cfg = dataclasses.replace(WorldConfig.from_preset("tiny", workers=1), train_paths=2, val_seen_paths=1,
+                              val_unseen_paths=2)
+    build_world(cfg, out, progress=False)
+    return out
+
+
+def need_rendering() -> None:
+    """Skip (only) when this machine cannot render: MuJoCo is not installed, or it has no OpenGL backend
+    (no EGL / OSMesa). Probed on an empty model, so nothing but the GL context can fail here."""
+    import os
+
+    import pytest
+
+    try:
+        import avln.world.render  # noqa: F401  (imports MuJoCo, after choosing its GL backend)
+    except ModuleNotFoundError as exc:
+        if exc.name != "mujoco":
+            raise
+        pytest.skip("MuJoCo is not installed")
+    import mujoco
+
+    try:
+        mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8).close()
+    except (ImportError, RuntimeError, mujoco.FatalError) as exc:  # the GL backend's library or context
+        pytest.skip(f"no OpenGL rendering here (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): {exc}")
+
+
 def copy_world(world: Path, out: Path) -> Path:
     """A copy of ``world`` at ``out`` (a test that writes into its world works on one)."""
     import shutil
