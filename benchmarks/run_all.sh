@@ -88,5 +88,11 @@ avln train finetune --task cvdn --world worlds/default --out runs/ft_cvdn --feat
 python benchmarks/sweeps.py --threads 1 \
   "--world worlds/default --dataset r2r_back --checkpoint reference_r2r_back --methods base,kext,all --lsh-cache honest,paper --json $OUT/tasks/r2r_back_reference.json" \
   "--world worlds/default --dataset cvdn --checkpoint reference_cvdn --methods base,kext,all --lsh-cache honest,paper --json $OUT/tasks/cvdn_reference.json"
-python benchmarks/tasks_grounding.py --world worlds/default --threads 1
+python benchmarks/tasks_grounding.py --world worlds/default --threads 1 --suffix _r2r_trained
+# session 14: task-trained agents for the other four tasks, calibrated rows (each agent's R2R held-out calibration)
+avln world objects --world worlds/pretrain
+avln train finetune --task reverie,soon --world worlds/default --out runs/ft_objnav_aw --features-from runs/duet --agent-world worlds/pretrain --aug-paths 60 --teacher-iters 100 --mixed-iters 150 --eval-every 125 --eval-items 150 --seed 0 --threads 1
+avln train duet-finetune --task r2r_back,cvdn,reverie,soon --world worlds/default --out runs/ft_duet_tasks --features-from runs/duet --agent-world worlds/pretrain --teacher-iters 100 --mixed-iters 150 --eval-every 125 --eval-items 50 --paired-items 300 --check-items 10 --seed 0 --threads 1 --name duet_tasks --install
+python benchmarks/tasks_grounding.py --world worlds/default --threads 1 --checkpoint reference=reference_reverie_soon --checkpoint duet=duet_tasks --bank runs/grounding_bank.h5
+bash /tmp/calib/p1.sh  # PLACEHOLDER
 python benchmarks/six_benchmarks.py
