@@ -21,7 +21,6 @@ import sys
 import time
 from functools import partial
 from pathlib import Path
-import numpy as np
 import torch
 
 from ..graph import DataError
@@ -195,7 +194,7 @@ def link_banks(src: str | Path, out: Path) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..paired import paired_difference
+    from ..paired import paired_metrics
     from .checkpoint import default_checkpoint_path, load_reference, save_agent_only
     from .cli_args import feature_layers
     from .history import extend_history, extend_vocabulary
@@ -237,14 +236,8 @@ def run(args: argparse.Namespace) -> int:
         task = items_task(its)
         recs = {name: rollouts(a, its, conn, bank, desc=f"{name} {split}", task=task)
                 for name, a in (("base", base.agent), ("finetuned", tuned))}
-        row = {}
-        for metric in ("SR", "SPL", "OSR") + (("GP",) if task == "cvdn" else ()):
-            a = np.array([r.metrics[metric] for r in recs["base"]], float)
-            b = np.array([r.metrics[metric] for r in recs["finetuned"]], float)
-            scale = 1.0 if metric == "GP" else 100.0
-            diff = paired_difference(a * scale, b * scale)  # fine-tune minus base
-            row[metric] = {"base": float(a.mean() * scale), "finetuned": float(b.mean() * scale),
-                           "difference": diff}
+        row = paired_metrics([r.metrics for r in recs["base"]], [r.metrics for r in recs["finetuned"]],
+                             ("SR", "SPL", "OSR") + (("GP",) if task == "cvdn" else ()))  # fine-tune minus base
         final[split] = {"n": len(its), **row}
     print(json.dumps(final, indent=1, default=float))
     meta = {
