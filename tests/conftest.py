@@ -13,6 +13,13 @@ import pytest
 from tiny_setup import (build_few_paths_world, build_tiny_world, copy_world, need_rendering, tree_digest,
                         untrained_checkpoint, walks)
 
+try:  # MuJoCo fixes its GL backend when imported: choose it as avln does (MUJOCO_GL: egl, else osmesa) before a
+    # test module's importorskip("mujoco") imports it with none, which would leave this process unable to render
+    import avln.world.render  # noqa: F401
+except ModuleNotFoundError as exc:
+    if exc.name != "mujoco":
+        raise
+
 
 @pytest.fixture(scope="session")
 def _read_only():

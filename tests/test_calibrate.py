@@ -6,14 +6,11 @@ import itertools
 import json
 from pathlib import Path
 import math
-import os
 
 import numpy as np
 import pytest
 import torch
 from matplotlib.image import imread
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import avln.evaluation as evaluation
 from avln.calibrate import (

@@ -5,15 +5,12 @@ import dataclasses
 import itertools
 import json
 import math
-import os
 
 import numpy as np
 import pytest
 
 import avln.evaluation as evaluation
 import torch
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 from avln.compute import ViTCost
 from avln.encoder import AdaptivePanoramaEncoder, ViewStatus

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import ast
 import json
-import os
 import re
 import sys
 import types
@@ -16,8 +15,6 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 from avln.compute import ViTCost
 from avln.encoder import AdaptiveConfig, AdaptivePanoramaEncoder, ViewStatus

@@ -3,13 +3,10 @@ change what the encoder sees, the study's numbers are the harness's numbers for 
 tables are complete, and ``avln robustness`` runs end to end with clear errors for bad arguments."""
 
 import json
-import os
 
 import numpy as np
 import pytest
 import torch
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 from avln.encoder import AdaptiveConfig, AdaptivePanoramaEncoder
 from avln.episodes import EncoderObserver, run_episodes

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 
 import numpy as np
 import pytest
@@ -29,8 +28,6 @@ from avln.mechanisms.tome import ToMeConfig, bipartite_soft_matching, merge_toke
 from avln.models.timm_compat import import_timm
 from avln.models.tome_patch import TokenState, apply_tome, is_merging, with_tome
 from avln.models.vit import VIT_B16_CONFIG, load_timm_state_dict, vit_tiny
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 NAV = [3, 20, 33]
 
