@@ -128,6 +128,9 @@ def main() -> int:
     pre = bundles[agents[0]].preprocess
     encode = lambda scan, vp: encode_layers(vit, store.panorama(scan, vp), pre)  # noqa: E731
     bank = FeatureBank.load(args.bank) if args.bank and Path(args.bank).is_file() else FeatureBank.lazy(vit, store.panorama, pre)
+    if bank.source and bank.source != prints[agents[0]]:
+        raise SystemExit(f"--bank {args.bank}: made by another backbone; remove it or pass another file")
+    bank.source = prints[agents[0]]  # saved with the bank: sweeps.py --bank reuses it only for this backbone
     bank.encode = encode
     full = lambda scan, vp: bank.get(scan, vp).features[:, -1].float().numpy()  # noqa: E731  (36, D) full depth
     t0 = time.perf_counter()
