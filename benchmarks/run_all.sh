@@ -89,19 +89,27 @@ python benchmarks/sweeps.py --threads 1 \
   "--world worlds/default --dataset r2r_back --checkpoint reference_r2r_back --methods base,kext,all --lsh-cache honest,paper --json $OUT/tasks/r2r_back_reference.json" \
   "--world worlds/default --dataset cvdn --checkpoint reference_cvdn --methods base,kext,all --lsh-cache honest,paper --json $OUT/tasks/cvdn_reference.json"
 python benchmarks/tasks_grounding.py --world worlds/default --threads 1 --suffix _r2r_trained
-# session 14: task-trained agents for the other four tasks, calibrated rows (each agent's R2R held-out calibration)
+# session 14: task-trained agents for the other four tasks, then the calibrated rows
 avln world objects --world worlds/pretrain
 avln train finetune --task reverie,soon --world worlds/default --out runs/ft_objnav_aw --features-from runs/duet --agent-world worlds/pretrain --aug-paths 60 --teacher-iters 100 --mixed-iters 150 --eval-every 125 --eval-items 150 --seed 0 --threads 1
 avln train duet-finetune --task r2r_back,cvdn,reverie,soon --world worlds/default --out runs/ft_duet_tasks --features-from runs/duet --agent-world worlds/pretrain --teacher-iters 100 --mixed-iters 150 --eval-every 125 --eval-items 50 --paired-items 300 --check-items 10 --seed 0 --threads 1 --name duet_tasks --install
 python benchmarks/tasks_grounding.py --world worlds/default --threads 1 --checkpoint reference=reference_reverie_soon --checkpoint duet=duet_tasks --bank runs/grounding_bank.h5
 python benchmarks/sweeps.py --threads 1 --bank runs/eval_bank_default.h5 \
   "--world worlds/default --dataset r2r_back --agent duet --checkpoint duet_tasks --methods base,kext,all --lsh-cache honest,paper --json $OUT/tasks/r2r_back_duet.json" \
-  "--world worlds/default --dataset cvdn --agent duet --checkpoint duet_tasks --methods base,kext,all --lsh-cache honest,paper --json $OUT/tasks/cvdn_duet.json" \
-  "--world worlds/default --dataset r2r_back --agent duet --checkpoint duet_tasks --methods base,kext+thresholds --k 1 --aggressiveness 0.015 --json $OUT/tasks/r2r_back_duet_calibrated.json" \
-  "--world worlds/default --dataset cvdn --agent duet --checkpoint duet_tasks --methods base,kext+thresholds --k 1 --aggressiveness 0.015 --json $OUT/tasks/cvdn_duet_calibrated.json" \
-  "--world worlds/default --dataset cvdn --checkpoint reference_cvdn --methods base,kext+thresholds+lsh --k 2 --aggressiveness 0.022 --lsh-threshold 0.8 --json $OUT/tasks/cvdn_reference_calibrated.json" \
-  "--world worlds/default --dataset r2r_last --methods base,kext+thresholds+lsh --k 2 --aggressiveness 0.022 --lsh-threshold 0.8 --json $OUT/tasks/r2r_last_reference_calibrated.json" \
-  "--world worlds/default --dataset r2r_last --agent duet --methods base,kext+thresholds --k 1 --aggressiveness 0.015 --json $OUT/tasks/r2r_last_duet_calibrated.json"
-python benchmarks/sweeps.py --threads 1 \
-  "--world worlds/default --dataset r2r_back --checkpoint reference_r2r_back --methods base,kext+thresholds+lsh --k 2 --aggressiveness 0.022 --lsh-threshold 0.8 --json $OUT/tasks/r2r_back_reference_calibrated.json"
+  "--world worlds/default --dataset cvdn --agent duet --checkpoint duet_tasks --methods base,kext,all --lsh-cache honest,paper --json $OUT/tasks/cvdn_duet.json"
+# calibrated rows: the joint held-out calibration's setting (k = 0) on every task
+python benchmarks/sweeps.py --threads 1 --bank runs/eval_bank_default.h5 \
+  "--world worlds/default --dataset r2r --methods base,kext --k 0 --json $OUT/tasks/r2r_reference_calibrated.json" \
+  "--world worlds/default --dataset r2r --agent duet --methods base,kext --k 0 --json $OUT/tasks/r2r_duet_calibrated.json" \
+  "--world worlds/default --dataset r2r_last --methods base,kext --k 0 --json $OUT/tasks/r2r_last_reference_calibrated.json" \
+  "--world worlds/default --dataset r2r_last --agent duet --methods base,kext --k 0 --json $OUT/tasks/r2r_last_duet_calibrated.json" \
+  "--world worlds/default --dataset r2r_back --checkpoint reference_r2r_back --methods base,kext --k 0 --json $OUT/tasks/r2r_back_reference_calibrated.json" \
+  "--world worlds/default --dataset cvdn --checkpoint reference_cvdn --methods base,kext --k 0 --json $OUT/tasks/cvdn_reference_calibrated.json"
+python benchmarks/sweeps.py --threads 1 --bank runs/grounding_bank.h5 \
+  "--world worlds/default --dataset reverie --checkpoint reference_reverie_soon --methods base,kext --k 0 --json $OUT/tasks/reverie_reference_calibrated.json" \
+  "--world worlds/default --dataset soon --checkpoint reference_reverie_soon --methods base,kext --k 0 --json $OUT/tasks/soon_reference_calibrated.json" \
+  "--world worlds/default --dataset reverie --agent duet --checkpoint duet_tasks --methods base,kext --k 0 --json $OUT/tasks/reverie_duet_calibrated.json" \
+  "--world worlds/default --dataset soon --agent duet --checkpoint duet_tasks --methods base,kext --k 0 --json $OUT/tasks/soon_duet_calibrated.json" \
+  "--world worlds/default --dataset r2r_back --agent duet --checkpoint duet_tasks --methods base,kext --k 0 --json $OUT/tasks/r2r_back_duet_calibrated.json" \
+  "--world worlds/default --dataset cvdn --agent duet --checkpoint duet_tasks --methods base,kext --k 0 --json $OUT/tasks/cvdn_duet_calibrated.json"
 python benchmarks/six_benchmarks.py

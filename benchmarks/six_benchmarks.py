@@ -37,10 +37,11 @@ PAPER = {"reduction": 2.3, "relative_sr_drop": 0.117}
 #: methods compared with base: k-extension, all three mechanisms with the honest cache (the default), and
 #: with the paper's raw-RGB cache where the report has it (``--lsh-cache honest,paper``)
 METHODS = ("kext", "all", "all_paper_cache", "calibrated")
-#: the calibrated setting: each agent's R2R held-out calibration (``avln calibrate`` on val_seen, applied
-#: unchanged to every task) in its own report, ``tasks/<task>_<agent>_calibrated.json`` (base + that method)
-CALIBRATED_FALLBACK = {("r2r", "reference"): "eval_calibrated_heldout_val_unseen.json",
-                       ("r2r", "duet"): "duet/eval_calibrated_heldout_val_unseen.json"}
+#: the calibrated setting: the one ``benchmarks/joint_calibration.py`` picked for both agents on held-out houses
+#: (k = 0: navigable views only, no rank thresholds, no cache; ``results/calibrate_joint_heldout.json``),
+#: applied unchanged to every task, each in its own report ``tasks/<task>_<agent>_calibrated.json``
+#: (base + that setting, so its interval is paired on the same episodes)
+CALIBRATED = "calibrate_joint_heldout.json"
 
 
 def report_path(task: str, agent: str, results: Path = RESULTS) -> Path | None:
@@ -54,11 +55,8 @@ def report_path(task: str, agent: str, results: Path = RESULTS) -> Path | None:
 
 def calibrated_path(task: str, agent: str, results: Path = RESULTS) -> Path | None:
     """Where the (task, agent) calibrated report is, or None."""
-    first = results / "tasks" / f"{task}_{agent}_calibrated.json"
-    if first.is_file():
-        return first
-    fb = CALIBRATED_FALLBACK.get((task, agent))
-    return results / fb if fb and (results / fb).is_file() else None
+    path = results / "tasks" / f"{task}_{agent}_calibrated.json"
+    return path if path.is_file() else None
 
 
 def calibrated_row(data: dict) -> dict | None:
@@ -67,10 +65,11 @@ def calibrated_row(data: dict) -> dict | None:
     rows = [r for r in data["results"] if r["label"] != "base"]
     if len(rows) != 1:
         return None
+    from avln.evaluation import relevant_params
+
     p = data.get("config", {}).get("params", {})
-    keys = ("k", "aggressiveness", "lsh_threshold", "lsh_cache")
-    return {**rows[0], "label": rows[0]["label"] + "[" + ",".join(f"{k}={p[k]}" for k in keys if p.get(k) is not None)
-            + "]"}
+    keys = [k for k in relevant_params(rows[0]["label"].split("[")[0]) if p.get(k) is not None]
+    return {**rows[0], "label": rows[0]["label"].split("[")[0] + "[" + ",".join(f"{k}={p[k]}" for k in keys) + "]"}
 
 
 def pick(rows: list[dict], method: str) -> dict | None:
@@ -143,7 +142,10 @@ def collect(results: Path = RESULTS) -> dict:
                 a = averages[f"{agent}/{method}"]
                 a["beats_paper_on_both"] = bool(a["reduction"] > PAPER["reduction"]
                                                 and a["relative_sr_drop"] < PAPER["relative_sr_drop"])
-    return {"paper": PAPER, "rows": rows, "averages": averages, "missing": missing}
+    cal = results / CALIBRATED
+    setting = json.loads(cal.read_text()).get("chosen") if cal.is_file() else None
+    return {"paper": PAPER, "rows": rows, "averages": averages, "missing": missing,
+            "calibrated_setting": {"chosen": setting, "source": str(cal) if setting else None}}
 
 
 def _ci(d: dict | None, unit: str = "") -> str:
@@ -167,6 +169,11 @@ def markdown(summary: dict) -> str:
         lines.append(f"| {AGENT_NAMES[agent]} / {method} | {len(a['tasks'])}: {', '.join(NAMES[t] for t in a['tasks'])} | "
                      f"{a['reduction']:.2f}x | {100 * a['relative_sr_drop']:.1f}% | "
                      f"{PAPER['reduction']}x at {100 * PAPER['relative_sr_drop']:.1f}% |")
+    chosen = (summary.get("calibrated_setting") or {}).get("chosen")
+    if chosen and any(r["method"] == "calibrated" for r in summary["rows"]):
+        lines += ["", f"calibrated: the setting the joint held-out calibration chose for both agents ({chosen}; "
+                      f"{summary['calibrated_setting']['source']}), applied unchanged to every task, paired against "
+                      "the base of its own report"]
     if summary["missing"]:
         lines += ["", "No report (no row): " + ", ".join(summary["missing"])]
     return "\n".join(lines)

@@ -69,6 +69,8 @@ def test_the_calibrated_row_comes_from_its_own_report_against_its_own_base(tmp_p
     assert cal["relative_sr_drop"] == pytest.approx(0.05) and cal["source"].endswith("soon_duet_calibrated.json")
     assert by[("soon", "kext")]["reduction"] == 2.0  # the main report's rows keep their own base
     assert ("r2r", "calibrated") not in by  # no calibrated report for duet/r2r here: no row, no guess
+    (res / "calibrate_joint_heldout.json").write_text(json.dumps({"chosen": "k=0,A=0,lsh=off"}))
+    assert "joint held-out calibration chose for both agents (k=0,A=0,lsh=off" in six.markdown(six.collect(res))
     assert summary["averages"]["duet/calibrated"]["tasks"] == ["soon"]
     bad = res / "tasks" / "soon_duet_calibrated.json"
     bad.write_text(json.dumps({"config": {}, "results": [_row("base", 40.0, 100.0), _row("a", 1.0, 1.0),
