@@ -3,6 +3,14 @@ SOON, each agent, base vs kext vs all, with the average MACs reduction and relat
 paper's (HAMT/DUET over six benchmarks: 2.3x fewer GMACs at an 11.7% relative SR drop).
 
     python benchmarks/six_benchmarks.py [--out benchmarks/results/tasks/six_benchmarks]
+    python benchmarks/six_benchmarks.py --run [--rerun] [--print-commands] [--world worlds/default]
+
+``--run`` first runs the (task, agent) evaluations whose reports are missing (``--rerun``: all of them), in
+one ``benchmarks/sweeps.py`` process sharing one feature bank, each with the agent trained for the task
+(:data:`TASK_CHECKPOINTS`): ``avln eval --task T [--agent duet] [--checkpoint C] --methods base,kext,all
+--lsh-cache honest,paper`` and the calibrated setting ``--methods base,kext --k 0``; REVERIE / SOON use
+the grounding head beside the checkpoint (``python benchmarks/tasks_grounding.py --checkpoint ...``
+trains a missing one). ``--print-commands`` only lists them.
 
 Each (task, agent) report is an ``avln eval --json`` file: ``benchmarks/results/tasks/<task>_<agent>.json``
 first (the task-trained agents: the R2R-Back / CVDN fine-tunes, the REVERIE / SOON grounding heads), else
@@ -34,6 +42,15 @@ TASK_METRIC = {"reverie": "RGS", "soon": "RGSPL", "cvdn": "GP"}
 FALLBACK = {("r2r", "reference"): "eval_paper_methods.json", ("r2r_last", "reference"): "eval_r2r_last.json",
             ("r2r", "duet"): "duet/eval_paper_methods.json", ("r2r_last", "duet"): "duet/eval_r2r_last.json"}
 PAPER = {"reduction": 2.3, "relative_sr_drop": 0.117}
+#: the checkpoint trained for each (task, agent) (names in avln/checkpoints; None: the agent's packaged R2R one)
+TASK_CHECKPOINTS = {
+    ("r2r", "reference"): None, ("r2r_last", "reference"): None, ("r2r_back", "reference"): "reference_r2r_back",
+    ("cvdn", "reference"): "reference_cvdn", ("reverie", "reference"): "reference_reverie_soon",
+    ("soon", "reference"): "reference_reverie_soon",
+    ("r2r", "duet"): None, ("r2r_last", "duet"): None, ("r2r_back", "duet"): "duet_tasks", ("cvdn", "duet"): "duet_tasks",
+    ("reverie", "duet"): "duet_tasks", ("soon", "duet"): "duet_tasks"}
+MAIN_METHODS = "--methods base,kext,all --lsh-cache honest,paper"
+CALIBRATED_METHODS = "--methods base,kext --k 0"  # the joint held-out calibration's choice (see CALIBRATED)
 #: methods compared with base: k-extension, all three mechanisms with the honest cache (the default), and
 #: with the paper's raw-RGB cache where the report has it (``--lsh-cache honest,paper``)
 METHODS = ("kext", "all", "all_paper_cache", "calibrated")
@@ -148,6 +165,31 @@ def collect(results: Path = RESULTS) -> dict:
             "calibrated_setting": {"chosen": setting, "source": str(cal) if setting else None}}
 
 
+def planned_runs(world: str, results: Path = RESULTS, tasks=TASKS, agents=AGENTS, rerun: bool = False) -> list[str]:
+    """``avln eval`` argument strings of the table's missing reports (all of them with ``rerun``)."""
+    runs = []
+    for agent in agents:
+        for task in tasks:
+            ckpt = TASK_CHECKPOINTS[(task, agent)]
+            common = (f"--world {world} --task {task}" + ("" if agent == "reference" else f" --agent {agent}")
+                      + ("" if ckpt is None else f" --checkpoint {ckpt}"))
+            if rerun or report_path(task, agent, results) is None:
+                runs.append(f"{common} {MAIN_METHODS} --json {results / 'tasks' / f'{task}_{agent}.json'}")
+            if rerun or calibrated_path(task, agent, results) is None:
+                runs.append(f"{common} {CALIBRATED_METHODS} --json {results / 'tasks' / f'{task}_{agent}_calibrated.json'}")
+    return runs
+
+
+def run_missing(runs: list[str], threads: int = 1, bank: Path | None = None) -> int:
+    """The runs in one ``benchmarks/sweeps.py`` process (one bank for every run with the same ViT)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("sweeps", Path(__file__).with_name("sweeps.py"))
+    sweeps = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sweeps)
+    return sweeps.main(["--threads", str(threads)] + (["--bank", str(bank)] if bank else []) + runs)
+
+
 def _ci(d: dict | None, unit: str = "") -> str:
     return "-" if not d else f"{d['diff']:+.1f}{unit} [{d['ci_low']:+.1f}, {d['ci_high']:+.1f}]"
 
@@ -217,7 +259,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=RESULTS / "tasks" / "six_benchmarks",
                    help="writes OUT.json, OUT.md and OUT.png")
     p.add_argument("--no-plot", action="store_true")
+    p.add_argument("--run", action="store_true", help="first run the evaluations whose reports are missing")
+    p.add_argument("--rerun", action="store_true", help="with --run: every evaluation of the table")
+    p.add_argument("--print-commands", action="store_true", help="list the evaluations --run would run, and stop")
+    p.add_argument("--world", default="worlds/default")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--bank", type=Path, default=None, help="sweeps.py --bank: a replay bank kept across processes")
     args = p.parse_args(argv)
+    if args.run or args.print_commands:
+        runs = planned_runs(args.world, args.results, rerun=args.rerun)
+        if args.print_commands:
+            print("\n".join(f"avln eval {r}" for r in runs) or "every report exists (--rerun runs them again)")
+            return 0
+        if runs and run_missing(runs, args.threads, args.bank) != 0:
+            return 1
     summary = collect(args.results)
     if not summary["rows"]:
         print("no task reports found", file=sys.stderr)

@@ -77,3 +77,28 @@ def test_the_calibrated_row_comes_from_its_own_report_against_its_own_base(tmp_p
                                                          _row("b", 1.0, 1.0)]}))
     with pytest.raises(SystemExit, match="one calibrated method"):
         six.collect(res)
+
+
+def test_run_plans_the_missing_reports_with_each_tasks_trained_agent(tmp_path, capsys):
+    res = tmp_path / "results"
+    _write(res / "tasks" / "cvdn_reference.json", "cvdn", [_row("base", 40.0, 100.0)])
+    (res / "tasks" / "cvdn_reference_calibrated.json").write_text("{}")
+    runs = six.planned_runs("W", res)
+    assert len(runs) == 2 * 12 - 2  # every (task, agent) twice (main + calibrated) but CVDN's reference pair
+    assert not any("--task cvdn --checkpoint reference_cvdn" in r for r in runs)
+    duet_back = [r for r in runs if "--task r2r_back --agent duet" in r]
+    assert len(duet_back) == 2 and all("--checkpoint duet_tasks" in r for r in duet_back)
+    assert any(r.endswith(f"--json {res / 'tasks' / 'r2r_back_duet_calibrated.json'}") and "--methods base,kext --k 0" in r
+               for r in duet_back)
+    r2r = [r for r in runs if "--task r2r " in r and "--agent" not in r]
+    assert r2r and not any("--checkpoint" in r for r in r2r)  # the packaged R2R agent
+    assert len(six.planned_runs("W", res, rerun=True)) == 24
+    # every planned line parses as avln eval arguments
+    import shlex
+
+    from avln.cli import build_parser
+
+    for r in runs:
+        build_parser().parse_args(["eval", *shlex.split(r)])
+    assert six.main(["--results", str(res), "--print-commands", "--world", "W"]) == 0
+    assert capsys.readouterr().out.count("avln eval --world W") == len(runs)
