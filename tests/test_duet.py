@@ -456,20 +456,16 @@ def test_bad_checkpoints_are_clear_errors(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def tiny_world(tmp_path_factory):
-    pytest.importorskip("mujoco")
-    from tiny_setup import build_tiny_world, untrained_checkpoint
-
-    root = tmp_path_factory.mktemp("duet_world")
-    world = build_tiny_world(root / "w")
-    return world, untrained_checkpoint(world, root / "ref.pt")
+def world_and_reference(tiny_world, tiny_checkpoint):
+    """The session's tiny world and its untrained reference checkpoint (tests/conftest.py)."""
+    return tiny_world, tiny_checkpoint
 
 
-def test_avln_train_duet_then_eval_with_every_method(tiny_world, tmp_path):
+def test_avln_train_duet_then_eval_with_every_method(world_and_reference, tmp_path):
     from avln.agents import REGISTRY, resolve_factory
     from avln.cli import main
 
-    world, ref = tiny_world
+    world, ref = world_and_reference
     assert REGISTRY["duet"] == "avln.duet.agent:duet_factory" and resolve_factory("duet") is duet_factory
     run = tmp_path / "run"
     rc = main(["train", "duet", "--world", str(world), "--out", str(run), "--vit", str(ref), "--threads", "1",
@@ -517,13 +513,13 @@ def test_avln_train_duet_then_eval_with_every_method(tiny_world, tmp_path):
     assert clean["SR"] == pytest.approx(one["SR"]) and clean["GMACs"] == pytest.approx(one["GMACs"])
 
 
-def test_eval_agent_duet_without_a_checkpoint_says_how_to_get_one(tiny_world, capsys, monkeypatch, tmp_path):
+def test_eval_agent_duet_without_a_checkpoint_says_how_to_get_one(world_and_reference, capsys, monkeypatch, tmp_path):
     """Where no DUET-like checkpoint is installed (one is shipped since session 11: point the default away)."""
     import avln.duet.agent as duet_agent
     from avln.cli import main
 
     monkeypatch.setattr(duet_agent, "default_checkpoint_path", lambda: tmp_path / "no_duet.pt")
-    world, _ = tiny_world
+    world, _ = world_and_reference
     assert main(["eval", "--world", str(world), "--agent", "duet", "--methods", "base", "--limit", "1"]) == 2
     assert "avln train duet" in capsys.readouterr().err
 
