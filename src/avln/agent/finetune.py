@@ -256,18 +256,32 @@ def run(args: argparse.Namespace) -> int:
     vit_from = "reference" if args.init is None else str(Path(args.init).resolve())
     name = args.name or "reference_" + "_".join(tasks)
     ckpt = save_agent_only(out / f"{name}.pt", tuned, base.vit, meta, vit_from=vit_from)
-    card = out / f"{name}.json"
-    card.write_text(json.dumps({"file": ckpt.name, "sha256": _sha256(ckpt),
-                                "size_mb": round(ckpt.stat().st_size / 1e6, 2), **meta}, indent=2, default=float) + "\n")
+    card = write_card(ckpt, meta)
     print(f"wrote {ckpt} ({ckpt.stat().st_size / 1e6:.1f} MB) and {card}")
     if args.install:
-        import shutil
-
-        dst = default_checkpoint_path().with_name(ckpt.name)
-        shutil.copyfile(ckpt, dst)
-        shutil.copyfile(card, dst.with_suffix(".json"))
+        dst = install(ckpt, card)
         print(f"installed as {dst} (avln eval --checkpoint {dst.stem})")
     return 0
+
+
+def write_card(ckpt: Path, meta: dict) -> Path:
+    """The checkpoint's card beside it (``<stem>.json``): file name, sha256, size and ``meta``."""
+    card = ckpt.with_suffix(".json")
+    card.write_text(json.dumps({"file": ckpt.name, "sha256": _sha256(ckpt),
+                                "size_mb": round(ckpt.stat().st_size / 1e6, 2), **meta}, indent=2, default=float) + "\n")
+    return card
+
+
+def install(ckpt: Path, card: Path) -> Path:
+    """Copy a fine-tune and its card into avln/checkpoints, where a bare ``--checkpoint <stem>`` finds it."""
+    import shutil
+
+    from .checkpoint import default_checkpoint_path
+
+    dst = default_checkpoint_path().with_name(ckpt.name)
+    shutil.copyfile(ckpt, dst)
+    shutil.copyfile(card, dst.with_suffix(".json"))
+    return dst
 
 
 def _sha256(path: Path) -> str:

@@ -93,7 +93,8 @@ def config_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     from ..agent.cli_args import feature_layers
-    from ..agent.finetune import NEW_WORD_TASKS, _sha256, link_banks, task_items, training_items
+    from ..agent.finetune import (NEW_WORD_TASKS, _sha256, install, link_banks, task_items, training_items,
+                                  write_card)
     from ..agent.history import extend_vocabulary
     from ..agent.pipeline import ensure_features, with_agent_worlds
     from ..agent.rollouts import items_task
@@ -158,11 +159,7 @@ def run(args: argparse.Namespace) -> int:
 
     def write(meta: dict) -> Path:
         save_duet_agent_only(ckpt, tuned, base.vit, meta, vit_from=vit_from)
-        card = ckpt.with_suffix(".json")
-        card.write_text(json.dumps({"file": ckpt.name, "sha256": _sha256(ckpt),
-                                    "size_mb": round(ckpt.stat().st_size / 1e6, 2), **meta}, indent=2,
-                                   default=float) + "\n")
-        return card
+        return write_card(ckpt, meta)
 
     write(meta)
     # through the harness as `avln eval --agent duet --checkpoint` loads it: recorded, so the file can be checked
@@ -173,10 +170,6 @@ def run(args: argparse.Namespace) -> int:
     card = write(meta)
     print(f"wrote {ckpt} ({ckpt.stat().st_size / 1e6:.1f} MB) and {card}")
     if args.install:
-        import shutil
-
-        dst = default_checkpoint_path().with_name(ckpt.name)
-        shutil.copyfile(ckpt, dst)
-        shutil.copyfile(card, dst.with_suffix(".json"))
+        dst = install(ckpt, card)
         print(f"installed as {dst} (avln eval --agent duet --checkpoint {dst.stem})")
     return 0
