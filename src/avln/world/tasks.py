@@ -30,14 +30,16 @@ def candidate_pairs(graph: NavGraph, ids: list[str]) -> list[tuple[int, int]]:
     return out
 
 
-def spread_sample(cands: list, count: int, rng: np.random.Generator, exclude: set | None = None) -> list:
+def spread_sample(cands: list, count: int, rng: np.random.Generator, exclude: set | None = None,
+                  limits: tuple[int, ...] = (1, 2, 3, 1000)) -> list:
     """Up to ``count`` distinct candidates ``(start, goal, ...)`` in a random order, goals spread: each goal is
-    used once before any is used twice (then three times, then freely). ``exclude`` holds (start, goal) pairs
-    already taken (by another split). Shared by the dialog and object-goal generators."""
+    used once before any is used twice (then three times, then up to the last of ``limits``). ``exclude``
+    holds (start, goal) pairs already taken (by another split). Shared by the R2R, dialog and object-goal
+    generators."""
     pool = [c for c in cands if not exclude or (c[0], c[1]) not in exclude]
     order = rng.permutation(len(pool))
     chosen, uses = [], {}
-    for limit in (1, 2, 3, 1000):
+    for limit in limits:
         for i in order:
             c = pool[int(i)]
             if len(chosen) >= count:
@@ -54,19 +56,8 @@ def sample_tasks(house: House, nav: NavData, count: int, rng: np.random.Generato
     """Up to ``count`` tasks with distinct (start, goal) pairs, goals spread over the house."""
     ids = [v.id for v in nav.viewpoints]
     graph = parse_connectivity(nav.scan, connectivity_json(nav))
-    pairs = [p for p in candidate_pairs(graph, ids) if not exclude or p not in exclude]
-    pairs = [p for p in pairs if nav.viewpoints[p[1]].room >= 0]  # goals are inside rooms, not in doorways
-    rng.shuffle(pairs)
-    goal_uses: dict[int, int] = {}
-    chosen = []
-    for limit in (1, 2, 3, 100):
-        for p in pairs:
-            if len(chosen) >= count:
-                break
-            if p in chosen or goal_uses.get(p[1], 0) >= limit:
-                continue
-            chosen.append(p)
-            goal_uses[p[1]] = goal_uses.get(p[1], 0) + 1
+    pairs = [p for p in candidate_pairs(graph, ids) if nav.viewpoints[p[1]].room >= 0]  # goals in rooms, not doorways
+    chosen = spread_sample(pairs, count, rng, exclude, limits=(1, 2, 3, 100))
     tasks = []
     index = {v: i for i, v in enumerate(ids)}
     for a, b in chosen:
