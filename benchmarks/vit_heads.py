@@ -17,6 +17,7 @@ import torch
 from avln.agent.data import LabelSpec, load_items, open_store, scan_viewpoints
 from avln.agent.pretrain_vit import LabelHeads, evaluate_heads
 from avln.models.vit import vit_tiny
+from avln.weights_io import load_torch_file
 
 
 def main() -> None:
@@ -28,7 +29,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
     torch.set_num_threads(1)
-    state = torch.load(f"{args.run}/vit.pt", map_location="cpu", weights_only=False)
+    state = load_torch_file(f"{args.run}/vit.pt", what="ViT run file")
     vit = vit_tiny(img_size=state["summary"]["config"]["img_size"])
     vit.load_state_dict(state["vit"])
     vit.eval()

@@ -8,7 +8,6 @@ method in one run and interleaved panorama by panorama, so machine noise hits al
 from __future__ import annotations
 
 import json
-import pickle
 import random
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -18,7 +17,7 @@ import torch
 from tqdm import tqdm
 
 from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder
-from .graph import DataError, MissingDataError
+from .graph import DataError
 from .mechanisms.early_exit import ExitConfig
 from .mechanisms.kext import KExtConfig
 from .mechanisms.tome import ToMeConfig
@@ -41,6 +40,7 @@ class BenchConfig:
     bf16: bool | None = None
     threads: int | None = None
     weights: str | None = None  # optional state dict (timm layout) for realistic exit behaviour
+    trust_checkpoint: bool = False  # ``--trust-checkpoint``: a full unpickle of ``weights`` (avln.weights_io)
     #: ToMe r values: each adds ``tome(r=R)`` (all 36 views, merged) and ``kext(k=K)+tome(r=R)``
     tome_r: tuple[int, ...] = ()
     #: where the encoder runs (``--device``: cpu, cuda, cuda:N, auto; :mod:`avln.device`). Timings on a GPU
@@ -117,15 +117,13 @@ def sample_navigable_sets(n: int, seed: int, data_dir: str | None, split: str) -
     return [sorted(rng.sample(range(12, 24), rng.randint(2, 6))) for _ in range(n)]
 
 
-def load_weights(model: torch.nn.Module, path: str) -> None:
-    """Load ``--weights`` (a reference checkpoint, or a plain timm-layout state dict) into ``model``; a missing
-    file, a file that is not a torch checkpoint and weights of another architecture are the user's errors."""
-    if not Path(path).is_file():
-        raise MissingDataError(f"weights not found: {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:
-        raise DataError(f"{path}: not a torch checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:160]})") from exc
+def load_weights(model: torch.nn.Module, path: str, trust: bool = False) -> None:
+    """Load ``--weights`` (a reference checkpoint, or a plain timm-layout state dict; ``.pt`` or
+    ``.safetensors``) into ``model``; a missing file, a file that is not a torch checkpoint, a pickle that
+    needs a full unpickle without ``trust`` and weights of another architecture are the user's errors."""
+    from .weights_io import load_torch_file
+
+    state = load_torch_file(path, trust=trust, what="weights")
     state = state.get("vit", state) if isinstance(state, dict) else state
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise DataError(f"{path}: expected a state dict of tensors (or a reference checkpoint with 'vit')")
@@ -156,7 +154,7 @@ def run_bench(cfg: BenchConfig, progress: bool = True) -> BenchResult:
     torch.manual_seed(cfg.seed)
     model = create_model(cfg.model)
     if cfg.weights:
-        load_weights(model, cfg.weights)
+        load_weights(model, cfg.weights, trust=cfg.trust_checkpoint)
     model.eval().to(device)
     size = model.cfg.img_size
     rng = np.random.default_rng(cfg.seed)

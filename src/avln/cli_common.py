@@ -69,6 +69,15 @@ def add_device_argument(p: argparse.ArgumentParser) -> None:
                         "MACs do not depend on it")
 
 
+def add_trust_argument(p: argparse.ArgumentParser) -> None:
+    """``--trust-checkpoint``: the one opt-in to a full unpickle of a ``.pt`` file the user names (see
+    :mod:`avln.weights_io`); without it a pickle that names Python objects beyond tensors is refused."""
+    p.add_argument("--trust-checkpoint", action="store_true",
+                   help="load a .pt file that holds Python objects beyond tensors (e.g. HAMT's training args) with a "
+                        "full unpickle, which can run code from the file: only for files whose source you trust "
+                        "(or convert it once: avln features convert-weights IN.pt --out OUT.safetensors)")
+
+
 def add_agent_choice(p: argparse.ArgumentParser) -> None:
     """``--agent`` / ``--agent-option``: which agent runs (every command that runs one: eval, calibrate,
     robustness), and ``--device``: where it and the encoder run."""

@@ -311,24 +311,20 @@ def refuse_cache(method: str) -> None:
                         "thresholds or their combinations without lsh")
 
 
-def backbone_from_weights(path: str | Path, num_heads: int | None = None):
+def backbone_from_weights(path: str | Path, num_heads: int | None = None, trust: bool = False):
     """avln's early-exit ViT from ``--weights``: a timm ``VisionTransformer`` state dict (e.g.
     ``timm.create_model('vit_base_patch16_224', pretrained=True).state_dict()``), a HAMT-style checkpoint
     (wrapper prefixes stripped by :func:`avln.agent.checkpoint.load_hamt_vit`) or an avln reference
-    checkpoint (its ``vit``). The architecture is read off the weights; heads default to width / 64."""
-    import pickle
-
+    checkpoint (its ``vit``); ``.pt`` or ``.safetensors``. The architecture is read off the weights; heads
+    default to width / 64. A pickle that needs more than a weights-only load is refused unless ``trust``
+    (:func:`avln.weights_io.load_torch_file`)."""
     import torch
 
     from .agent.checkpoint import load_hamt_vit
+    from .weights_io import load_torch_file
 
     path = Path(path)
-    if not path.is_file():
-        raise MissingDataError(f"weights not found: {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:
-        raise DataError(f"{path}: not a torch checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:160]})") from exc
+    state = load_torch_file(path, trust=trust, what="weights")
     if isinstance(state, Mapping) and isinstance(state.get("vit"), Mapping):
         state = state["vit"]  # an avln reference checkpoint
     if not isinstance(state, Mapping):

@@ -168,13 +168,16 @@ def save_head(path: str | Path, head: GroundingHead, meta: dict) -> Path:
 
     path = Path(path)
     with atomic_path(path) as tmp:
-        torch.save({"format": FORMAT, "config": asdict(head.cfg), "state": head.state_dict(), "meta": meta}, tmp)
+        plain = json.loads(json.dumps(dict(meta), default=str))  # plain types: loads without a full unpickle
+        torch.save({"format": FORMAT, "config": asdict(head.cfg), "state": head.state_dict(), "meta": plain}, tmp)
     path.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
     return path
 
 
 def load_head(path: str | Path) -> tuple[GroundingHead, dict]:
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    from .weights_io import load_torch_file
+
+    state = load_torch_file(path, what="grounding head")
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise DataError(f"{path} is not a grounding head ({FORMAT}); train one with `avln train grounding`")
     head = GroundingHead(GroundingConfig(**state["config"]))

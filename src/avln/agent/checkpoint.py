@@ -9,7 +9,6 @@ agent's config and vocabulary, and a ``meta`` dict (training settings, SR number
 from __future__ import annotations
 
 import json
-import pickle
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -22,6 +21,7 @@ from ..graph import DataError, MissingDataError
 from ..models.vit import VisionTransformer, ViTConfig, load_timm_state_dict
 from .model import AgentConfig, NavAgent
 from ..text import Tokenizer
+from ..weights_io import UntrustedCheckpointError, load_torch_file
 
 CHECKPOINT_NAME = "reference.pt"
 CARD_NAME = "reference.json"
@@ -61,7 +61,8 @@ def write_checkpoint(path: str | Path, fmt: Any, vit: VisionTransformer, key: st
                      meta: Mapping[str, Any] | None = None, fp16: bool = True) -> Path:
     """The one checkpoint layout of avln's agents: ``format``, the ViT the training features came from
     (``vit_config`` / ``vit``), the policy under ``key`` with its config (``<key>_config``) and vocabulary
-    (``tokenizer``), and ``meta`` (plain JSON types, so the file loads with ``torch.load(weights_only=True)``)."""
+    (``tokenizer``), and ``meta`` (plain JSON types, so the file loads without a full unpickle:
+    :func:`avln.weights_io.load_torch_file`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {
@@ -85,10 +86,11 @@ def read_checkpoint(path: str | Path, fmt: Any, what: str, missing_hint: str, wr
     if not path.is_file():
         raise MissingDataError(f"{what} checkpoint not found: {path} ({missing_hint})")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:  # not a torch file, truncated, foreign pickle
-        raise DataError(f"{path}: not a {what} checkpoint ({type(exc).__name__}: "
-                        f"{str(exc).splitlines()[0][:160] if str(exc) else ''})") from exc
+        state = load_torch_file(path, what=f"{what} checkpoint", map_location=map_location)
+    except UntrustedCheckpointError:
+        raise
+    except DataError as exc:  # not a torch file, truncated
+        raise DataError(f"{path}: not a {what} checkpoint ({str(exc).split(': ', 1)[-1]})") from exc
     if not isinstance(state, dict) or state.get("format") != fmt:
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
         raise DataError(f"{path}: unsupported checkpoint format {found!r} for a {what} checkpoint"
@@ -148,8 +150,8 @@ def _format_of(path: Path) -> Any:
     if not path.is_file():
         return None
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError):
+        state = load_torch_file(path, what="checkpoint")
+    except DataError:
         return None
     return state.get("format") if isinstance(state, dict) else None
 
@@ -178,7 +180,7 @@ def load_agent_only(path: str | Path, map_location: str | torch.device = "cpu",
     trained on."""
     from ..bank import vit_fingerprint
 
-    state = torch.load(Path(path), map_location=map_location, weights_only=True)
+    state = load_torch_file(path, what="agent-only checkpoint", map_location=map_location)
     if not isinstance(state, dict) or state.get("format") != AGENT_ONLY_FORMAT:
         raise DataError(f"{path}: not an agent-only checkpoint ({AGENT_ONLY_FORMAT})")
     source = resolve_checkpoint(vit_checkpoint or state.get("vit_from") or None)

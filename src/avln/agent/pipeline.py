@@ -13,6 +13,7 @@ from typing import Sequence
 import torch
 
 from ..graph import DataError, MissingDataError
+from ..weights_io import load_torch_file
 from .cli_args import agent_config_from_args, feature_layers
 from .data_parallel import train_data_parallel
 from .features import FeatureBank
@@ -125,7 +126,7 @@ def _load_run_vit(out: Path):
     path = out / "vit.pt"
     if not path.is_file():
         raise MissingDataError(f"{path} not found: run `avln train vit --out {out}` first")
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = load_torch_file(path, what="ViT run file")
     vit = vit_tiny(img_size=112)
     vit.load_state_dict(state["vit"])
     return round_to_fp16_(vit).eval(), state

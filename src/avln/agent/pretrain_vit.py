@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from ..cli_common import DEFAULT_WORLD
 from ..graph import DataError
+from ..weights_io import load_torch_file
 from ..models.vit import IMAGENET_MEAN, IMAGENET_STD, VisionTransformer, vit_tiny
 from .data import (IGNORE, LabelSpec, PanoramaSource, check_no_held_out_houses, house_seeds, infer_label_specs,
                    label_targets, load_items, open_store, scan_viewpoints)
@@ -418,7 +419,7 @@ def run(args: argparse.Namespace) -> int:
     stage1_cfg = {k: v for k, v in asdict(cfg).items() if k not in ("finetune_steps", "finetune_lr")}
     resumed = False
     if getattr(args, "resume_stage1", False) and stage1.is_file():
-        state = torch.load(stage1, map_location="cpu", weights_only=False)
+        state = load_torch_file(stage1, what="ViT stage-1 file")
         saved = json.loads(json.dumps({k: v for k, v in state["summary"]["config"].items() if k in stage1_cfg}))
         if saved == json.loads(json.dumps(stage1_cfg)):
             vit = vit_tiny(img_size=cfg.img_size)

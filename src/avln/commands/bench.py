@@ -7,7 +7,7 @@ import json
 import os
 from pathlib import Path
 
-from ..cli_common import add_device_argument, ints
+from ..cli_common import add_device_argument, add_trust_argument, ints
 from ..models.vit import MODELS
 
 
@@ -37,7 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "emulated bf16 is several times slower than fp32), on, off")
     enc.add_argument("--no-bf16", action="store_true", help="same as --bf16 off")
     enc.add_argument("--threads", type=int, default=None)
-    enc.add_argument("--weights", default=None, help="state dict (timm layout) to load into the encoder")
+    enc.add_argument("--weights", default=None,
+                     help="state dict (timm layout; .pt or .safetensors) to load into the encoder")
+    add_trust_argument(enc)
     enc.add_argument("--tome-r", type=ints, default=(),
                      help="ToMe r values (e.g. 4 or 8,16): add tome(r) and kext(k)+tome(r) (token merging inside the ViT)")
     add_device_argument(enc)
@@ -51,7 +53,8 @@ def run_encoder(args: argparse.Namespace) -> int:
 
     cfg = BenchConfig(model=args.model, k=args.k, aggressiveness=args.aggressiveness, panoramas=args.panoramas,
                       warmup=args.warmup, repeats=args.repeats, seed=args.seed, data_dir=args.data_dir, bf16=False if args.no_bf16 else {"auto": None, "on": True, "off": False}[args.bf16],
-                      threads=args.threads, weights=args.weights, tome_r=tuple(args.tome_r),
+                      threads=args.threads, weights=args.weights,
+                      trust_checkpoint=args.trust_checkpoint, tome_r=tuple(args.tome_r),
                       device=getattr(args, "device", "cpu"))
     result = run_bench(cfg, progress=not args.json)
     text = result.to_json()

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..cli_common import add_device_argument, add_world_argument, floats, key_value, strs
+from ..cli_common import add_device_argument, add_trust_argument, add_world_argument, floats, key_value, strs
 
 if TYPE_CHECKING:
     from ..distributed import Group
@@ -36,8 +36,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--agent-option", action="append", type=key_value, default=[], metavar="KEY=VALUE")
     e.add_argument("--checkpoint", default=None, help="reference checkpoint (default: the shipped one)")
     e.add_argument("--weights", default=None,
-                   help="timm ViT state dict (.pt; HAMT checkpoints with wrapper prefixes too) to encode with instead "
-                        "of the agent's backbone: your ViT-B/16 makes a file an unmodified HAMT/DUET can read")
+                   help="timm ViT state dict (.pt or .safetensors; HAMT checkpoints with wrapper prefixes too) to encode "
+                        "with instead of the agent's backbone: your ViT-B/16 makes a file an unmodified HAMT/DUET can "
+                        "read. A .pt that holds more than tensors (HAMT's vit_step_22000.pt carries its training "
+                        "args) is refused: convert it once with `avln features convert-weights IN.pt --out "
+                        "vit.safetensors --trust-checkpoint`, or pass --trust-checkpoint")
+    add_trust_argument(e)
     e.add_argument("--num-heads", type=int, default=None, help="--weights: attention heads (default width / 64)")
     e.add_argument("--mean", type=floats, default=None, help="normalisation mean (default ImageNet's 0.485,0.456,0.406)")
     e.add_argument("--std", type=floats, default=None, help="normalisation std (default ImageNet's 0.229,0.224,0.225)")
@@ -63,6 +67,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "the settings differ); the file equals an uninterrupted export's")
     e.set_defaults(func=run_export)
 
+    c = fsub.add_parser("convert-weights",
+                        help="a checkpoint's timm-layout ViT weights as .safetensors (read once, then no unpickle again)")
+    c.add_argument("weights", help="the .pt checkpoint (timm ViT state dict, HAMT-style, or an avln reference checkpoint)")
+    c.add_argument("--out", required=True, help="the .safetensors file to write")
+    c.add_argument("--all-tensors", action="store_true",
+                   help="keep every top-level tensor as it is (default: the ViT's weights, wrapper prefixes stripped)")
+    add_trust_argument(c)
+    c.set_defaults(func=run_convert)
+
     d = fsub.add_parser("diff", help="per-view cosine and max abs difference of two HAMT/DUET feature files")
     d.add_argument("a")
     d.add_argument("b")
@@ -70,6 +83,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="compare the first N columns (e.g. 768 of a HAMT file saved with image logits)")
     d.add_argument("--json", action="store_true", help="print the report as JSON")
     d.set_defaults(func=run_diff)
+
+
+def run_convert(args: argparse.Namespace) -> int:
+    from ..graph import DataError
+    from ..weights_io import convert_to_safetensors, is_safetensors
+
+    if not is_safetensors(args.out):
+        raise DataError(f"--out {args.out}: the converted file must end in .safetensors")
+    out, count = convert_to_safetensors(args.weights, args.out, trust=args.trust_checkpoint,
+                                        vit_only=not args.all_tensors)
+    print(f"wrote {out} ({count} tensors); use it as --weights {out}")
+    return 0
 
 
 def scan_list(world: Path, split: str | None, scans: tuple[str, ...] | None) -> list[str]:
@@ -159,7 +184,7 @@ def _export(args: argparse.Namespace, group: "Group | None") -> int:
 
     provenance: dict = {"source": args.source, "source_options": dict(args.source_option), "world": str(world)}
     if args.weights:
-        backbone, preprocess = backbone_from_weights(args.weights, args.num_heads), None
+        backbone, preprocess = backbone_from_weights(args.weights, args.num_heads, trust=args.trust_checkpoint), None
         provenance["weights"] = str(args.weights)
     else:
         from ..agents import load_agent

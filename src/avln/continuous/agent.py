@@ -216,7 +216,9 @@ def encoder_method(encoder) -> str:
 def load_agent(path: str | Path = DEFAULT_AGENT_CHECKPOINT, sgm_path: str | Path | None = None) -> ContinuousAgent:
     from .train_sgm import DEFAULT_CHECKPOINT
 
-    ck = torch.load(path, map_location="cpu", weights_only=True)
+    from ..weights_io import load_torch_file
+
+    ck = load_torch_file(path, what="continuous agent checkpoint")
     c = ck["config"]
     cfg = AgentConfig(ResNetConfig(c["cnn"]["block"], tuple(c["cnn"]["layers"]), c["cnn"]["base_width"], c["cnn"]["num_classes"]),
                       tuple(c["view_size"]), c["max_decisions"], c["max_actions"], c["max_text"], NMSConfig(**c["nms"]))

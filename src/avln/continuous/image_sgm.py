@@ -114,7 +114,9 @@ def load_image_sgm(path: str | Path = DEFAULT_IMAGE_SGM) -> ImageSGM:
 
     if not Path(path).is_file():
         raise MissingDataError(f"no image SGM checkpoint {path} (python -m avln.continuous.image_sgm trains one)")
-    ck = torch.load(path, map_location="cpu", weights_only=True)
+    from ..weights_io import load_torch_file
+
+    ck = load_torch_file(path, what="image SGM checkpoint")
     unet = SubgoalUNet(SGMConfig.from_dict(ck["unet_config"]), RadialGrid(**ck["grid"]))
     unet.load_state_dict(ck["unet"])
     c = ck["cnn_config"]

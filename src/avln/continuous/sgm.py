@@ -136,7 +136,9 @@ def save_sgm(model: SubgoalUNet, path, extra: dict | None = None) -> None:
 
 
 def load_sgm(path) -> SubgoalUNet:
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    from ..weights_io import load_torch_file
+
+    ckpt = load_torch_file(path, what="SGM checkpoint")
     model = SubgoalUNet(SGMConfig.from_dict(ckpt["config"]), RadialGrid(**ckpt["grid"]))
     model.load_state_dict(ckpt["state_dict"])
     model.eval()

@@ -185,7 +185,9 @@ def _load_agent_only(path: Path, map_location) -> DuetModels:
     from ..bank import vit_fingerprint
     from ..graph import DataError
 
-    state = torch.load(path, map_location=map_location, weights_only=True)
+    from ..weights_io import load_torch_file
+
+    state = load_torch_file(path, what="agent-only DUET checkpoint", map_location=map_location)
     source = resolve_duet_checkpoint(state.get("vit_from") or None)
     if _format_of(source) == AGENT_ONLY_FORMAT:
         raise DataError(f"{path}: its ViT checkpoint {source} is agent-only too")
