@@ -181,7 +181,7 @@ def test_exit_check_compares_the_cls_token_of_consecutive_layers():
         h = nh
     by_hand = torch.stack(by_hand, 1)
     feats, sims = t.forward_layers(x)
-    torch.testing.assert_close(sims, by_hand, atol=0, rtol=0)
+    torch.testing.assert_close(sims, by_hand, atol=1e-6, rtol=0)  # one fused dot product: rounding only
     # thresholds just under each view's CLS similarity at a target layer (the last view never exits)
     target = torch.tensor([3, 5, 8, 12])
     thr = torch.tensor([float(by_hand[i, target[i] - 1]) - 1e-4 if target[i] < 12 else 1.0 for i in range(4)])

@@ -112,11 +112,11 @@ class ToMeMixin:
             return TokenState(state.x[index], state.size[index])
         return super()._rows(state, index)
 
-    def _exit_similarity(self, new, old) -> Tensor:
-        if not isinstance(new, TokenState):
-            return super()._exit_similarity(new, old)
-        # CLS of consecutive layers: the one token present, unmerged, in both (module docstring)
-        return F.cosine_similarity(new.x[:, 0], old.x[:, 0], dim=1)
+    def _exit_vectors(self, state) -> Tensor:
+        if not isinstance(state, TokenState):
+            return super()._exit_vectors(state)
+        # the CLS token: the one token present, unmerged, in consecutive layers (module docstring)
+        return state.x[:, 0]
 
     def _pooled(self, state) -> Tensor:
         if not isinstance(state, TokenState):

@@ -17,6 +17,7 @@ That API lives in :class:`EarlyExitMixin`, written against four primitives (``em
 from __future__ import annotations
 
 import math
+from contextlib import nullcontext
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -24,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..mechanisms.early_exit import exit_allowed, exit_mask
+from ..mechanisms.early_exit import NEVER_EXIT, exit_allowed, exit_mask
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -161,9 +162,16 @@ class EarlyExitMixin:
         """The views ``index`` (a boolean mask or indices) of a state: budgeted batches drop exited rows."""
         return state[index]
 
+    def _exit_vectors(self, state) -> Tensor:
+        """What MuE's exit measure compares, one row per view (N, L): the flattened hidden state (a view of
+        it, no copy)."""
+        return self._tokens(state).flatten(1)
+
     def _exit_similarity(self, new, old) -> Tensor:
-        """MuE's exit measure: cosine of the flattened hidden state after and before a block, (N,)."""
-        return F.cosine_similarity(self._tokens(new).flatten(1), self._tokens(old).flatten(1), dim=1)
+        """MuE's exit measure: cosine of :meth:`_exit_vectors` after and before a block, (N,)."""
+        a, b = self._exit_vectors(new), self._exit_vectors(old)
+        with _fp32(a):
+            return exit_cosine(a, b, _norms(a), _norms(b))
 
     def _pooled(self, state) -> Tensor:
         """Token mean of a state (N, D): the ``vit1`` cache probe."""
@@ -212,6 +220,11 @@ class EarlyExitMixin:
         never exits (it runs all blocks). Exited rows are removed from the batch, so each later block runs
         only on the views still active. ``start`` = (embedded tokens, block-1 output) of ``x`` when they
         were computed already (the LSH cache's ``vit1`` probe): block 1 is then not run again.
+
+        The check costs what it must: the views that may exit (threshold < 1) are put first in the batch
+        once, so each block's check reads a leading slice of the states (no copy) and never the views that
+        cannot exit; it is one dot product and one norm per such view (the state before the block is the
+        previous block's output, whose norm is kept), and no check runs where no active view may exit.
         """
         n = x.shape[0]
         # thresholds, exit layers and row indices on the views' device (a GPU run compares them there)
@@ -221,30 +234,64 @@ class EarlyExitMixin:
         features = x.new_zeros(n, self.embed_dim)
         exit_layer = torch.full((n,), self.depth, dtype=torch.int64, device=x.device)
         block_rows: list[int] = []
-        h = self._begin(self.embed(x)) if start is None else start[0]
+        h, h1 = (self._begin(self.embed(x)), None) if start is None else start
+        can = thresholds < NEVER_EXIT
+        movable = int(can.sum())  # active views that may exit: always the first rows of the batch
         active = torch.arange(n, device=x.device)
-        thr = thresholds.clone()
-        never = bool((thr >= 1.0).all())
+        if 0 < movable < n and not bool(can[:movable].all()):
+            # a stable partition (rows are independent: it changes no view's result), made once
+            active = torch.argsort((~can).to(torch.int8), stable=True)
+            h = self._rows(h, active)
+            h1 = None if h1 is None else self._rows(h1, active)
+        thr = thresholds[active[:movable]]
+        old_norm: Tensor | None = None  # norms of the movable rows of ``h`` (the previous block's output)
         for li, blk in enumerate(self.blocks, start=1):
             if active.numel() == 0:
                 break
             block_rows.append(int(active.numel()))
-            nh = start[1] if li == 1 and start is not None else self._step(blk, h)
-            if never or not exit_allowed(li, min_layers, self.depth):
-                h = nh
+            nh = h1 if li == 1 and h1 is not None else self._step(blk, h)
+            if movable == 0 or not exit_allowed(li, min_layers, self.depth):
+                h, old_norm = nh, None
                 continue
-            sim = self._exit_similarity(nh, h)
+            new_v, old_v = self._exit_vectors(nh)[:movable], self._exit_vectors(h)[:movable]
+            with _fp32(new_v):
+                new_norm = _norms(new_v)
+                sim = exit_cosine(new_v, old_v, new_norm, _norms(old_v) if old_norm is None else old_norm)
             done = exit_mask(sim, thr, li, min_layers, self.depth)
             if bool(done.any()):
-                idx = active[done]
-                features[idx] = self.cls_feature(self._tokens(self._rows(nh, done)))
+                leave = F.pad(done, (0, active.numel() - movable))
+                idx = active[leave]
+                features[idx] = self.cls_feature(self._tokens(self._rows(nh, leave)))
                 exit_layer[idx] = li
-                keep = ~done
-                nh, active, thr = self._rows(nh, keep), active[keep], thr[keep]
-            h = nh
+                stay = ~done
+                nh, active = self._rows(nh, ~leave), active[~leave]
+                thr, new_norm = thr[stay], new_norm[stay]
+                movable = int(thr.numel())
+            h, old_norm = nh, new_norm
         if active.numel():
             features[active] = self.cls_feature(self._tokens(h))
         return ExitResult(features, exit_layer, block_rows)
+
+
+#: torch's ``cosine_similarity`` clamps each norm to this
+_COSINE_EPS = 1e-8
+
+
+def _norms(v: Tensor) -> Tensor:
+    """Euclidean norm of each row of ``v`` (N, L), in float32."""
+    return torch.linalg.vector_norm(v, dim=1, dtype=torch.float32)
+
+
+def exit_cosine(a: Tensor, b: Tensor, norm_a: Tensor, norm_b: Tensor) -> Tensor:
+    """Row-wise cosine of ``a`` and ``b`` (N, L) given their norms, as ``F.cosine_similarity`` defines it
+    (each norm clamped to 1e-8), from one fused dot product per row (no (N, L) temporaries)."""
+    return torch.linalg.vecdot(a, b).float() / (norm_a.clamp_min(_COSINE_EPS) * norm_b.clamp_min(_COSINE_EPS))
+
+
+def _fp32(v: Tensor):
+    """Autocast off for the exit measure (it would run the dot products in bf16; the states are float32)."""
+    dev = v.device.type
+    return torch.autocast(dev, enabled=False) if torch.is_autocast_enabled(dev) else nullcontext()
 
 
 class VisionTransformer(EarlyExitMixin, nn.Module):
