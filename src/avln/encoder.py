@@ -81,6 +81,10 @@ class PanoramaResult:
     #: stored as (-1: none): opaque integers the caller maps to where it saw them (provenance of hits)
     hit_ids: np.ndarray = field(default_factory=lambda: np.full(NUM_VIEWS, -1, dtype=np.int64))
     entry_ids: np.ndarray = field(default_factory=lambda: np.full(NUM_VIEWS, -1, dtype=np.int64))
+    #: views whose backbone input (after ``preprocess``) held a NaN / Inf, and views whose output feature
+    #: did (served cache entries and bank rows included): counted, never silently fed on as if valid
+    nonfinite_inputs: int = 0
+    nonfinite_outputs: int = 0
 
     def probe_macs(self, cost: ViTCost) -> int:
         """MACs of the ``vit1`` probes under another cost model (they are in ``overhead_macs`` already)."""
@@ -124,6 +128,8 @@ class AdaptivePanoramaEncoder:
         self.cost = cost_model(backbone)
         self.cache = LSHCache(config.lsh) if config.lsh is not None else None
         self.can_exit = isinstance(backbone, EarlyExitBackbone)
+        #: views of the current :meth:`encode` whose backbone input was not finite (see :meth:`_input`)
+        self._nonfinite_inputs = 0
         if config.exit is not None and not self.can_exit:
             raise ValueError(f"{type(backbone).__name__} has no early exit (forward_early_exit); set exit=None")
 
@@ -185,6 +191,7 @@ class AdaptivePanoramaEncoder:
         if bank is not None and self.config.tome is not None and self.config.tome.r > 0:
             raise ValueError("a feature bank holds the unmerged backbone's states: token merging runs online")
         keep, nav, thresholds = self.plan(navigable)
+        self._nonfinite_inputs = 0
         cache = cache if cache is not None else self.cache
         dim = self.backbone.embed_dim
         features = torch.zeros(NUM_VIEWS, dim)
@@ -249,8 +256,10 @@ class AdaptivePanoramaEncoder:
             # a probed view that was then encoded reused its block 1; the probes of cache hits were extra work
             probe_views = int(len(kept) - len(todo))
             overhead += probe_views * self.cost.first_layer_macs()
+        nonfinite_outputs = int((~torch.isfinite(features)).any(1).sum())
         return PanoramaResult(features, status, layers, thresholds, int(overhead), block_rows,
-                              time.perf_counter() - t0, probe_views, hit_ids, entry_ids)
+                              time.perf_counter() - t0, probe_views, hit_ids, entry_ids,
+                              self._nonfinite_inputs, nonfinite_outputs)
 
     @torch.inference_mode()
     def own_features(self, images: np.ndarray, views: np.ndarray, thresholds: np.ndarray,
@@ -314,8 +323,11 @@ class AdaptivePanoramaEncoder:
             return to_cpu(feats), layers, rows
 
     def _input(self, images: np.ndarray) -> Tensor:
-        """The backbone's input for uint8 views, on the backbone's device."""
+        """The backbone's input for uint8 views, on the backbone's device; counts the views whose input is not
+        finite (a user's ``preprocess`` dividing by a zero std, say) for :attr:`PanoramaResult.nonfinite_inputs`."""
         x = self.preprocess(images)
+        if x.is_floating_point() and len(x):
+            self._nonfinite_inputs += int((~torch.isfinite(x.reshape(len(x), -1))).any(1).sum())
         return x if x.device == self.device else x.to(self.device)
 
     def _run_batch(self, x: Tensor, thr: Tensor, start: tuple[Tensor, Tensor] | None = None

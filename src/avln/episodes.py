@@ -186,6 +186,16 @@ class StepCost:
     #: (one of :data:`HIT_PROVENANCE`)
     hit_fidelity: tuple[float, ...] = ()
     hit_provenance: tuple[str, ...] = ()
+    #: views whose encoder input / output feature held a NaN or Inf (:class:`avln.encoder.PanoramaResult`;
+    #: precomputed features count as outputs)
+    nonfinite_inputs: int = 0
+    nonfinite_outputs: int = 0
+
+
+def nonfinite_views(features: np.ndarray) -> int:
+    """Rows (views) of a (36, D) feature array that hold a NaN or Inf."""
+    arr = np.asarray(features)
+    return int((~np.isfinite(arr)).reshape(len(arr), -1).any(1).sum()) if arr.size else 0
 
 
 #: where a cache hit's entry was seen: the same view of the same viewpoint (a revisit), the same view index at
@@ -217,7 +227,8 @@ class FeatureObserver:
         pass
 
     def observe(self, ep: EpisodeState) -> tuple[np.ndarray, StepCost]:
-        return np.asarray(self.features(ep.start.scan, ep.viewpoint)), StepCost()
+        feats = np.asarray(self.features(ep.start.scan, ep.viewpoint))
+        return feats, StepCost(nonfinite_outputs=nonfinite_views(feats))
 
     def end(self, ep: EpisodeState) -> None:
         pass
@@ -273,7 +284,8 @@ class EncoderObserver:
             vitb16_macs_paper=sum(self.b16.view_macs(int(l), "paper") for l in res.layers) + res.probe_macs(self.b16),
             seconds=res.seconds, status=res.status,
             exit_layers=tuple(int(l) for l, s in zip(res.layers, res.status) if s == ViewStatus.EXITED),
-            hit_fidelity=fidelity, hit_provenance=provenance)
+            hit_fidelity=fidelity, hit_provenance=provenance,
+            nonfinite_inputs=res.nonfinite_inputs, nonfinite_outputs=res.nonfinite_outputs)
         return res.features.numpy(), step
 
     def _hits(self, ep: EpisodeState, images: np.ndarray, res, entry) -> tuple[tuple[float, ...], tuple[str, ...]]:
@@ -358,6 +370,9 @@ class EpisodeRecord:
     viewpoints: list[str] = field(default_factory=list)
     #: the episode's LSH cache counters (:data:`CACHE_COUNTERS`), None without a cache
     cache_stats: dict[str, int] | None = None
+    #: views of the episode whose encoder input / output held a NaN or Inf (the run reports their total)
+    nonfinite_inputs: int = 0
+    nonfinite_outputs: int = 0
 
     @property
     def instr_id(self) -> str:  # the R2R name of an episode id
@@ -481,6 +496,8 @@ class _Accumulator:
     hit_provenance: list[str] = field(default_factory=list)
     viewpoints: list[str] = field(default_factory=list)
     cache_stats: dict[str, int] | None = None
+    nonfinite_inputs: int = 0
+    nonfinite_outputs: int = 0
 
     def add(self, c: StepCost) -> None:
         self.macs_paper += c.macs_paper
@@ -494,6 +511,8 @@ class _Accumulator:
         self.exit_layers += list(c.exit_layers)
         self.hit_fidelity += list(c.hit_fidelity)
         self.hit_provenance += list(c.hit_provenance)
+        self.nonfinite_inputs += c.nonfinite_inputs
+        self.nonfinite_outputs += c.nonfinite_outputs
 
     def record(self, ep: EpisodeState, task: Task) -> EpisodeRecord:
         counts = {n: 0 for n in VIEW_STATUS_NAMES}
@@ -507,7 +526,8 @@ class _Accumulator:
             None if ep.stop is None else ep.stop.object_id, task.metrics(ep.graph, ep.trajectory, ep.item, ep.stop),
             self.macs_paper, self.macs_full, self.flops, self.vitb16, self.panoramas, counts, self.status,
             self.exit_layers, self.encoder_seconds, self.agent_seconds, self.hit_fidelity, self.hit_provenance,
-            self.viewpoints, self.cache_stats)
+            self.viewpoints, self.cache_stats,
+            nonfinite_inputs=self.nonfinite_inputs, nonfinite_outputs=self.nonfinite_outputs)
 
 
 def mean_metrics(records: Iterable[EpisodeRecord]) -> dict[str, float]:

@@ -15,6 +15,7 @@ import copy
 import itertools
 import json
 import math
+import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Iterable, Sequence
@@ -208,6 +209,9 @@ def summarise(logs: Sequence[EpisodeRecord], encoder: AdaptivePanoramaEncoder | 
         GMACs_vit_b16_equiv=float(np.mean([l.vitb16_macs_paper for l in logs])) / 1e9,
         views_per_step={k: sum(l.views[k] for l in logs) / panos for k in logs[0].views},
         mean_exit_layer=float(np.mean(sum((l.exit_layers for l in logs), []))) if any(l.exit_layers for l in logs) else None,
+        # views whose encoder input / output held a NaN or Inf: a run with any is not to be trusted as it is
+        nonfinite_views={"inputs": sum(l.nonfinite_inputs for l in logs),
+                         "outputs": sum(l.nonfinite_outputs for l in logs)},
     )
     cache = None if encoder is None else encoder.cache
     if cache is not None:
@@ -227,6 +231,15 @@ def summarise(logs: Sequence[EpisodeRecord], encoder: AdaptivePanoramaEncoder | 
     )
     out["encoder_ms_per_step"] = 1000.0 * sum(l.encoder_seconds for l in logs) / panos if timed else None
     return out
+
+
+def warn_nonfinite(label: str, counts: dict[str, int]) -> None:
+    """One stderr line when a method's encoder saw or produced NaN / Inf views (the counts are in the
+    report as ``nonfinite_views``): such features reach the agent, so its SR is not the method's."""
+    if counts["inputs"] or counts["outputs"]:
+        print(f"avln: warning: {label}: {counts['inputs']} views with NaN/Inf encoder input and {counts['outputs']} "
+              "with NaN/Inf features reached the agent (nonfinite_views in the report); check the images, the "
+              "preprocessing or the feature file", file=sys.stderr)
 
 
 def hit_fidelity(logs: Sequence[EpisodeRecord]) -> dict:
@@ -392,7 +405,9 @@ class Evaluator:
         torch.manual_seed(self.cfg.seed)
         encoder, observer = self.observer(name, params, online)
         logs, extras = self._records(name, params, online, label or name, observer, extra)
-        return summarise(logs, encoder, timed=online), logs, extras
+        summary = summarise(logs, encoder, timed=online)
+        warn_nonfinite(label or name, summary["nonfinite_views"])
+        return summary, logs, extras
 
     def _records(self, name: str, params: MethodParams, online: bool, label: str, observer,
                  extra: "Callable[[EpisodeRecord], dict] | None" = None) -> tuple[list[EpisodeRecord], list[dict]]:
@@ -561,13 +576,13 @@ class MaskedFeatureObserver:
         pass
 
     def observe(self, ep):
-        from .episodes import StepCost
+        from .episodes import StepCost, nonfinite_views
 
         feats = np.array(self.features(ep.start.scan, ep.viewpoint), dtype=np.float32)
         keep = self.kext.keep(np.asarray(navigable_views(ep.candidates)))
         feats[~keep] = 0.0
         status = np.where(keep, int(ViewStatus.FULL), int(ViewStatus.MASKED))
-        return feats, StepCost(status=status)
+        return feats, StepCost(status=status, nonfinite_outputs=nonfinite_views(feats))
 
 
 def paired_cell(d: dict | None) -> str:
