@@ -90,6 +90,11 @@ class PanoramaResult:
         """MACs of the ``vit1`` probes under another cost model (they are in ``overhead_macs`` already)."""
         return self.probe_views * cost.first_layer_macs()
 
+    def equivalent_macs(self, cost: ViTCost) -> int:
+        """The same views and blocks priced by another cost model (``paper`` convention; the ViT-B/16 column),
+        with the ``vit1`` probes but without the other overheads (they depend on the real backbone)."""
+        return int(sum(cost.view_macs(int(layer), "paper") for layer in self.layers)) + self.probe_macs(cost)
+
     def macs(self, cost: ViTCost, convention: Convention = "paper") -> int:
         """Total MACs of this panorama under a cost model (any model: e.g. ViT-B/16 equivalents)."""
         return int(sum(cost.view_macs(int(layer), convention) for layer in self.layers)) + self.overhead_macs

@@ -281,7 +281,7 @@ class EncoderObserver:
         step = StepCost(
             macs_paper=res.macs(cost, "paper"), macs_full=res.macs(cost, "full"),
             flops=sum(cost.flop_counter_flops(int(l)) for l in res.layers) + 2 * res.overhead_macs,
-            vitb16_macs_paper=sum(self.b16.view_macs(int(l), "paper") for l in res.layers) + res.probe_macs(self.b16),
+            vitb16_macs_paper=res.equivalent_macs(self.b16),
             seconds=res.seconds, status=res.status,
             exit_layers=tuple(int(l) for l, s in zip(res.layers, res.status) if s == ViewStatus.EXITED),
             hit_fidelity=fidelity, hit_provenance=provenance,
