@@ -225,3 +225,45 @@ def test_encoder_results_are_identical_with_the_reference_loop(model, metric, th
         for name in ("hit_ids", "entry_ids"):  # provenance, where the encoder reports it
             if hasattr(g, name):
                 assert np.array_equal(getattr(g, name), getattr(w, name))
+
+
+@pytest.mark.parametrize("radius", [0, 1, 2, 3])
+def test_candidate_matrix_is_the_candidates_of_each_key(radius):
+    """One XOR and bit count over the entries' keys gives each lookup's candidates, in insertion order, also
+    after evictions."""
+    rng = np.random.default_rng(radius)
+    cache = LSHCache(LSHConfig(bits=6, probe_radius=radius, max_bytes=30 * (48 + 16)))
+    for i in range(60):  # the budget holds 30 entries: the first half is evicted
+        cache.insert(int(rng.integers(0, 64)), torch.from_numpy(rng.integers(0, 256, 48).astype(np.uint8)),
+                     torch.zeros(4))
+    assert cache.stats.evictions > 0
+    keys = [int(k) for k in rng.integers(0, 64, 40)]
+    ids, allowed = cache.candidate_matrix(keys)
+    assert ids == sorted(ids) and allowed.any(0).all()
+    for key, row in zip(keys, allowed):
+        assert [e for e, a in zip(ids, row) if a] == list(cache.candidates(key))
+
+
+@pytest.mark.parametrize("preset", ["paper", "honest"])
+def test_keys_and_probes_are_those_of_float_vectors(preset):
+    """Raw RGB stays uint8 from the hash to the stored probe; the keys and every probe's values are those the
+    float32 vectors gave (the hash converts as before), and a stored raw-RGB probe is uint8 as before."""
+    rng = np.random.default_rng(7)
+    images = rng.integers(0, 256, (9, 32, 32, 3), dtype=np.uint8)
+    for metric in ("cosine", "ncc", "ssim"):
+        cache = LSHCache(LSHConfig.preset(preset, metric=metric))
+        keys, flat = cache.keys_for(images)
+        as_float = (torch.from_numpy(images).reshape(9, -1).float() if preset == "paper"
+                    else lsh.thumbnails(images, 16, True))
+        want_keys = cache.hasher.keys(as_float if preset == "paper" else lsh.centred(as_float))
+        assert keys == want_keys
+        for j in range(9):
+            probe = cache.probe_for(flat[j], images.shape[1:])
+            want = as_float[j]
+            want = (lsh.centred(want) if metric == "ncc" else
+                    want.reshape(32, 32, 3).mean(-1).reshape(-1) if metric == "ssim" and preset == "paper" else
+                    want.reshape(-1, 3).mean(1) if metric == "ssim" else want)
+            assert torch.equal(probe.float(), want)
+            eid = cache.insert(keys[j], probe, torch.zeros(2))
+            assert cache.entries[eid][1].probe.dtype == (torch.uint8 if metric == "cosine" and preset == "paper"
+                                                          else torch.float32)

@@ -198,11 +198,12 @@ def _f64(t: Tensor) -> Tensor:
     return t.double() if t.dtype in (torch.uint8, torch.float32) else t.float().double()
 
 
-def _reference_norm(probe: Tensor) -> Tensor:
+def _reference_norm(probe: Tensor, dim: int = 0) -> Tensor:
     """The float32 norm ``cosine_similarity`` divides by, computed the same way: its rounding (~1e-5 at
-    37632 elements) is most of the reference's error, so the vectorised cosine shares it. (Another thread
-    count at lookup than at insert may round it differently; that stays well inside ``_SLACK``.)"""
-    return torch.linalg.vector_norm(probe.float(), 2, dim=0, keepdim=True)
+    37632 elements) is most of the reference's error, so the vectorised cosine shares it (``dim=1``: of
+    each row of a stack of probes, the same per-row reduction). (Another thread count at lookup than at
+    insert may round it differently; that stays well inside ``_SLACK``.)"""
+    return torch.linalg.vector_norm(probe.float(), 2, dim=dim, keepdim=dim == 0)
 
 
 def _moments(probe: Tensor, centred: bool) -> tuple[float, float, float, float]:
@@ -271,8 +272,9 @@ class LSHCache:
 
     # -- keys -------------------------------------------------------------------------------------
     def keys_for(self, images: np.ndarray) -> tuple[list[int], Tensor]:
-        """Bucket keys and the flat float vectors the keys were made from, of uint8 images (N, H, W, 3): raw
-        RGB (``key="rgb"``) or the thumbnails (``key="thumbnail"``, uncentred, in [0, 255]).
+        """Bucket keys and the flat vectors the keys were made from, of uint8 images (N, H, W, 3): raw RGB
+        (``key="rgb"``, kept uint8, as :meth:`insert` stores it) or the thumbnails (``key="thumbnail"``,
+        float32, uncentred, in [0, 255]).
 
         Counted MACs per image: ``rgb``: one per element and bit (the projections); ``thumbnail``: one per
         pixel and channel (grey and area average), one per thumbnail element (centring) and one per
@@ -284,7 +286,7 @@ class LSHCache:
             thumb = thumbnails(images, self.config.thumbnail, self.config.colour)
             self.stats.hash_macs += images.size + thumb.numel() * (1 + bits)
             return self.hasher.keys(centred(thumb)), thumb
-        flat = torch.from_numpy(np.ascontiguousarray(images)).reshape(len(images), -1).float()
+        flat = torch.from_numpy(np.ascontiguousarray(images)).reshape(len(images), -1)  # uint8: exact, 4x smaller
         self.stats.hash_macs += flat.numel() * bits
         return self.hasher.keys(flat), flat
 
@@ -295,6 +297,8 @@ class LSHCache:
         metric = self.config.metric
         if metric in MODEL_METRICS:
             raise ValueError(f"LSH metric {metric!r} needs probe vectors from the model (the encoder makes them)")
+        if metric != "cosine":  # raw RGB rows are uint8: these metrics average them
+            flat = flat.float()
         if metric == "ssim":
             if self.config.key == "thumbnail":
                 return flat if not self.config.colour else flat.reshape(-1, 3).mean(1)
@@ -339,37 +343,35 @@ class LSHCache:
 
     def lookup_many(self, keys: Sequence[int], probes: Sequence[Tensor]) -> list[Tensor | None]:
         """:meth:`lookup` of each (key, probe) in turn, with one matrix product per bucket (multi-probe: one
-        for the whole call, over the union of the lookups' candidates, each lookup masked to its own): lookups
-        do not change any bucket, so answers, statistics, ``last_hit_id(s)`` and LRU order are those of the
-        loop."""
+        for the whole call, over the union of the lookups' candidates, each lookup masked to its own by
+        :meth:`candidate_matrix`): lookups do not change any bucket, so answers, statistics,
+        ``last_hit_id(s)`` and LRU order are those of the loop."""
         if len(keys) != len(probes):
             raise ValueError(f"{len(keys)} keys but {len(probes)} probes")
         chosen: list[int | None] = [None] * len(keys)
-        groups: dict[int, list[int]] = {}
-        for j, key in enumerate(keys):
-            groups.setdefault(key, []).append(j)
-        cands = {key: self.candidates(key) for key in groups}
-        if self.config.probe_radius > 0 and len(groups) > 1:  # candidate sets overlap: one product for all
-            asked = [j for j, key in enumerate(keys) if cands[key]]
-            union = sorted(set().union(*(cands[keys[j]] for j in asked)))
+        if self.config.probe_radius > 0:  # candidate sets overlap: one product for all
+            ids, allowed = self.candidate_matrix(keys)
+            counts = allowed.sum(1).tolist()
+            asked = [j for j, c in enumerate(counts) if c]
             if asked:
-                col = {eid: c for c, eid in enumerate(union)}
-                allowed = torch.zeros(len(asked), len(union), dtype=torch.bool)
-                for i, j in enumerate(asked):
-                    allowed[i, [col[e] for e in cands[keys[j]]]] = True
-                for j, eid in zip(asked, self._choose(union, [probes[j] for j in asked], allowed)):
+                mask = None if bool(allowed[asked].all()) else torch.from_numpy(allowed[asked])
+                for j, eid in zip(asked, self._choose(ids, [probes[j] for j in asked], mask)):
                     chosen[j] = eid
-        else:
+        else:  # one bucket each: one product per bucket asked for
+            groups: dict[int, list[int]] = {}
+            for j, key in enumerate(keys):
+                groups.setdefault(key, []).append(j)
+            counts = [0] * len(keys)
             for key, js in groups.items():
-                ids = cands[key]
+                ids = self.buckets.get(key, [])
                 if ids:
                     for j, eid in zip(js, self._choose(ids, [probes[j] for j in js])):
-                        chosen[j] = eid
+                        chosen[j], counts[j] = eid, len(ids)
         out: list[Tensor | None] = []
         per_element = self._macs_per_element()
-        for key, probe, eid in zip(keys, probes, chosen):
+        for probe, eid, count in zip(probes, chosen, counts):
             self.stats.lookups += 1
-            self.stats.compare_macs += probe.numel() * per_element * len(cands[key])
+            self.stats.compare_macs += probe.numel() * per_element * count
             self.last_hit_id = eid
             if eid is None:
                 out.append(None)
@@ -379,6 +381,21 @@ class LSHCache:
             out.append(self.entries[eid][1].embedding)
         self.last_hit_ids = chosen
         return out
+
+    def candidate_matrix(self, keys: Sequence[int]) -> tuple[list[int], np.ndarray]:
+        """Every entry id any of ``keys`` compares against, in insertion order, and (len(keys), len(ids)) bool:
+        which of them each key's :meth:`candidates` are (entries whose key is within ``probe_radius`` bits
+        of it), from one XOR and bit count over the entries' keys instead of a walk over buckets."""
+        if not self.entries or not len(keys):
+            return [], np.zeros((len(keys), 0), dtype=bool)
+        ids = np.fromiter(self.entries.keys(), np.int64, len(self.entries))
+        entry_keys = np.fromiter((k for k, _ in self.entries.values()), np.int64, len(self.entries))
+        order = np.argsort(ids)  # ids grow with insertion: ascending = insertion order
+        ids, entry_keys = ids[order], entry_keys[order]
+        diff = np.asarray(keys, dtype=np.int64)[:, None] ^ entry_keys[None, :]
+        allowed = diff == 0 if self.config.probe_radius == 0 else np.bitwise_count(diff) <= self.config.probe_radius
+        used = allowed.any(0)
+        return ids[used].tolist(), allowed[:, used]
 
     def _choose(self, ids: list[int], queries: list[Tensor], allowed: Tensor | None = None) -> list[int | None]:
         """The entry of ``ids`` (in insertion order) the reference loop serves each query (None: a miss);
@@ -424,7 +441,9 @@ class LSHCache:
         if d == 0 or not all(t.dim() == 1 and t.numel() == d for t in [*(e.probe for e in entries), *queries]):
             return torch.full((len(queries), len(ids)), float("nan"), dtype=torch.float64)
         mom = torch.tensor([e.moments for e in entries], dtype=torch.float64)  # (n, 4)
-        q = torch.stack([_f64(t) for t in queries])  # (m, d)
+        same = len({t.dtype for t in queries}) == 1
+        stacked = torch.stack(list(queries)) if same else None
+        q = _f64(stacked) if same else torch.stack([_f64(t) for t in queries])  # (m, d)
         step = max(1, _CHUNK_ELEMENTS // d)
         dots = []
         for i in range(0, len(entries), step):
@@ -443,7 +462,7 @@ class LSHCache:
             qsq = (d * (vq + mq**2))[:, 0]
         else:
             eps = 1e-8  # torch's cosine_similarity clamps norms to eps; tiny norms go to the reference anyway
-            qn = torch.cat([_reference_norm(t) for t in queries]).double()
+            qn = (_reference_norm(stacked, dim=1) if same else torch.cat([_reference_norm(t) for t in queries])).double()
             sim = dot / (qn.clamp_min(eps)[:, None] * mom[:, 1].clamp_min(eps))
             qsq = qn**2
         sim[_unusual(qsq)] = float("nan")
@@ -487,6 +506,8 @@ class LSHCache:
     def insert(self, key: int, probe: Tensor, embedding: Tensor) -> int | None:
         """Store an entry; returns its id (None if it can never fit the byte budget)."""
         probe = probe.detach().contiguous()
+        if probe.untyped_storage().nbytes() > probe.numel() * probe.element_size():
+            probe = probe.clone()  # a row of a panorama's vectors: keep only its own bytes
         if self.config.metric == "cosine" and probe.dtype != torch.uint8 and _is_uint8_valued(probe):
             probe = probe.to(torch.uint8)  # raw RGB: 4x smaller, and exact
         embedding = embedding.detach().clone()
