@@ -292,6 +292,9 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
     if not Path(cfg.world_dir).is_dir():
         raise MissingDataError(
             f"world {cfg.world_dir} not found: build it with `avln world build --out {cfg.world_dir}`")
+    from .protocol import chosen_record, refuse_report_split
+
+    refuse_report_split(cfg.world_dir, cfg.split)  # settings are chosen off the report split (avln.protocol)
     t0 = time.perf_counter()
     ev = evaluator or Evaluator(EvalConfig(cfg.world_dir, split=cfg.split, dataset=cfg.dataset, methods=("base",),
                                            params=cfg.params, limit=cfg.limit, use_bank=True,
@@ -359,6 +362,8 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
                    "descent_endpoint": None if endpoint is None else endpoint.label},
         "records": records,
         "chosen": None,
+        # what ``avln eval --chosen`` reads: the setting, the grid, the searched split and agent by content hash
+        "protocol": chosen_record(cfg, chosen, None if chosen is None else chosen.params(cfg.params)),
         "seconds": time.perf_counter() - t0,
     }
     if chosen is not None:

@@ -331,6 +331,9 @@ class Evaluator:
             self.bank = FeatureBank.lazy(self.vit, self.panorama, self.bundle.preprocess)
         self.b16 = _vitb16_cost()
         self.env = GraphEnv(self.connectivity, objects=objects)
+        #: the chosen setting ``avln eval --chosen`` adds as the row labelled ``calibrated``
+        #: (:class:`avln.protocol.ChosenSetting`; None: every row is typed by hand)
+        self.calibrated = None
 
     def with_transform(self, transform: ImageTransform | None) -> "Evaluator":
         """An evaluator for another image condition sharing this one's world, models and panorama cache
@@ -446,15 +449,18 @@ class Evaluator:
 
     def run(self) -> dict:
         from .device import device_info
+        from .protocol import CALIBRATED_LABEL
 
         cfg = self.cfg
-        runs = expand_runs(cfg.methods, cfg.params, cfg.sweeps)
+        runs = [(name, params, run_label(name, params, cfg.sweeps))
+                for name, params in expand_runs(cfg.methods, cfg.params, cfg.sweeps)]
+        if self.calibrated is not None:
+            runs.append((self.calibrated.method, self.calibrated.params, CALIBRATED_LABEL))
         results: list[dict] = []
         episodes: dict[str, list[dict]] = {}
         banked: set[tuple[str, str]] = set()  # viewpoints replayed from the bank (what it encoded for this run)
         bar = tqdm(runs, desc="methods", disable=not self.progress)
-        for name, params in bar:
-            label = run_label(name, params, cfg.sweeps)
+        for name, params, label in bar:
             bar.set_postfix_str(label)
             online = self.bank is None
             summary, logs = self.evaluate(name, params, online=online, label=label)
@@ -467,7 +473,9 @@ class Evaluator:
                 summary["online_matches_bank"] = [l.trajectory for l in logs] == [l.trajectory for l in timed_logs]
             adaptive = method_config(name, params)
             # the resolved cache design, so a report says what ran even after a preset's defaults change
-            results.append({"method": name, "label": label, "params": asdict(params), "config": adaptive.name,
+            # ``calibrated``: the row is a chosen setting (avln.protocol), not one typed by hand
+            results.append({"method": name, "label": label, "calibrated": label == CALIBRATED_LABEL,
+                            "params": asdict(params), "config": adaptive.name,
                             "lsh_config": None if adaptive.lsh is None else asdict(adaptive.lsh), **summary})
             episodes[label] = [episode_row(l) for l in logs]  # rows, JSON-ready
         base = next((r for r in results if r["method"] == "base"), None)
@@ -497,6 +505,7 @@ class Evaluator:
             "bank": None if self.bank is None else {"entries": len(banked)},
             "results": results,
             "episodes": episodes,
+            "chosen": None if self.calibrated is None else self.calibrated.source,
         }
 
 

@@ -1,6 +1,7 @@
 """``avln calibrate``: the cheapest k / A / LSH setting within an SR budget (see :mod:`avln.calibrate`).
 
-Prints the chosen setting as ``avln eval`` flags; ``--json`` also writes the frontier (JSON, markdown, plot).
+Prints the chosen setting as ``avln eval`` flags; ``--json`` also writes the frontier (JSON, markdown, plot)
+and the chosen setting ``avln eval --chosen`` reads (:mod:`avln.protocol`). A report split is refused.
 Exit status 1 when no setting fits the budget.
 """
 
@@ -69,7 +70,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--decide", choices=DECISIONS, default="interval",
                    help="within budget when the lower bound of the paired 95%% interval of (SR - base SR) is "
                         ">= -budget (interval, default), or when the measured SR is (point, the paper's way)")
-    p.add_argument("--json", dest="out", default=None, help="write the report JSON here (+ .md table, .png plot)")
+    p.add_argument("--json", dest="out", default=None,
+                   help="write the report JSON here (+ .md table, .png plot): it holds the chosen setting with the grid, "
+                        "the searched split and the agent by content hash, which `avln eval --chosen OUT` runs as the "
+                        "row labelled calibrated (on another split)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--resume", action="store_true",
                    help="continue the killed calibration of the same --json OUT and settings from its per-episode log "
@@ -129,6 +133,9 @@ def _calibrate(args: argparse.Namespace, group) -> int:
             print("avln: no setting within the SR budget; base is the only option", file=sys.stderr)
         else:
             print(report["chosen"]["eval_command"])
+            if args.out:
+                print(f"report it on another split (the report world): avln eval --chosen {args.out} --methods base "
+                      "--world WORLD", file=sys.stderr)
     for log in logs:
         log.finish()  # the report is on disk: the partial logs go
     return 1 if report["chosen"] is None else 0

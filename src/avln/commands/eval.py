@@ -21,6 +21,10 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--methods", default="base,mue,kext,kext+lsh,kext+thresholds,all",
                    help="comma list: base, all, or '+'-joined kext/thresholds/lsh/mue/tome; the peers nav-only (kext at k=0) "
                         "and random-k (kext with random views); 'combinations' = all 7 of kext/thresholds/lsh")
+    p.add_argument("--chosen", default=None, metavar="C.json",
+                   help="also run the setting `avln calibrate --json C.json` chose, as the row labelled calibrated (its "
+                        "fingerprint kept in the report; refused on the split it was chosen on or for another checkpoint); "
+                        "every other row is reported as not calibrated")
     p.add_argument("--k", type=ints, default=(4,), help="k-extension k (list or range '1..6' sweeps)")
     p.add_argument("--kext-mode", choices=["index", "angular", "random"], default="index",
                    help="index (the paper), angular (wraps around), random (ablation: as many views as index, at random)")
@@ -150,6 +154,8 @@ def run_eval(args: argparse.Namespace) -> int:
 
         if canonical(getattr(args, "device", "cpu")) != "cpu":
             raise DataError("--continuous runs its SGM and encoder on the CPU only: drop --device (or use cpu)")
+        if getattr(args, "chosen", None):
+            raise DataError("--chosen runs on the discrete harness; --continuous has no calibrated row yet")
         from ..continuous import evaluate as ce
 
         return ce.run(args)
@@ -160,9 +166,19 @@ def run_eval(args: argparse.Namespace) -> int:
     if getattr(args, "resume", False) and not args.out:
         raise DataError("--resume continues the partial log of a report: give the same --json OUT as the run it "
                         "continues")
-    if procs > 1:
-        build_config(args)  # bad input fails here, once, before any process starts
+    if procs > 1 or getattr(args, "chosen", None):
+        chosen_setting(args, build_config(args))  # bad input fails here, once, before any process starts
     return launch(_evaluate, args, procs, args.threads, what="an evaluation rank")
+
+
+def chosen_setting(args: argparse.Namespace, cfg):
+    """``--chosen``'s setting, checked against this run's split and agent (:func:`avln.protocol.chosen_for_eval`;
+    None without ``--chosen``)."""
+    if not getattr(args, "chosen", None):
+        return None
+    from ..protocol import chosen_for_eval
+
+    return chosen_for_eval(args.chosen, cfg.world_dir, cfg.dataset, cfg.split, cfg.agent, cfg.checkpoint)
 
 
 def run_settings(evaluator, args: argparse.Namespace) -> dict:
@@ -184,6 +200,7 @@ def _evaluate(args: argparse.Namespace, group) -> int:
     from ..evaluation import Evaluator, markdown_table, write_report
 
     evaluator = Evaluator(build_config(args), transform=image_transform(args), group=group)
+    evaluator.calibrated = chosen_setting(args, evaluator.cfg)
     if getattr(args, "features", None):  # every viewpoint the episodes may reach, checked before any runs
         from ..features_io import require_episode_viewpoints
 

@@ -37,7 +37,31 @@ PRESETS: dict[str, dict] = {
                      house_size=(10.0, 8.5), rooms=(5, 7), train_paths=22, val_seen_paths=2, val_unseen_paths=11),
     "tiny": dict(train_houses=2, val_unseen_houses=1, image_size=32, label_size=16, house_size=(7.0, 6.0),
                  rooms=(3, 4), train_paths=6, val_seen_paths=2, val_unseen_paths=6),
+    # the decision protocol's worlds (issue 34), each of its own seed, so no house is one of another preset's
+    # (tests/test_world_roles.py checks the house seeds): ``calib``, where every setting is chosen (24 held-out
+    # houses, ~1000 instructions), and ``test``, the report split where chosen settings are only measured (64
+    # held-out houses x 14 paths x 3 instructions: ~2690, for a paired SR interval of about +-1.5 points).
+    # Neither has train houses: no agent, recipe or setting ever sees a house of ``test``.
+    "calib": dict(seed=2, train_houses=0, val_unseen_houses=24, image_size=112, label_size=32,
+                  house_size=(10.0, 8.5), rooms=(5, 7), train_paths=22, val_seen_paths=4, val_unseen_paths=14),
+    "test": dict(seed=3, train_houses=0, val_unseen_houses=64, image_size=112, label_size=32,
+                 house_size=(10.0, 8.5), rooms=(5, 7), train_paths=22, val_seen_paths=4, val_unseen_paths=14),
 }
+
+#: what each split of a preset's world is for (written to ``world.json`` as ``split_roles``): ``train``
+#: (agents and recipes are fitted on it), ``calibration`` (adaptive settings are chosen on it),
+#: ``development`` (looked at freely: every sweep and recipe choice so far read val_unseen) and ``report``
+#: (chosen settings are only measured on it; ``avln calibrate`` refuses to search it). Empty splits have none.
+SPLIT_ROLES: dict[str, dict[str, str]] = {
+    **{name: {"train": "train", "val_seen": "development", "val_unseen": "development"}
+       for name in ("default", "large", "pretrain", "tiny")},
+    "calib": {"val_unseen": "calibration"},
+    "test": {"val_unseen": "report"},
+}
+ROLES = ("train", "calibration", "development", "report")
+#: scan names of the protocol's worlds (``calib00``, ``test00``, ...): no scan name of theirs is also one of
+#: another world's, so a feature bank, feature file or log keyed by scan can never mix their houses up
+SCAN_PREFIXES: dict[str, str] = {"calib": "calib", "test": "test"}
 
 
 @dataclass
@@ -70,7 +94,10 @@ class WorldConfig:
         return WorldConfig(preset=name, **values)
 
     def with_houses(self, n: int) -> "WorldConfig":
-        """Split ``n`` houses into train / held-out like the preset does (a quarter held out, at least one)."""
+        """Split ``n`` houses into train / held-out like the preset does (a quarter held out, at least one;
+        all of them in a preset without train houses: ``calib``, ``test``)."""
+        if self.train_houses == 0 and n >= 1:
+            return replace(self, val_unseen_houses=n)
         if n < 2:
             raise DataError("a world needs at least 2 houses (train and val_unseen)")
         unseen = max(1, round(n / 4))
@@ -78,7 +105,8 @@ class WorldConfig:
 
     def scans(self) -> tuple[list[str], list[str]]:
         n = self.train_houses + self.val_unseen_houses
-        names = [f"house{i:02d}" for i in range(n)]
+        prefix = SCAN_PREFIXES.get(self.preset, "house")
+        names = [f"{prefix}{i:02d}" for i in range(n)]
         return names[: self.train_houses], names[self.train_houses:]
 
     def house_seed(self, index: int) -> int:
@@ -166,9 +194,9 @@ def _remove_stale(out: Path, scans: set[str]) -> None:
     """Delete files of houses an earlier, larger build left behind, so the directory matches world.json."""
     import re
 
-    pattern = re.compile(r"^(house\d+)(_connectivity\.json|\.json|\.h5)$")
+    pattern = re.compile(r"^([a-z]+\d+)(_connectivity\.json|\.json|\.h5)$")
     for sub in ("connectivity", "houses", "panoramas"):
-        for p in (out / sub).glob("house*"):
+        for p in (out / sub).glob("*"):
             m = pattern.match(p.name)
             if m and m.group(1) not in scans:
                 p.unlink()
@@ -187,8 +215,7 @@ def build_world(config: WorldConfig, out_dir: str | Path, progress: bool = True,
     ``force=False`` keeps panorama stores whose house layout and image sizes are unchanged."""
     from tqdm import tqdm
 
-    from .house import load_house
-    from .navgraph import NavData, NavViewpoint
+    from .navgraph import load_built_house
     from .tasks import sample_tasks, write_r2r
 
     out = Path(out_dir)
@@ -227,12 +254,7 @@ def build_world(config: WorldConfig, out_dir: str | Path, progress: bool = True,
     # tasks, from the saved layouts and graphs
     tasks: dict[str, list[dict]] = {"train": [], "val_seen": [], "val_unseen": []}
     for scan, i in jobs:
-        layout = json.loads((out / "houses" / f"{scan}.json").read_text())
-        house = load_house(out / "houses" / f"{scan}.json")
-        vps = [NavViewpoint(**v) for v in layout["viewpoints"]]
-        conn = json.loads((out / "connectivity" / f"{scan}_connectivity.json").read_text())
-        edges = {(a, b) for a, item in enumerate(conn) for b, ok in enumerate(item["unobstructed"]) if ok and a < b}
-        nav = NavData(scan, vps, edges)
+        house, nav = load_built_house(out, scan)
         rng = np.random.default_rng(config.house_seed(i) + 2)
         if scan in train:
             tr = sample_tasks(house, nav, config.train_paths, rng)
@@ -261,6 +283,8 @@ def build_world(config: WorldConfig, out_dir: str | Path, progress: bool = True,
         "label_size": config.label_size,
         "camera": {"vfov_deg": 60.0, "height_m": 1.5, "views": 36},
         "splits": {"train": train, "val_seen": train, "val_unseen": unseen},
+        "split_roles": {split: role for split, role in SPLIT_ROLES.get(config.preset, {}).items()
+                        if (train if split != "val_unseen" else unseen)},
         "room_types": list(ROOM_TYPES),
         "object_categories": list(OBJECT_CATEGORIES),
         "colours": list(COLOURS),
