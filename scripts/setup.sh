@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One-time set-up on a fresh Debian machine (as root, or with sudo): headless EGL for MuJoCo, the CPU build
-# of PyTorch, timm (for the real-timm tests) and avln with its test and optional extras. Safe to run again.
+# of PyTorch, timm (for the real-timm tests), Chromium (the report's browser test) and avln with its test and
+# optional extras. Safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SUDO=""
@@ -8,7 +9,8 @@ if [ "$(id -u)" != "0" ] && command -v sudo >/dev/null; then SUDO="sudo"; fi
 if command -v apt-get >/dev/null; then
   need=""
   # EGL/OSMesa: headless MuJoCo. MagickWand: the ImageMagick reference for motion blur (tests only).
-  for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libosmesa6 libmagickwand-dev; do
+  # chromium + chromium-driver: tests/test_report.py opens the run page in headless Chromium (selenium).
+  for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libosmesa6 libmagickwand-dev chromium chromium-driver; do
     dpkg -s "$pkg" >/dev/null 2>&1 || need="$need $pkg"
   done
   if [ -n "$need" ]; then

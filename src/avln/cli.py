@@ -10,7 +10,7 @@ import sys
 from .graph import DataError
 
 #: Command modules, in the order ``avln --help`` lists them.
-COMMAND_MODULES = ("stats", "bench", "world", "train", "eval", "calibrate", "robustness", "features")
+COMMAND_MODULES = ("stats", "bench", "world", "train", "eval", "report", "calibrate", "robustness", "features")
 #: ``avln demo`` is registered by the eval module
 
 #: What ``main`` reports as a one-line error with exit status 2: bad input (a missing or malformed file, an

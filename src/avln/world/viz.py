@@ -31,6 +31,50 @@ def save_png(img: np.ndarray, path: str | Path) -> None:
     plt.imsave(str(path), img)
 
 
+def _draw_house(ax, house: House, labels: bool = True) -> None:
+    """Rooms (tinted by type), walls and furniture onto ``ax``, in metres."""
+    from matplotlib.patches import Rectangle
+
+    from .house import wall_boxes
+
+    for r in house.rooms:
+        ax.add_patch(Rectangle((r.x0, r.y0), r.x1 - r.x0, r.y1 - r.y0, color=_ROOM_TINT[r.type], zorder=0))
+        ax.text(r.x0 + 0.1, r.y1 - 0.1, f"{r.type}\n{r.floor.kind}/{r.wall.kind}" if labels else r.type, va="top",
+                fontsize=7, color="#555")
+    for _, _, bx0, by0, bx1, by1, z0, _ in wall_boxes(house):
+        if z0 < 0.5:
+            ax.add_patch(Rectangle((bx0, by0), bx1 - bx0, by1 - by0, color="#333", zorder=1))
+    for o in house.objects:
+        fx0, fy0, fx1, fy1 = o.footprint()
+        ax.add_patch(Rectangle((fx0, fy0), fx1 - fx0, fy1 - fy0, color=COLOURS[o.colour], ec="k", lw=0.5, zorder=2))
+        if labels:
+            ax.text((fx0 + fx1) / 2, (fy0 + fy1) / 2, o.category, fontsize=5, ha="center", va="center", zorder=3)
+
+
+#: margin (metres) a house plan leaves around the house's bounds
+PLAN_MARGIN = 0.3
+
+
+def draw_house_plan(house: House, out: str | Path, px_per_m: float = 48.0) -> tuple[float, float, float, float]:
+    """The house alone (rooms, walls, furniture; no graph, axes or title) on an image that spans exactly
+    its bounds plus :data:`PLAN_MARGIN`, so a page can draw trajectories over it in metres; returns that
+    extent (x0, y0, x1, y1)."""
+    from matplotlib.figure import Figure
+
+    x0, y0, x1, y1 = house.bounds
+    ext = (x0 - PLAN_MARGIN, y0 - PLAN_MARGIN, x1 + PLAN_MARGIN, y1 + PLAN_MARGIN)
+    dpi = 100.0
+    fig = Figure(figsize=((ext[2] - ext[0]) * px_per_m / dpi, (ext[3] - ext[1]) * px_per_m / dpi), dpi=dpi)
+    ax = fig.add_axes((0.0, 0.0, 1.0, 1.0))
+    _draw_house(ax, house, labels=False)
+    ax.set_xlim(ext[0], ext[2])
+    ax.set_ylim(ext[1], ext[3])
+    ax.set_axis_off()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(str(out), dpi=dpi)
+    return ext
+
+
 def draw_map(house: House, positions: dict[str, np.ndarray], edges: Sequence[tuple[str, str]],
              path: Sequence[str] = (), out: str | Path = "map.png", title: str = "") -> None:
     """Top-down map: rooms (tinted by type, labelled), walls, furniture, graph and an optional path."""
@@ -38,22 +82,10 @@ def draw_map(house: House, positions: dict[str, np.ndarray], edges: Sequence[tup
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Rectangle
-
-    from .house import wall_boxes
 
     x0, y0, x1, y1 = house.bounds
     fig, ax = plt.subplots(figsize=(max(4.0, (x1 - x0) * 0.9), max(4.0, (y1 - y0) * 0.9)))
-    for r in house.rooms:
-        ax.add_patch(Rectangle((r.x0, r.y0), r.x1 - r.x0, r.y1 - r.y0, color=_ROOM_TINT[r.type], zorder=0))
-        ax.text(r.x0 + 0.1, r.y1 - 0.1, f"{r.type}\n{r.floor.kind}/{r.wall.kind}", va="top", fontsize=7, color="#555")
-    for _, _, bx0, by0, bx1, by1, z0, _ in wall_boxes(house):
-        if z0 < 0.5:
-            ax.add_patch(Rectangle((bx0, by0), bx1 - bx0, by1 - by0, color="#333", zorder=1))
-    for o in house.objects:
-        fx0, fy0, fx1, fy1 = o.footprint()
-        ax.add_patch(Rectangle((fx0, fy0), fx1 - fx0, fy1 - fy0, color=COLOURS[o.colour], ec="k", lw=0.5, zorder=2))
-        ax.text((fx0 + fx1) / 2, (fy0 + fy1) / 2, o.category, fontsize=5, ha="center", va="center", zorder=3)
+    _draw_house(ax, house)
     for a, b in edges:
         pa, pb = positions[a], positions[b]
         ax.plot([pa[0], pb[0]], [pa[1], pb[1]], color="#3a7bd5", lw=0.8, zorder=4)
