@@ -186,6 +186,9 @@ class StepCost:
     #: (one of :data:`HIT_PROVENANCE`)
     hit_fidelity: tuple[float, ...] = ()
     hit_provenance: tuple[str, ...] = ()
+    #: per cache hit, in view order: (step, view) whose encoding the cache served (the step indexes the
+    #: episode's observed panoramas, so its viewpoint is ``EpisodeRecord.viewpoints[step]``)
+    hit_sources: tuple[tuple[int, int], ...] = ()
     #: views whose encoder input / output feature held a NaN or Inf (:class:`avln.encoder.PanoramaResult`;
     #: precomputed features count as outputs)
     nonfinite_inputs: int = 0
@@ -253,8 +256,8 @@ class EncoderObserver:
         self.b16 = b16 or ViTCost.from_config(VIT_B16_CONFIG)
         self._caches: dict[str, Any] = {}
         self.fidelity = fidelity
-        #: per episode: cache entry id -> (viewpoint, view index) it was inserted from
-        self._seen: dict[str, dict[int, tuple[str, int]]] = {}
+        #: per episode: cache entry id -> (viewpoint, view index, step) it was inserted from
+        self._seen: dict[str, dict[int, tuple[str, int, int]]] = {}
 
     def begin(self, ep: EpisodeState) -> None:
         self._caches[ep.start.episode_id] = self.encoder.new_cache()
@@ -277,32 +280,35 @@ class EncoderObserver:
         enc, cost = self.encoder, self.encoder.cost
         entry = None if self.bank is None else self.bank.get(scan, vp)
         res = enc.encode(images, navigable_views(ep.candidates), bank=entry, cache=self._caches.get(ep.start.episode_id))
-        fidelity, provenance = self._hits(ep, images, res, entry)
+        fidelity, provenance, sources = self._hits(ep, images, res, entry)
         step = StepCost(
             macs_paper=res.macs(cost, "paper"), macs_full=res.macs(cost, "full"),
             flops=sum(cost.flop_counter_flops(int(l)) for l in res.layers) + 2 * res.overhead_macs,
             vitb16_macs_paper=res.equivalent_macs(self.b16),
             seconds=res.seconds, status=res.status,
             exit_layers=tuple(int(l) for l, s in zip(res.layers, res.status) if s == ViewStatus.EXITED),
-            hit_fidelity=fidelity, hit_provenance=provenance,
+            hit_fidelity=fidelity, hit_provenance=provenance, hit_sources=sources,
             nonfinite_inputs=res.nonfinite_inputs, nonfinite_outputs=res.nonfinite_outputs)
         return res.features.numpy(), step
 
-    def _hits(self, ep: EpisodeState, images: np.ndarray, res, entry) -> tuple[tuple[float, ...], tuple[str, ...]]:
-        """Fidelity and provenance of this step's cache hits, in view order (after the timed encode, so
-        neither its seconds nor its MACs see the side pass); remembers where this step's inserts came from."""
+    def _hits(self, ep: EpisodeState, images: np.ndarray, res, entry
+              ) -> tuple[tuple[float, ...], tuple[str, ...], tuple[tuple[int, int], ...]]:
+        """Fidelity, provenance and source (step, view) of this step's cache hits, in view order (after the
+        timed encode, so neither its seconds nor its MACs see the side pass); remembers where this step's
+        inserts came from. Sources are read off the entry ids alone, so they are kept with fidelity off too."""
         from .encoder import ViewStatus
 
         seen = self._seen.setdefault(ep.start.episode_id, {})
         hits = np.flatnonzero(res.status == ViewStatus.CACHED)
         fidelity: tuple[float, ...] = ()
         provenance: list[str] = []
+        sources = tuple((seen.get(int(res.hit_ids[v]), (None, -1, -1))[2], int(v)) for v in hits)
         if self.fidelity and len(hits):
             # 6 decimals: well inside float32's agreement of bank and online, and half the size in the sidecar
             fidelity = tuple(round(float(f), 6) for f in self.encoder.served_fidelity(res, images, entry)[hits])
             adjacent = set(ep.graph.neighbours(ep.viewpoint))
             for v in hits:
-                src_vp, src_view = seen.get(int(res.hit_ids[v]), (None, -1))
+                src_vp, src_view, _ = seen.get(int(res.hit_ids[v]), (None, -1, -1))
                 if src_view == v and src_vp == ep.viewpoint:
                     provenance.append(HIT_PROVENANCE[0])
                 elif src_view == v and src_vp in adjacent:
@@ -310,8 +316,8 @@ class EncoderObserver:
                 else:
                     provenance.append(HIT_PROVENANCE[2])
         for v in np.flatnonzero(res.entry_ids >= 0):
-            seen[int(res.entry_ids[v])] = (ep.viewpoint, int(v))
-        return fidelity, tuple(provenance)
+            seen[int(res.entry_ids[v])] = (ep.viewpoint, int(v), ep.decisions)
+        return fidelity, tuple(provenance), sources
 
 
 #: the LSH cache's per-episode counters an :class:`EpisodeRecord` keeps (``peak_bytes`` is a maximum, the
@@ -337,6 +343,17 @@ def total_cache_stats(per_episode: Iterable[dict[str, int]]) -> dict[str, int]:
 
 
 VIEW_STATUS_NAMES = ("full", "exited", "cached", "masked")
+
+
+def pack_view_status(status: Sequence[Sequence[int]]) -> list[str]:
+    """Per-step view statuses as one 36-digit string per step (``"0013..."``, digits as in
+    ``avln.encoder.ViewStatus``): a third of a JSON list of ints, for the report's ``.episodes.jsonl``."""
+    return ["".join(str(int(v)) for v in row) for row in status]
+
+
+def unpack_view_status(packed: Sequence) -> list[list[int]]:
+    """:func:`pack_view_status` read back; lists of ints (a partial log's rows) pass through."""
+    return [[int(c) for c in row] if isinstance(row, str) else [int(v) for v in row] for row in packed]
 
 
 @dataclass
@@ -370,6 +387,9 @@ class EpisodeRecord:
     viewpoints: list[str] = field(default_factory=list)
     #: the episode's LSH cache counters (:data:`CACHE_COUNTERS`), None without a cache
     cache_stats: dict[str, int] | None = None
+    #: per cache hit, in step then view order: the [step, view] whose encoding was served (the step indexes
+    #: ``viewpoints``; -1 where the entry's origin is unknown)
+    hit_sources: list[list[int]] = field(default_factory=list)
     #: views of the episode whose encoder input / output held a NaN or Inf (the run reports their total)
     nonfinite_inputs: int = 0
     nonfinite_outputs: int = 0
@@ -399,11 +419,15 @@ def record_to_row(record: EpisodeRecord) -> dict:
 
 
 def record_from_row(row: dict) -> EpisodeRecord:
-    """The record of a :func:`record_to_row` dict (extra keys, such as a log's ``key``, are ignored)."""
+    """The record of a :func:`record_to_row` dict or of an :func:`avln.evaluation.episode_row` (extra keys,
+    such as a log's ``key``, are ignored)."""
     from dataclasses import fields
 
     names = {f.name for f in fields(EpisodeRecord)}
-    return EpisodeRecord(**{k: v for k, v in row.items() if k in names})
+    kept = {k: v for k, v in row.items() if k in names}
+    if "view_status" in kept:  # a report's packed rows read back as a log's
+        kept["view_status"] = unpack_view_status(kept["view_status"])
+    return EpisodeRecord(**kept)
 
 
 def _action_str(a: Action) -> str:
@@ -494,6 +518,7 @@ class _Accumulator:
     exit_layers: list[int] = field(default_factory=list)
     hit_fidelity: list[float] = field(default_factory=list)
     hit_provenance: list[str] = field(default_factory=list)
+    hit_sources: list[list[int]] = field(default_factory=list)
     viewpoints: list[str] = field(default_factory=list)
     cache_stats: dict[str, int] | None = None
     nonfinite_inputs: int = 0
@@ -511,6 +536,7 @@ class _Accumulator:
         self.exit_layers += list(c.exit_layers)
         self.hit_fidelity += list(c.hit_fidelity)
         self.hit_provenance += list(c.hit_provenance)
+        self.hit_sources += [list(s) for s in c.hit_sources]
         self.nonfinite_inputs += c.nonfinite_inputs
         self.nonfinite_outputs += c.nonfinite_outputs
 
@@ -526,7 +552,7 @@ class _Accumulator:
             None if ep.stop is None else ep.stop.object_id, task.metrics(ep.graph, ep.trajectory, ep.item, ep.stop),
             self.macs_paper, self.macs_full, self.flops, self.vitb16, self.panoramas, counts, self.status,
             self.exit_layers, self.encoder_seconds, self.agent_seconds, self.hit_fidelity, self.hit_provenance,
-            self.viewpoints, self.cache_stats,
+            self.viewpoints, self.cache_stats, self.hit_sources,
             nonfinite_inputs=self.nonfinite_inputs, nonfinite_outputs=self.nonfinite_outputs)
 
 

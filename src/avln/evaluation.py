@@ -543,10 +543,14 @@ def paired_vs(baseline: str, episodes: dict[str, list[EpisodeRecord]], seed: int
 
 
 def episode_row(record: EpisodeRecord) -> dict:
-    """One episode of one method, as the report's ``.episodes.jsonl`` keeps it (per-step view statuses are
-    summed into ``views``; everything needed to pair methods on the same episodes is kept)."""
+    """One episode of one method, as the report's ``.episodes.jsonl`` keeps it: every field, with the
+    per-step view statuses packed one string per step (:func:`avln.episodes.pack_view_status`; the exit
+    layers of the exited views follow in ``exit_layers``, the cache hits' origins in ``hit_sources``), so a
+    finished run can still be drawn step by step (``avln report``)."""
+    from .episodes import pack_view_status
+
     row = record_to_row(record)
-    row.pop("view_status")
+    row["view_status"] = pack_view_status(record.view_status)
     return row
 
 

@@ -69,6 +69,11 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue the killed run of the same --json OUT and settings from its partial log (refused "
                         "if the settings differ); the report equals an uninterrupted run's")
+    p.add_argument("--report", nargs="?", const="", default=None, metavar="DIR",
+                   help="also write the run's HTML page (avln report) into DIR (default: <OUT folder>/<OUT stem>_report)")
+    from .report import add_page_arguments
+
+    add_page_arguments(p)
     p.add_argument("--procs", type=int, default=1,
                    help="shard the episodes over N processes on this machine (gloo; the rendezvous of `avln train "
                         "agent --procs`); under torchrun leave it at 1: the ranks come from torchrun")
@@ -163,6 +168,8 @@ def run_eval(args: argparse.Namespace) -> int:
         from ..graph import MissingDataError
 
         raise MissingDataError(f"world {args.world} not found: build it with `avln world build --out {args.world}`")
+    if getattr(args, "report", None) is not None and not args.out:
+        raise DataError("--report draws the run's report: give --json OUT too")
     if getattr(args, "resume", False) and not args.out:
         raise DataError("--resume continues the partial log of a report: give the same --json OUT as the run it "
                         "continues")
@@ -227,6 +234,11 @@ def _evaluate(args: argparse.Namespace, group) -> int:
             paths = write_report(report, args.out)
             print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
         log.finish()  # the report is on disk: the partial logs go
+        if main and getattr(args, "report", None) is not None:
+            from ..report import write_page
+
+            info = write_page(args.out, args.report or None, thumbnails=not args.no_thumbnails)
+            print(f"wrote {info.index}", file=sys.stderr)
     return 0
 
 
@@ -242,7 +254,12 @@ def run_demo(args: argparse.Namespace) -> int:
               f"whole split: `avln demo --limit 0` or `avln eval --world {world}`)", file=sys.stderr)
     parser = argparse.ArgumentParser()
     add_eval_arguments(parser)
-    eval_args = parser.parse_args(["--world", str(world), "--json", str(Path(args.out) / "eval.json")]
+    page = Path(args.out) / "report"
+    eval_args = parser.parse_args(["--world", str(world), "--json", str(Path(args.out) / "eval.json"),
+                                   "--report", str(page)]
                                   + (["--limit", str(args.limit)] if args.limit else [])
                                   + (["--timing"] if args.timing else []))
-    return run_eval(eval_args)
+    rc = run_eval(eval_args)
+    if rc == 0:
+        print(f"demo: the run's page (open it in a browser): {page / 'index.html'}")
+    return rc
