@@ -17,8 +17,7 @@ import numpy as np
 def augmented_items(world_dir: str | Path, paths_per_house: int, seed: int = 0) -> list:
     """``paths_per_house`` new shortest-path tasks (3 instructions each) in every train house, as NavItems."""
     from ..datasets import NavItem, load_dataset
-    from ..world.house import load_house
-    from ..world.navgraph import NavData, NavViewpoint
+    from ..world.navgraph import load_built_house
     from ..world.tasks import sample_tasks
 
     root = Path(world_dir)
@@ -27,15 +26,11 @@ def augmented_items(world_dir: str | Path, paths_per_house: int, seed: int = 0) 
     held_out = {(it.scan, it.path[0], it.path[-1]) for it in load_dataset("r2r", "val_seen", root)}
     items: list = []
     for h, scan in enumerate(train_scans):
-        layout = json.loads((root / "houses" / f"{scan}.json").read_text())
-        house = load_house(root / "houses" / f"{scan}.json")
-        vps = [NavViewpoint(**v) for v in layout["viewpoints"]]
-        ids = [v.id for v in vps]
-        conn = json.loads((root / "connectivity" / f"{scan}_connectivity.json").read_text())
-        edges = {(a, b) for a, item in enumerate(conn) for b, ok in enumerate(item["unobstructed"]) if ok and a < b}
+        house, nav = load_built_house(root, scan)
+        ids = [v.id for v in nav.viewpoints]
         exclude = {(ids.index(s), ids.index(g)) for sc, s, g in held_out if sc == scan}
         rng = np.random.default_rng([seed, h, 7919])
-        tasks = sample_tasks(house, NavData(scan, vps, edges), paths_per_house, rng, exclude=exclude)
+        tasks = sample_tasks(house, nav, paths_per_house, rng, exclude=exclude)
         for t_i, t in enumerate(tasks):
             path = tuple(t["path"])
             for k, text in enumerate(t["instructions"]):

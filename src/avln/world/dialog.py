@@ -29,9 +29,9 @@ import numpy as np
 from ..atomic import atomic_write_text
 from ..geometry import heading_elevation
 from ..graph import DataError, NavGraph, parse_connectivity
-from .house import House, Room, load_house
+from .house import House, Room
 from .instructions import _cap, _join, _pick, _start, obj_name, path_facts, room_name
-from .navgraph import NavData, NavViewpoint, connectivity_json
+from .navgraph import NavData, connectivity_json, load_built_house
 from .tasks import spread_sample
 
 SPLITS = ("train", "val_seen", "val_unseen")
@@ -67,12 +67,7 @@ class Game:
 
 def load_house_nav(root: Path, scan: str) -> tuple[House, NavData, NavGraph]:
     """A house's layout, its NavData (viewpoints with rooms, edges) and its graph, from a built world."""
-    layout = json.loads((root / "houses" / f"{scan}.json").read_text())
-    house = load_house(root / "houses" / f"{scan}.json")
-    vps = [NavViewpoint(**v) for v in layout["viewpoints"]]
-    conn = json.loads((root / "connectivity" / f"{scan}_connectivity.json").read_text())
-    edges = {(a, b) for a, item in enumerate(conn) for b, ok in enumerate(item["unobstructed"]) if ok and a < b}
-    nav = NavData(scan, vps, edges)
+    house, nav = load_built_house(root, scan)
     return house, nav, parse_connectivity(scan, connectivity_json(nav))
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .house import House
+from .house import House, load_house
 from .render import CAMERA_HEIGHT, Scene
 
 RAY_HEIGHTS = (0.15, 0.5, 1.0, CAMERA_HEIGHT)
@@ -237,3 +237,13 @@ def write_connectivity(nav: NavData, connectivity_dir: Path) -> Path:
     path = connectivity_dir / f"{nav.scan}_connectivity.json"
     path.write_text(json.dumps(connectivity_json(nav)))
     return path
+
+
+def load_built_house(root: Path, scan: str) -> tuple[House, NavData]:
+    """House ``scan`` of a built world: its layout and its NavData (the layout's viewpoints, with rooms, and
+    the connectivity file's edges; visibility is not read back), for the generators that run after the build."""
+    path = Path(root) / "houses" / f"{scan}.json"
+    vps = [NavViewpoint(**v) for v in json.loads(path.read_text())["viewpoints"]]
+    conn = json.loads((Path(root) / "connectivity" / f"{scan}_connectivity.json").read_text())
+    edges = {(a, b) for a, item in enumerate(conn) for b, ok in enumerate(item["unobstructed"]) if ok and a < b}
+    return load_house(path), NavData(scan, vps, edges)
