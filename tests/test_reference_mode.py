@@ -255,3 +255,28 @@ def test_method_names_and_task_defaults():
     assert reference_k("reverie") == 6 and reference_k("r2r") == 4 and reference_k("soon") == 4
     with pytest.raises(Exception, match="reference"):
         reference_config("nav-only+tome")
+
+
+def test_eval_runs_both_fidelities_side_by_side(tiny_world, tiny_checkpoint, tmp_path, capsys):
+    """``avln eval --fidelity reference,avln``: every method in both, paired against one base; the two bases
+    walk the same trajectories (base is the plain encoder in both), the reference MuE runs online."""
+    import json
+
+    from avln.cli import main
+
+    out = tmp_path / "fid.json"
+    assert main(["eval", "--world", str(tiny_world), "--checkpoint", str(tiny_checkpoint), "--split", "val_unseen",
+                 "--limit", "2", "--methods", "base,kext,mue,all", "--k", "1", "--fidelity", "reference,avln",
+                 "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    rows = {r["label"] if "label" in r else r["method"]: r for r in report["results"]}
+    labels = set(rows)
+    for m in ("base", "kext", "mue", "all"):
+        assert f"{m}[fidelity=reference]" in labels and f"{m}[fidelity=avln]" in labels, labels
+    eps = {}
+    for line in (tmp_path / "fid.episodes.jsonl").read_text().splitlines():
+        row = json.loads(line)
+        eps.setdefault(row.get("label") or row.get("method"), []).append(row)
+    a, b = eps["base[fidelity=reference]"], eps["base[fidelity=avln]"]
+    assert [r["trajectory"] for r in a] == [r["trajectory"] for r in b]
+    assert rows["kext[fidelity=reference]"]["views_per_step"]["masked"] > 0

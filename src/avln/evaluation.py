@@ -77,6 +77,13 @@ class MethodParams:
     #: ToMe tokens merged per block (methods with ``tome``); see :class:`avln.mechanisms.tome.ToMeConfig`
     #: for the default (r = 4 on the reference ViT-Tiny/112's 49 patches = ToMe's r = 16 on ViT-B/16's 196)
     tome_r: int = ToMeConfig().r
+    #: whose semantics the mechanisms follow: ``avln`` (avln's designs) or ``reference`` (the paper's
+    #: reference code: :mod:`avln.reference_encoder`; its cache, skipped-view feature, unrounded thresholds,
+    #: panorama-level MuE and accounting)
+    fidelity: str = "avln"
+
+
+FIDELITIES = ("avln", "reference")
 
 
 def method_mechanisms(name: str) -> set[str]:
@@ -138,6 +145,7 @@ def relevant_params(name: str) -> tuple[str, ...]:
         out += ["lsh_cache", "lsh_threshold", "lsh_metric"]
     if "tome" in parts:
         out.append("tome_r")
+    out.append("fidelity")  # every method, base too: the reference counts compute its own way
     return tuple(out)
 
 
@@ -357,9 +365,19 @@ class Evaluator:
         return self._panos[key]
 
     def encoder(self, name: str, params: MethodParams) -> AdaptivePanoramaEncoder | None:
-        """The adaptive encoder of a method (None when the agent reads precomputed features)."""
+        """The adaptive encoder of a method (None when the agent reads precomputed features); with
+        ``params.fidelity == "reference"`` the reference code's semantics (:mod:`avln.reference_encoder`)."""
         if self.vit is None:
             return None
+        if params.fidelity not in FIDELITIES:
+            raise DataError(f"unknown fidelity {params.fidelity!r}; use one of {', '.join(FIDELITIES)}")
+        if params.fidelity == "reference":
+            from .reference_encoder import ReferencePanoramaEncoder, reference_config
+
+            ref = reference_config(name, params.k, params.aggressiveness,
+                                   0.85 if params.lsh_threshold is None else params.lsh_threshold,
+                                   params.mue_threshold)
+            return ReferencePanoramaEncoder(self.vit, ref, self.bundle.preprocess)
         config = method_config(name, params)
         try:
             return AdaptivePanoramaEncoder(self.vit, config, self.bundle.preprocess)
@@ -377,11 +395,16 @@ class Evaluator:
         merging = config.tome is not None and config.tome.r > 0
         encoder = self.encoder(name, params)
         if encoder is None:
+            if params.fidelity == "reference":
+                raise DataError("--fidelity reference runs the reference code's encoder; this agent reads "
+                                "precomputed features (use the agent's backbone)")
             if merging:
                 raise DataError(f"method {name!r} merges tokens inside the backbone; this agent reads "
                                 "precomputed features, so only base and kext apply")
             return None, precomputed_observer(self.bundle.features, config)
-        bank = None if online or merging else self.bank
+        # the reference MuE compares the whole panorama's tokens: the bank keeps per-view similarities only
+        panorama_mue = getattr(getattr(encoder, "reference", None), "mode", None) == "mue"
+        bank = None if online or merging or panorama_mue else self.bank
         b16 = self.b16
         if merging:
             from .compute import scaled_tome_r

@@ -25,7 +25,14 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
                    help="also run the setting `avln calibrate --json C.json` chose, as the row labelled calibrated (its "
                         "fingerprint kept in the report; refused on the split it was chosen on or for another checkpoint); "
                         "every other row is reported as not calibrated")
-    p.add_argument("--k", type=ints, default=(4,), help="k-extension k (list or range '1..6' sweeps)")
+    p.add_argument("--k", type=ints, default=None,
+                   help="k-extension k (list or range '1..6' sweeps; default 4, or the reference scripts' k for the "
+                        "task with --fidelity reference: 6 for REVERIE)")
+    p.add_argument("--fidelity", type=strs, default=("avln",),
+                   help="whose semantics the mechanisms follow: avln (default: avln's designs) or reference (the "
+                        "paper's reference code: normalised-input cache that also serves skipped views, skipped "
+                        "views as the final norm's bias, unrounded thresholds, panorama-level MuE, its "
+                        "accounting; avln.reference_encoder); a comma list runs both, paired against one base")
     p.add_argument("--kext-mode", choices=["index", "angular", "random"], default="index",
                    help="index (the paper), angular (wraps around), random (ablation: as many views as index, at random)")
     p.add_argument("--aggressiveness", type=floats, default=(9e-4,), help="A in T = exp(-A R) (list sweeps)")
@@ -121,13 +128,17 @@ def build_config(args: argparse.Namespace):
     methods: list[str] = []
     for m in strs(args.methods):
         methods += list(COMBINATIONS) if m == "combinations" else [m]
+    if args.k is None:
+        from ..reference_encoder import DEFAULT_K, reference_k
+
+        args.k = (reference_k(args.dataset) if tuple(args.fidelity) == ("reference",) else DEFAULT_K,)
     sweeps = {"k": args.k, "aggressiveness": args.aggressiveness, "lsh_cache": args.lsh_cache,
               "lsh_threshold": args.lsh_threshold, "lsh_metric": args.lsh_metric, "mue_threshold": args.mue_threshold,
-              "tome_r": args.tome_r}
+              "tome_r": args.tome_r, "fidelity": tuple(args.fidelity)}
     params = MethodParams(k=args.k[0], kext_mode=args.kext_mode, aggressiveness=args.aggressiveness[0],
                           lsh_cache=args.lsh_cache[0], lsh_threshold=args.lsh_threshold[0],
                           lsh_metric=args.lsh_metric[0], mue_threshold=args.mue_threshold[0],
-                          tome_r=args.tome_r[0])
+                          tome_r=args.tome_r[0], fidelity=args.fidelity[0])
     sweeps = {k: v for k, v in sweeps.items() if len(v) > 1}
     agent, agent_options = resolve_agent(args, [m for m, _ in expand_runs(methods, params, sweeps)])
     return EvalConfig(world_dir=args.world, split=args.split, dataset=args.dataset, methods=tuple(methods),
