@@ -307,6 +307,7 @@
     if (other !== base) cols.append(drawColumn(ep, other, si, atDiff));
     document.querySelectorAll("#eplist a.ep-link").forEach(a => a.classList.toggle("current", a.dataset.ep === state.ep));
     box.dataset.ready = `${state.ep}|${state.m}|${state.step}`;
+    if (window.AVLN_FIRST_MS === undefined) window.AVLN_FIRST_MS = performance.now();  // load time, measured
   }
 
   /* ---------------------------------------------------------------- state in the hash */
