@@ -112,12 +112,14 @@ def merge_tokens(x: Tensor, size: Tensor, plan: MergePlan) -> tuple[Tensor, Tens
     if plan.r == 0:
         return x, size
     d = x.shape[-1]
-    xf = x.float()
     s_a, s_b = size[:, 1::2], size[:, 2::2]
     pick, into, keep = plan.merged.unsqueeze(-1), plan.dest.unsqueeze(-1), plan.kept.unsqueeze(-1)
-    # only B tokens that received a merge change; CLS and kept A tokens are copied bit for bit
-    mass_b = (xf[:, 2::2] * s_b).scatter_add(1, into.expand(-1, -1, d), (xf[:, 1::2] * s_a).gather(1, pick.expand(-1, -1, d)))
-    s_b = s_b.scatter_add(1, into, s_a.gather(1, pick))
+    # only B tokens that received a merge change; CLS and kept A tokens are copied bit for bit. The merged A
+    # tokens are picked before they are weighted (r rows, not |A|)
+    s_pick = s_a.gather(1, pick)
+    mass_a = x[:, 1::2].gather(1, pick.expand(-1, -1, d)).float() * s_pick
+    mass_b = (x[:, 2::2].float() * s_b).scatter_add_(1, into.expand(-1, -1, d), mass_a)
+    s_b = s_b.scatter_add(1, into, s_pick)
     kept_a = x[:, 1::2].gather(1, keep.expand(-1, -1, d))
     new_x = torch.cat([x[:, :1], kept_a, (mass_b / s_b).to(x.dtype)], dim=1)
     return new_x, torch.cat([size[:, :1], s_a.gather(1, keep), s_b], dim=1)
