@@ -396,11 +396,12 @@ def test_graph_layer_matches_the_fused_reference_and_old_checkpoints_load(tmp_pa
     old layout (``qkv`` / ``proj``) loads through ``upgrade_state`` into the same outputs."""
     import torch.nn.functional as F
 
-    from avln.duet.model import GraphLayer, upgrade_state
+    from avln.agent.blocks import PreNormBlock
+    from avln.duet.model import upgrade_state
 
     torch.manual_seed(0)
     cfg = DuetConfig(hidden=16, heads=2, global_layers=1, dropout=0.0)
-    layer = GraphLayer(cfg).eval()
+    layer = PreNormBlock(cfg.hidden, cfg.heads, cfg.mlp_ratio, cfg.dropout).eval()
     n, t, lang_len = 2, 5, 4
     x, lang = torch.randn(n, t, 16), torch.randn(n, lang_len, 16)
     bias = torch.randn(n, 2, t, t)
@@ -416,7 +417,7 @@ def test_graph_layer_matches_the_fused_reference_and_old_checkpoints_load(tmp_pa
         ref = x + a.proj(att)
         ref = ref + layer.cross_attn(layer.norm_cross(ref), lang_k, lang_v, lang_pad)
         ref = ref + layer.ff(layer.norm_ff(ref))
-        got = layer(x, bias, lang_k, lang_v, lang_pad)
+        got = layer(x, lang_k, lang_v, lang_pad, bias=bias)
     assert torch.allclose(got, ref, atol=1e-6)
     # an old-layout policy state dict (fused qkv) loads into the same weights
     policy = DuetPolicy(DuetConfig(hidden=16, heads=2, global_layers=2, lang_layers=1, local_layers=1, vocab_size=12,

@@ -24,6 +24,7 @@ from torch import Tensor, nn
 
 from ..geometry import NUM_VIEWS, Candidate, angle_feature, view_angles
 from ..text import PAD_ID, Tokenizer
+from .blocks import PreNormBlock
 
 ANGLE_DIM = 4  # HAMT's (sin h, cos h, sin e, cos e)
 TYPE_HISTORY_CLS, TYPE_HISTORY, TYPE_VIEW, TYPE_CANDIDATE, TYPE_STOP = range(5)
@@ -220,72 +221,6 @@ def collate_steps(steps: Sequence[StepInput], episode: Sequence[int] | None = No
     )
 
 
-class FeedForward(nn.Sequential):
-    def __init__(self, dim: int, hidden: int, dropout: float):
-        super().__init__(nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, dim))
-
-
-class Attention(nn.Module):
-    """Multi-head attention whose keys/values can be projected separately (and cached / gathered)."""
-
-    def __init__(self, dim: int, heads: int):
-        super().__init__()
-        self.heads = heads
-        self.q = nn.Linear(dim, dim)
-        self.kv = nn.Linear(dim, 2 * dim)
-        self.proj = nn.Linear(dim, dim)
-
-    def keys_values(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """(N, S, C) -> keys and values (N, heads, S, C / heads)."""
-        n, s, c = x.shape
-        kv = self.kv(x).reshape(n, s, 2, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
-        return kv[0], kv[1]
-
-    def forward(self, x: Tensor, k: Tensor, v: Tensor, key_pad: Tensor | None = None,
-                bias: Tensor | None = None) -> Tensor:
-        """Queries ``x`` (N, Q, C) over keys/values (N, heads, S, c); ``key_pad`` (N, S) True = ignore, or
-        ``bias`` (N, heads, Q, S): an additive float mask (-inf on keys to ignore), e.g. DUET's distances."""
-        n, q_len, c = x.shape
-        q = self.q(x).reshape(n, q_len, self.heads, c // self.heads).transpose(1, 2)
-        if (key_pad is None) == (bias is None):
-            raise ValueError("Attention needs exactly one of key_pad and bias")
-        mask = bias if bias is not None else ~key_pad[:, None, None, :]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        return self.proj(out.transpose(1, 2).reshape(n, q_len, c))
-
-
-class CrossModalLayer(nn.Module):
-    """Pre-norm block over the few query tokens (history, candidates, STOP): self-attention, then
-    cross-attention to the language tokens and the 36 panorama tokens together, then a feed-forward.
-
-    Only the ~10 query tokens are updated; language and panorama act as memory, so a step costs a small
-    fraction of a full single-stream transformer over all ~100 tokens (the agent trains on 2 CPU cores).
-    """
-
-    def __init__(self, cfg: AgentConfig):
-        super().__init__()
-        h = cfg.hidden
-        self.norm_self = nn.LayerNorm(h)
-        self.self_attn = Attention(h, cfg.heads)
-        self.norm_cross = nn.LayerNorm(h)
-        self.norm_memory = nn.LayerNorm(h)
-        self.cross_attn = Attention(h, cfg.heads)
-        self.norm_ff = nn.LayerNorm(h)
-        self.ff = FeedForward(h, int(h * cfg.mlp_ratio), cfg.dropout)
-        self.drop = nn.Dropout(cfg.dropout)
-
-    def memory(self, tokens: Tensor) -> tuple[Tensor, Tensor]:
-        """Cross-attention keys/values of memory tokens (language once per episode, panorama per step)."""
-        return self.cross_attn.keys_values(self.norm_memory(tokens))
-
-    def forward(self, x: Tensor, pad: Tensor, mem_k: Tensor, mem_v: Tensor, mem_pad: Tensor) -> Tensor:
-        q = self.norm_self(x)
-        k, v = self.self_attn.keys_values(q)
-        x = x + self.drop(self.self_attn(q, k, v, pad))
-        x = x + self.drop(self.cross_attn(self.norm_cross(x), mem_k, mem_v, mem_pad))
-        return x + self.drop(self.ff(self.norm_ff(x)))
-
-
 class ViewEmbedding(nn.Module):
     """feature + angle (+ type) -> token; all-zero features use a learned 'missing view' vector."""
 
@@ -336,7 +271,8 @@ class NavAgent(nn.Module):
         self.hist_cls = nn.Parameter(torch.zeros(h))
         self.stop = nn.Parameter(torch.zeros(h))
         self.embed_drop = nn.Dropout(cfg.dropout)
-        self.layers = nn.ModuleList([CrossModalLayer(cfg) for _ in range(cfg.xmodal_layers)])
+        self.layers = nn.ModuleList([PreNormBlock(h, cfg.heads, cfg.mlp_ratio, cfg.dropout)
+                                     for _ in range(cfg.xmodal_layers)])
         self.out_norm = nn.LayerNorm(h)
         self.score = nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, 1))
         nn.init.normal_(self.hist_cls, std=0.02)
@@ -383,7 +319,7 @@ class NavAgent(nn.Module):
         for layer in self.layers:
             lk, lv = layer.memory(lang)  # per episode, then gathered per sample
             pk, pv = layer.memory(pano)
-            x = layer(x, pad, torch.cat([lk[b.episode], pk], 2), torch.cat([lv[b.episode], pv], 2), mem_pad)
+            x = layer(x, torch.cat([lk[b.episode], pk], 2), torch.cat([lv[b.episode], pv], 2), mem_pad, key_pad=pad)
         scored = self.out_norm(x[:, -(c_len + 1):])
         logits = self.score(scored).squeeze(-1)
         mask = torch.cat([b.cand_mask, ~false], dim=1)

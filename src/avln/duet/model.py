@@ -6,13 +6,14 @@ Per decision:
 * **language**: the instruction, encoded once per episode (as the reference agent);
 * **local (fine) branch**: one token per navigable candidate and a local STOP token self-attend and
   cross-attend to the language and the current panorama's 36 view tokens (the reference agent's
-  cross-modal layers, without its history); it scores STOP and each candidate;
+  cross-modal layers, :class:`avln.agent.blocks.PreNormBlock`, without its history); it scores STOP and
+  each candidate;
 * **global (coarse) branch**: one token per map node (visited, current, frontier: see
   :mod:`avln.duet.map`) and a global STOP token; node tokens carry the node's feature, its direction and
   distances from the agent, its kind and visit step. Self-attention is biased per head by a learned
   function of the pairwise shortest-path distance in the map (DUET's graph-aware attention); tokens
-  cross-attend to the language. It scores STOP and every node; only frontier nodes are actions (visited
-  ones too under ``DuetConfig.revisit``);
+  cross-attend to the language (the same block). It scores STOP and every node; only frontier nodes are
+  actions (visited ones too under ``DuetConfig.revisit``);
 * **dynamic fusion**: a gate ``g = sigmoid(W [global STOP; local STOP])`` mixes the two: STOP gets
   ``g * global + (1 - g) * local``, a frontier node that is a candidate gets its local score, any other
   frontier gets the local scores of the candidates that lead back to visited nodes, summed (DUET's
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from functools import partial
 from typing import Sequence
 
 import numpy as np
@@ -36,8 +38,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..agent.model import (ANGLE_DIM, AgentConfig, Attention, CrossModalLayer, FeedForward, ViewEmbedding,
-                           candidate_angle, relative_angles)
+from ..agent.blocks import PreNormBlock
+from ..agent.model import ANGLE_DIM, AgentConfig, ViewEmbedding, candidate_angle, relative_angles
 from ..geometry import NUM_VIEWS, Candidate
 from ..text import PAD_ID, Tokenizer
 from .map import FRONTIER, VISITED, TopoMap
@@ -71,7 +73,7 @@ class DuetConfig:
         return asdict(self)
 
     def layer_config(self) -> AgentConfig:
-        """The reference agent's config for the modules reused from it (view embedding, layers)."""
+        """The reference agent's config for the module reused from it (the view embedding)."""
         return AgentConfig(vocab_size=self.vocab_size, img_dim=self.img_dim, hidden=self.hidden, heads=self.heads,
                            mlp_ratio=self.mlp_ratio, dropout=self.dropout, feat_dropout=self.feat_dropout,
                            env_dropout=self.env_dropout, max_instr_len=self.max_instr_len)
@@ -194,36 +196,7 @@ class DuetOutput:
     gate: Tensor
 
 
-# ------------------------------------------------------------------ layers
-
-
-class GraphLayer(nn.Module):
-    """Pre-norm block over the global tokens: self-attention with an additive per-head bias (the map's
-    shortest-path distances), cross-attention to the language, feed-forward. The reference agent's
-    :class:`~avln.agent.model.Attention` for both attentions."""
-
-    def __init__(self, cfg: DuetConfig):
-        super().__init__()
-        h = cfg.hidden
-        self.norm_self = nn.LayerNorm(h)
-        self.self_attn = Attention(h, cfg.heads)
-        self.norm_cross = nn.LayerNorm(h)
-        self.norm_memory = nn.LayerNorm(h)
-        self.cross_attn = Attention(h, cfg.heads)
-        self.norm_ff = nn.LayerNorm(h)
-        self.ff = FeedForward(h, int(h * cfg.mlp_ratio), cfg.dropout)
-        self.drop = nn.Dropout(cfg.dropout)
-
-    def memory(self, lang: Tensor) -> tuple[Tensor, Tensor]:
-        return self.cross_attn.keys_values(self.norm_memory(lang))
-
-    def forward(self, x: Tensor, bias: Tensor, lang_k: Tensor, lang_v: Tensor, lang_pad: Tensor) -> Tensor:
-        """``bias`` (N, heads, T, T) float, -inf on padded keys."""
-        q = self.norm_self(x)
-        k, v = self.self_attn.keys_values(q)
-        x = x + self.drop(self.self_attn(q, k, v, bias=bias))
-        x = x + self.drop(self.cross_attn(self.norm_cross(x), lang_k, lang_v, lang_pad))
-        return x + self.drop(self.ff(self.norm_ff(x)))
+# ------------------------------------------------------------------ checkpoint filter
 
 
 def upgrade_state(state: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -273,8 +246,10 @@ class DuetPolicy(nn.Module):
         self.local_stop = nn.Parameter(torch.zeros(h))
         self.global_stop = nn.Parameter(torch.zeros(h))
         self.embed_drop = nn.Dropout(cfg.dropout)
-        self.local_layers = nn.ModuleList([CrossModalLayer(lcfg) for _ in range(cfg.local_layers)])
-        self.global_layers = nn.ModuleList([GraphLayer(cfg) for _ in range(cfg.global_layers)])
+        # both branches: the reference agent's block; the global one's self-attention biased by map distances
+        block = partial(PreNormBlock, h, cfg.heads, cfg.mlp_ratio, cfg.dropout)
+        self.local_layers = nn.ModuleList([block() for _ in range(cfg.local_layers)])
+        self.global_layers = nn.ModuleList([block() for _ in range(cfg.global_layers)])
         self.dist_bias = nn.Linear(1, cfg.heads)  # per head: w * d + b (DUET: one linear of the distance)
         self.local_norm = nn.LayerNorm(h)
         self.global_norm = nn.LayerNorm(h)
@@ -324,7 +299,7 @@ class DuetPolicy(nn.Module):
         for layer in self.local_layers:
             lk, lv = layer.memory(lang)
             pk, pv = layer.memory(pano)
-            x = layer(x, pad, torch.cat([lk[b.episode], pk], 2), torch.cat([lv[b.episode], pv], 2), mem_pad)
+            x = layer(x, torch.cat([lk[b.episode], pk], 2), torch.cat([lv[b.episode], pv], 2), mem_pad, key_pad=pad)
         x = self.local_norm(x)
         local = self.local_score(x).squeeze(-1).masked_fill(pad, -math.inf)  # (N, 1 + C)
 
@@ -338,7 +313,7 @@ class DuetPolicy(nn.Module):
         bias = bias.masked_fill(gpad[:, None, None, :], -math.inf)
         for layer in self.global_layers:
             lk, lv = layer.memory(lang)
-            y = layer(y, bias, lk[b.episode], lv[b.episode], pad_rows)
+            y = layer(y, lk[b.episode], lv[b.episode], pad_rows, bias=bias)
         y = self.global_norm(y)
         global_ = self.global_score(y).squeeze(-1).masked_fill(gpad, -math.inf)  # (N, 1 + G)
 
