@@ -192,6 +192,46 @@ def load_agent_only(path: str | Path, map_location: str | torch.device = "cpu",
     return ReferenceModels(base.vit, load_agent_state(state), dict(state.get("meta", {})))
 
 
+def write_card(ckpt: Path, meta: Mapping[str, Any], stamp: bool = True) -> Path:
+    """The checkpoint's card beside it (``<stem>.json``): ``meta``, after the file's name, sha256 and size
+    with ``stamp``. The full trainers (``avln train all`` / ``duet``) write ``meta`` alone, as their shipped
+    cards were written."""
+    card = ckpt.with_suffix(".json")
+    head = {"file": ckpt.name, "sha256": file_sha256(ckpt), "size_mb": round(ckpt.stat().st_size / 1e6, 2)} if stamp else {}
+    card.write_text(json.dumps({**head, **meta}, indent=2, default=float) + "\n")
+    return card
+
+
+def install(ckpt: Path, card: Path) -> Path:
+    """Copy a checkpoint and its card into avln/checkpoints, where a bare ``--checkpoint <stem>`` finds it
+    (``reference.pt`` / ``duet.pt``: the shipped defaults)."""
+    import shutil
+
+    dst = default_checkpoint_path().with_name(ckpt.name)
+    shutil.copyfile(ckpt, dst)
+    shutil.copyfile(card, dst.with_suffix(".json"))
+    return dst
+
+
+def publish(ckpt: Path, meta: Mapping[str, Any], install_it: bool = False, stamp: bool = True,
+            usage: str = "") -> Path:
+    """Every trainer's last step: the card beside ``ckpt`` (:func:`write_card`), then with ``install_it``
+    both copied into avln/checkpoints (:func:`install`); ``usage`` (``{stem}`` filled in) is printed with
+    the installed path. Returns the card."""
+    card = write_card(ckpt, meta, stamp)
+    print(f"wrote {ckpt} ({ckpt.stat().st_size / 1e6:.1f} MB) and {card}")
+    if install_it:
+        dst = install(ckpt, card)
+        print(f"installed as {dst}" + (f" ({usage.format(stem=dst.stem)})" if usage else ""))
+    return card
+
+
+def file_sha256(path: str | Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def strip_hamt_prefixes(state: Mapping[str, Any], prefixes: tuple[str, ...] = HAMT_PREFIXES) -> dict[str, Tensor]:
     """timm-layout ViT weights out of a HAMT-style checkpoint.
 

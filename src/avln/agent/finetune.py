@@ -24,6 +24,7 @@ from pathlib import Path
 import torch
 
 from ..graph import DataError
+from .checkpoint import install, write_card  # noqa: F401  (where the fine-tunes' card writer was)
 from .train_config import AgentTrainConfig
 
 #: tasks a fine-tune can target (each validates on its own dataset)
@@ -195,7 +196,7 @@ def link_banks(src: str | Path, out: Path) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     from ..paired import paired_metrics
-    from .checkpoint import default_checkpoint_path, load_reference, save_agent_only
+    from .checkpoint import default_checkpoint_path, file_sha256, load_reference, publish, save_agent_only
     from .cli_args import feature_layers
     from .history import extend_history, extend_vocabulary
     from .pipeline import ensure_features, with_agent_worlds
@@ -244,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
         "trained_with": "avln train finetune",
         "command": "avln " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("avln") else None,
         "task": cfg.task, "init": str(args.init or default_checkpoint_path().name),
-        "base_agent_sha256": _sha256(Path(args.init) if args.init else default_checkpoint_path()),
+        "base_agent_sha256": file_sha256(Path(args.init) if args.init else default_checkpoint_path()),
         "history": {"from": base.agent.cfg.max_history, "to": tuned.cfg.max_history,
                     "how": "rows past the old last copy it (avln.agent.history.extend_history)"},
         "words_added": added, "vocab_size": len(tuned.tokenizer),
@@ -256,35 +257,5 @@ def run(args: argparse.Namespace) -> int:
     vit_from = "reference" if args.init is None else str(Path(args.init).resolve())
     name = args.name or "reference_" + "_".join(tasks)
     ckpt = save_agent_only(out / f"{name}.pt", tuned, base.vit, meta, vit_from=vit_from)
-    card = write_card(ckpt, meta)
-    print(f"wrote {ckpt} ({ckpt.stat().st_size / 1e6:.1f} MB) and {card}")
-    if args.install:
-        dst = install(ckpt, card)
-        print(f"installed as {dst} (avln eval --checkpoint {dst.stem})")
+    publish(ckpt, meta, args.install, usage="avln eval --checkpoint {stem}")
     return 0
-
-
-def write_card(ckpt: Path, meta: dict) -> Path:
-    """The checkpoint's card beside it (``<stem>.json``): file name, sha256, size and ``meta``."""
-    card = ckpt.with_suffix(".json")
-    card.write_text(json.dumps({"file": ckpt.name, "sha256": _sha256(ckpt),
-                                "size_mb": round(ckpt.stat().st_size / 1e6, 2), **meta}, indent=2, default=float) + "\n")
-    return card
-
-
-def install(ckpt: Path, card: Path) -> Path:
-    """Copy a fine-tune and its card into avln/checkpoints, where a bare ``--checkpoint <stem>`` finds it."""
-    import shutil
-
-    from .checkpoint import default_checkpoint_path
-
-    dst = default_checkpoint_path().with_name(ckpt.name)
-    shutil.copyfile(ckpt, dst)
-    shutil.copyfile(card, dst.with_suffix(".json"))
-    return dst
-
-
-def _sha256(path: Path) -> str:
-    import hashlib
-
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()

@@ -180,18 +180,9 @@ def run(args: argparse.Namespace, trained_with: str = "avln train agent") -> int
 
 
 def _save(out: Path, vit, agent, meta: dict, install: bool) -> None:
-    import shutil
+    from .checkpoint import CHECKPOINT_NAME, publish, save_reference
 
-    from .checkpoint import CARD_NAME, CHECKPOINT_NAME, default_checkpoint_path, save_reference
-
-    ckpt = save_reference(out / CHECKPOINT_NAME, vit, agent, meta)
-    (out / CARD_NAME).write_text(json.dumps(meta, indent=2) + "\n")
-    print(f"wrote {ckpt} ({ckpt.stat().st_size / 1e6:.1f} MB)")
-    if install:
-        dst = default_checkpoint_path()
-        shutil.copyfile(ckpt, dst)
-        shutil.copyfile(out / CARD_NAME, dst.with_name(CARD_NAME))
-        print(f"installed as {dst}")
+    publish(save_reference(out / CHECKPOINT_NAME, vit, agent, meta), meta, install, stamp=False)
 
 
 def run_all(args: argparse.Namespace) -> int:

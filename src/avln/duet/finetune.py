@@ -93,8 +93,8 @@ def config_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     from ..agent.cli_args import feature_layers
-    from ..agent.finetune import (NEW_WORD_TASKS, _sha256, install, link_banks, task_items, training_items,
-                                  write_card)
+    from ..agent.checkpoint import file_sha256, publish, write_card
+    from ..agent.finetune import NEW_WORD_TASKS, link_banks, task_items, training_items
     from ..agent.history import extend_vocabulary
     from ..agent.pipeline import ensure_features, with_agent_worlds
     from ..agent.rollouts import items_task
@@ -145,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     meta = {
         "trained_with": "avln train duet-finetune",
         "command": "avln " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("avln") else None,
-        "tasks": list(tasks), "init": init.name, "base_agent_sha256": _sha256(init),
+        "tasks": list(tasks), "init": init.name, "base_agent_sha256": file_sha256(init),
         "visit_steps": {"from": base.agent.cfg.max_steps, "to": tuned.cfg.max_steps,
                         "how": "rows past the old last copy it (avln.duet.finetune.extend_steps)"},
         "revisit": tuned.cfg.revisit, "words_added": added, "vocab_size": len(tuned.tokenizer),
@@ -157,19 +157,13 @@ def run(args: argparse.Namespace) -> int:
     vit_from = init.name if init.parent == default_checkpoint_path().parent else str(init.resolve())
     ckpt = out / f"{name}.pt"
 
-    def write(meta: dict) -> Path:
-        save_duet_agent_only(ckpt, tuned, base.vit, meta, vit_from=vit_from)
-        return write_card(ckpt, meta)
-
-    write(meta)
+    save_duet_agent_only(ckpt, tuned, base.vit, meta, vit_from=vit_from)
+    write_card(ckpt, meta)
     # through the harness as `avln eval --agent duet --checkpoint` loads it: recorded, so the file can be checked
     if args.check_items:
         meta["check"] = {t: check(args.world, ckpt, limit=args.check_items, dataset=t) for t in tasks
                          if t in ("r2r_back", "cvdn")}
     meta["wall_s_total"] = round(time.time() - t0, 1)
-    card = write(meta)
-    print(f"wrote {ckpt} ({ckpt.stat().st_size / 1e6:.1f} MB) and {card}")
-    if args.install:
-        dst = install(ckpt, card)
-        print(f"installed as {dst} (avln eval --agent duet --checkpoint {dst.stem})")
+    save_duet_agent_only(ckpt, tuned, base.vit, meta, vit_from=vit_from)
+    publish(ckpt, meta, args.install, usage="avln eval --agent duet --checkpoint {stem}")
     return 0

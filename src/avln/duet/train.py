@@ -248,16 +248,9 @@ def check(world: str | Path, checkpoint: Path, split: str = "val_unseen", limit:
 
 
 def save(out: Path, vit, agent: DuetPolicy, meta: dict, install: bool = False) -> Path:
-    import shutil
-
-    from .agent import CARD_NAME, CHECKPOINT_NAME, default_checkpoint_path, save_duet
+    from ..agent.checkpoint import publish
+    from .agent import CHECKPOINT_NAME, save_duet
 
     ckpt = save_duet(out / CHECKPOINT_NAME, vit, agent, meta)
-    (out / CARD_NAME).write_text(json.dumps(meta, indent=2) + "\n")
-    print(f"wrote {ckpt} ({ckpt.stat().st_size / 1e6:.1f} MB)")
-    if install:
-        dst = default_checkpoint_path()
-        shutil.copyfile(ckpt, dst)
-        shutil.copyfile(out / CARD_NAME, dst.with_name(CARD_NAME))
-        print(f"installed as {dst}")
+    publish(ckpt, meta, install, stamp=False, usage="avln eval --agent duet")
     return ckpt
