@@ -280,3 +280,24 @@ def test_eval_runs_both_fidelities_side_by_side(tiny_world, tiny_checkpoint, tmp
     a, b = eps["base[fidelity=reference]"], eps["base[fidelity=avln]"]
     assert [r["trajectory"] for r in a] == [r["trajectory"] for r in b]
     assert rows["kext[fidelity=reference]"]["views_per_step"]["masked"] > 0
+
+
+def test_reference_accounting_counts_n_plus_one_panoramas(tiny_world, tiny_checkpoint):
+    """A trajectory of n decisions counts n + 1 panoramas under the reference's accounting: the extra one,
+    encoded after STOP, is reported apart (GMACs_after_stop), never folded into GMACs."""
+    from avln.compute import ViTCost
+    from avln.evaluation import EvalConfig, Evaluator, MethodParams
+
+    ev = Evaluator(EvalConfig(str(tiny_world), split="val_unseen", methods=("base",), limit=2,
+                              checkpoint=str(tiny_checkpoint)), progress=False)
+    ref, ref_records = ev.evaluate("base", MethodParams(fidelity="reference"), online=False)
+    own, own_records = ev.evaluate("base", MethodParams(), online=False)
+    cost = ViTCost.from_config(ev.vit.cfg)
+    panorama = 36 * cost.full_view_macs("paper")
+    for r, o in zip(ref_records, own_records):
+        assert r.macs_paper == o.macs_paper == r.panoramas * panorama  # n decisions: n panoramas in GMACs
+        assert r.after_stop_macs_paper == panorama and o.after_stop_macs_paper == 0  # + 1 after STOP
+    assert ref["GMACs_after_stop"] == pytest.approx(panorama / 1e9)
+    assert ref["GMACs"] == pytest.approx(own["GMACs"])
+    assert ref["GMACs_vit_b16_equiv_with_stop"] == pytest.approx(
+        ref["GMACs_vit_b16_equiv"] + vit_b16_panorama_gmacs(), rel=1e-9)

@@ -291,6 +291,21 @@ class EncoderObserver:
             nonfinite_inputs=res.nonfinite_inputs, nonfinite_outputs=res.nonfinite_outputs)
         return res.features.numpy(), step
 
+    def observe_after_stop(self, ep: EpisodeState) -> tuple[int, int]:
+        """(MACs, ViT-B/16 MACs) of the panorama an encoder that counts as the reference does
+        (``counts_after_stop``) encodes once more at the final viewpoint after STOP, with the episode's
+        cache; (0, 0) for avln's encoders, which count one panorama per decision."""
+        if not getattr(self.encoder, "counts_after_stop", False):
+            return 0, 0
+        scan, vp = ep.start.scan, ep.viewpoint
+        images = self.panorama(scan, vp)
+        if self.transform is not None:
+            images = self.transform(images, (ep.start.episode_id, ep.decisions))
+        entry = None if self.bank is None else self.bank.get(scan, vp)
+        res = self.encoder.encode(images, navigable_views(ep.candidates), bank=entry,
+                                  cache=self._caches.get(ep.start.episode_id))
+        return res.macs(self.encoder.cost, "paper"), res.equivalent_macs(self.b16)
+
     def _hits(self, ep: EpisodeState, images: np.ndarray, res, entry
               ) -> tuple[tuple[float, ...], tuple[str, ...], tuple[tuple[int, int], ...]]:
         """Fidelity, provenance and source (step, view) of this step's cache hits, in view order (after the
@@ -393,6 +408,10 @@ class EpisodeRecord:
     #: views of the episode whose encoder input / output held a NaN or Inf (the run reports their total)
     nonfinite_inputs: int = 0
     nonfinite_outputs: int = 0
+    #: the reference code's accounting (``fidelity="reference"``): it encodes the panorama once more after
+    #: STOP (one more than the decisions); its MACs and their ViT-B/16 price, kept out of ``macs_paper``
+    after_stop_macs_paper: int = 0
+    after_stop_vitb16_macs_paper: int = 0
 
     @property
     def instr_id(self) -> str:  # the R2R name of an episode id
@@ -499,7 +518,10 @@ def _run_batch(chunk: Sequence, starts: Sequence[EpisodeStart], task: Task, env:
         for i, a in zip(active, actions):
             acc[i].agent_seconds += dt
             env.step(eps[i], as_action(a))
+    after_stop = getattr(observer, "observe_after_stop", None)
     for ep, a in zip(eps, acc):
+        if after_stop is not None:
+            a.after_stop = after_stop(ep)
         a.cache_stats = observer.end(ep)
         records.append(a.record(ep, task))
     return records
@@ -523,6 +545,7 @@ class _Accumulator:
     cache_stats: dict[str, int] | None = None
     nonfinite_inputs: int = 0
     nonfinite_outputs: int = 0
+    after_stop: tuple[int, int] = (0, 0)
 
     def add(self, c: StepCost) -> None:
         self.macs_paper += c.macs_paper
@@ -553,7 +576,8 @@ class _Accumulator:
             self.macs_paper, self.macs_full, self.flops, self.vitb16, self.panoramas, counts, self.status,
             self.exit_layers, self.encoder_seconds, self.agent_seconds, self.hit_fidelity, self.hit_provenance,
             self.viewpoints, self.cache_stats, self.hit_sources,
-            nonfinite_inputs=self.nonfinite_inputs, nonfinite_outputs=self.nonfinite_outputs)
+            nonfinite_inputs=self.nonfinite_inputs, nonfinite_outputs=self.nonfinite_outputs,
+            after_stop_macs_paper=self.after_stop[0], after_stop_vitb16_macs_paper=self.after_stop[1])
 
 
 def mean_metrics(records: Iterable[EpisodeRecord]) -> dict[str, float]:

@@ -215,6 +215,11 @@ def summarise(logs: Sequence[EpisodeRecord], encoder: AdaptivePanoramaEncoder | 
         GMACs_full=float(np.mean([l.macs_full for l in logs])) / 1e9,
         GFLOPs=float(np.mean([l.flops for l in logs])) / 1e9,
         GMACs_vit_b16_equiv=float(np.mean([l.vitb16_macs_paper for l in logs])) / 1e9,
+        # the reference's extra panorama after STOP (fidelity "reference" only; 0 otherwise), kept apart so it
+        # cannot inflate a reduction unnoticed: the reference's own per-trajectory count adds it
+        GMACs_after_stop=float(np.mean([l.after_stop_macs_paper for l in logs])) / 1e9,
+        GMACs_vit_b16_equiv_with_stop=float(np.mean([l.vitb16_macs_paper + l.after_stop_vitb16_macs_paper
+                                                     for l in logs])) / 1e9,
         views_per_step={k: sum(l.views[k] for l in logs) / panos for k in logs[0].views},
         mean_exit_layer=float(np.mean(sum((l.exit_layers for l in logs), []))) if any(l.exit_layers for l in logs) else None,
         # views whose encoder input / output held a NaN or Inf: a run with any is not to be trusted as it is

@@ -207,6 +207,10 @@ class ReferencePanoramaEncoder(AdaptivePanoramaEncoder):
     (module docstring). ``encode`` returns a :class:`ReferencePanoramaResult`; skipped views carry the final
     norm of zero tokens, status ``MASKED``; served views status ``CACHED``."""
 
+    #: the harness encodes the final panorama once more after STOP and reports it beside the decisions'
+    #: (:meth:`avln.episodes.EncoderObserver.observe_after_stop`), as the reference's loop does
+    counts_after_stop = True
+
     def __init__(self, backbone, config: ReferenceConfig = ReferenceConfig(), preprocess=None):
         needs_exit = config.uses_exit or config.mode == "mue"
         exit_cfg = ExitConfig(mode="uniform", threshold=config.mue_threshold) if needs_exit else None
