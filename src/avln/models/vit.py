@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..mechanisms.early_exit import NEVER_EXIT, exit_allowed, exit_mask
+from ..registry import Registry
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -253,11 +254,7 @@ class EarlyExitMixin:
             if movable == 0 or not exit_allowed(li, min_layers, self.depth):
                 h, old_norm = nh, None
                 continue
-            new_v, old_v = self._exit_vectors(nh)[:movable], self._exit_vectors(h)[:movable]
-            with _fp32(new_v):
-                new_norm = _norms(new_v)
-                sim = exit_cosine(new_v, old_v, new_norm, _norms(old_v) if old_norm is None else old_norm)
-            done = exit_mask(sim, thr, li, min_layers, self.depth)
+            done, new_norm = self._exit_check(nh, h, movable, thr, old_norm, li, min_layers)
             if bool(done.any()):
                 leave = F.pad(done, (0, active.numel() - movable))
                 idx = active[leave]
@@ -271,6 +268,17 @@ class EarlyExitMixin:
         if active.numel():
             features[active] = self.cls_feature(self._tokens(h))
         return ExitResult(features, exit_layer, block_rows)
+
+    def _exit_check(self, new, old, movable: int, thr: Tensor, old_norm: Tensor | None, layer: int,
+                    min_layers: int) -> tuple[Tensor, Tensor]:
+        """Which of the first ``movable`` rows leave after block ``layer`` (``new``: its output, ``old``: its
+        input, ``old_norm``: their norms when the previous block's check took them), and the norms of
+        ``new``'s rows for the next block's check."""
+        new_v, old_v = self._exit_vectors(new)[:movable], self._exit_vectors(old)[:movable]
+        with _fp32(new_v):
+            new_norm = _norms(new_v)
+            sim = exit_cosine(new_v, old_v, new_norm, _norms(old_v) if old_norm is None else old_norm)
+        return exit_mask(sim, thr, layer, min_layers, self.depth), new_norm
 
 
 #: torch's ``cosine_similarity`` clamps each norm to this
@@ -350,13 +358,12 @@ def vit_base_patch16_224(**kw) -> VisionTransformer:
     return VisionTransformer(replace(VIT_B16_CONFIG, **kw))
 
 
-MODELS = {"vit-tiny": vit_tiny, "vit-small": vit_small_patch16_224, "vit-b16": vit_base_patch16_224}
+MODELS: Registry = Registry("model", {"vit-tiny": vit_tiny, "vit-small": vit_small_patch16_224,
+                                     "vit-b16": vit_base_patch16_224})
 
 
 def create_model(name: str, **kw) -> VisionTransformer:
-    if name not in MODELS:
-        raise ValueError(f"unknown model {name!r}; choose from {sorted(MODELS)}")
-    return MODELS[name](**kw)
+    return MODELS.get(name)(**kw)
 
 
 def config_from_state_dict(state: dict[str, Tensor], num_heads: int | None = None) -> ViTConfig:
