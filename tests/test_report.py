@@ -228,3 +228,41 @@ def test_page_in_headless_chromium(tiny_run, tiny_world, tmp_path):
         assert not [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
     finally:
         browser.quit()
+
+
+# ---------------------------------------------------------------- information-loss analysis
+
+
+def test_cls_attention_reads_the_blocks_without_changing_them():
+    import torch
+
+    from avln.models.vit import ViTConfig, VisionTransformer
+    from avln.report.analysis import cls_attention
+
+    torch.manual_seed(0)
+    vit = VisionTransformer(ViTConfig(img_size=32, patch_size=8, embed_dim=48, depth=3, num_heads=3)).eval()
+    x = torch.randn(1, 3, 32, 32)
+    before = vit.forward_features(x)
+    maps = cls_attention(vit, x)
+    assert maps.shape == (3, 4, 4) and (maps >= 0).all()
+    # what the CLS token gives the patches: its softmax row minus what it gives itself, so below 1
+    assert ((maps.sum((1, 2)) > 0) & (maps.sum((1, 2)) < 1)).all()
+    assert torch.equal(vit.forward_features(x), before)  # the hooks are gone and changed nothing
+
+
+def test_analysis_of_the_first_step(tiny_run, tiny_world, tmp_path):
+    rows = _rows(tiny_run)
+    method = "kext+lsh+mue"
+    eid = next(e for e, r in rows[method].items() if "1" in r["view_status"][0])  # exits at its first step
+    info = write_page(tiny_run, tmp_path / "a", episodes=eid, thumbnails=False, world=tiny_world, analysis=eid)
+    html = (tmp_path / "a" / "index.html").read_text()
+    page = json.loads(html.split("window.AVLN_RUN=", 1)[1].split(";</script>", 1)[0])
+    a = page["analysis"][eid]
+    (d,) = a["deltas"]
+    assert d["label"] == method and d["visual"] > 0 and d["language"] == 0.0  # k-extension zeroes views
+    first = rows[method][eid]["view_status"][0]
+    exited = [v for v, s in enumerate(first) if s == "1"]
+    assert a["attention"] and {x["view"] for x in a["attention"]} <= set(exited)
+    layers = dict(zip(exited, rows[method][eid]["exit_layers"]))
+    for x in a["attention"]:
+        assert x["layer"] == layers[x["view"]] < x["depth"] and (tmp_path / "a" / x["img"]).is_file()

@@ -16,7 +16,8 @@ def add_page_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..report import write_page
 
-    info = write_page(args.run, args.out, episodes=args.episodes, thumbnails=not args.no_thumbnails, world=args.world)
+    info = write_page(args.run, args.out, episodes=args.episodes, thumbnails=not args.no_thumbnails, world=args.world,
+                      analysis=args.analysis)
     for note in info.notes:
         print(f"report: {note}", file=sys.stderr)
     print(f"wrote {info.index} ({info.episodes} episodes in {info.chunks} chunks, {info.sprites} thumbnail sprites, "
@@ -33,5 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="episodes the browser holds: a number N (the first N) or comma-separated ids (default: all)")
     p.add_argument("--world", default=None,
                    help="the run's world or data folder, where its config's world_dir is not found from here")
+    p.add_argument("--analysis", nargs="?", const="", default=None, metavar="N|IDS",
+                   help="the information-loss analysis at the first step of these episodes (default: the first 3): "
+                        "the agent's visual / language / history embeddings against base's, and attention maps of "
+                        "exited views at their exit layer beside full depth (re-encodes those panoramas online)")
     add_page_arguments(p)
     p.set_defaults(func=run)

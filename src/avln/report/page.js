@@ -305,9 +305,36 @@
     const atDiff = diff !== null && diff !== undefined && state.step === diff;
     cols.append(drawColumn(ep, base, si, atDiff));
     if (other !== base) cols.append(drawColumn(ep, other, si, atDiff));
+    drawAnalysis(ep.id);
     document.querySelectorAll("#eplist a.ep-link").forEach(a => a.classList.toggle("current", a.dataset.ep === state.ep));
     box.dataset.ready = `${state.ep}|${state.m}|${state.step}`;
     if (window.AVLN_FIRST_MS === undefined) window.AVLN_FIRST_MS = performance.now();  // load time, measured
+  }
+
+  /* ---------------------------------------------------------------- information loss (--analysis) */
+  function drawAnalysis(id) {
+    const box = document.getElementById("analysis"); box.replaceChildren();
+    const A = (R.analysis || {})[id];
+    if (!A) {
+      const some = Object.keys(R.analysis || {});
+      if (some.length) { const p = el("p", { class: "note", text: "information-loss analysis for: " }); some.forEach(e => p.append(epLink(e))); box.append(p); }
+      return;
+    }
+    box.append(el("h3", { text: "Information loss at the first step (avln report --analysis)" }));
+    if (A.deltas.length) {
+      const t = el("table", { class: "data", id: "deltas" });
+      t.append(el("tr", {}, ...["method", "visual L2 (rel.)", "language L2 (rel.)", "history L2 (rel.)"].map(h => el("th", { text: h }))));
+      for (const d of A.deltas) t.append(el("tr", {}, el("td", { text: d.label }),
+        ...["visual", "language", "history"].map(k => el("td", { text: `${d[k].toFixed(3)} (${(100 * d[k + "_rel"]).toFixed(1)}%)` }))));
+      box.append(el("div", { class: "meta", text: "the agent's embeddings against base's: mean L2 distance per token (relative to base's mean norm); visual: the 36 view tokens, language: the instruction's states, history: the history summary token after the cross-modal layers" }), t);
+    }
+    if (A.attention.length) {
+      box.append(el("div", { class: "meta", text: "CLS attention over the patches (mean over heads): the view | at its exit layer | at full depth" }));
+      const row = el("div", { class: "row" });
+      for (const a of A.attention) row.append(el("figure", {}, el("img", { src: a.img, alt: `${a.label} view ${a.view}` }),
+        el("figcaption", { text: `${a.label}: view ${a.view}, exit layer ${a.layer} of ${a.depth}` })));
+      box.append(row);
+    }
   }
 
   /* ---------------------------------------------------------------- state in the hash */

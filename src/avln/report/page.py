@@ -79,10 +79,11 @@ def panorama_source(run: D.Run, world: Path | None):
 
 
 def write_page(run_json: str | Path, out: str | Path | None = None, episodes: str | None = None,
-               thumbnails: bool = True, world: str | Path | None = None) -> PageInfo:
+               thumbnails: bool = True, world: str | Path | None = None, analysis: str | None = None) -> PageInfo:
     """Write the run page of ``run_json`` into ``out`` (default :func:`default_out`); ``episodes``: which
     the browser holds (all; a number N: the first N; or comma-separated ids); ``thumbnails`` False leaves
-    the grids as coloured cells (for panoramas whose licence forbids redistributing them)."""
+    the grids as coloured cells (for panoramas whose licence forbids redistributing them); ``analysis``:
+    the episodes (same forms; "" = the first 3) of the information-loss analysis (:mod:`.analysis`)."""
     run = D.load_run(run_json)
     out = Path(out) if out is not None else default_out(run_json)
     ids = D.select_episodes(run, episodes)
@@ -150,6 +151,14 @@ def write_page(run_json: str | Path, out: str | Path | None = None, episodes: st
     else:
         notes.append("written with --no-thumbnails: the grids show statuses only")
 
+    analysed: dict = {}
+    if analysis is not None:
+        from .analysis import analyse
+
+        wanted_ids = [e for e in D.select_episodes(run, analysis or "3") if e in set(ids)]
+        analysed, why = analyse(run, wanted_ids, world_dir, out)
+        notes += why
+
     base = run.base
     discord = {label: D.discordant(run, base, label) for label in labels if base is not None and label != base}
     cfg = run.report.get("config") or {}
@@ -162,7 +171,7 @@ def write_page(run_json: str | Path, out: str | Path | None = None, episodes: st
     page = {"title": f"avln run: {cfg.get('dataset', '?')} {cfg.get('split', '?')}", "meta": meta,
             "labels": labels, "base": base, "table": D.run_table(run), "plot": D.plot_points(run),
             "paired": D.paired_rows(run), "discordant": discord, "episodes": index, "scans": scan_rows,
-            "thumbs": use_thumbs, "thumb": THUMB, "notes": notes,
+            "thumbs": use_thumbs, "thumb": THUMB, "notes": notes, "analysis": analysed,
             "palette": {"status": STATUS_COLOURS, "methods": list(METHOD_COLOURS)}}
     index_path = out / "index.html"
     index_path.write_text(render_html(page))
@@ -194,7 +203,8 @@ def render_html(page: dict) -> str:
 <div id="instruction"></div>
 <div class="row"><div id="mapbox"></div>
 <div><div class="steps" id="steps"></div><div class="legend" id="status-legend"></div>
-<div class="cols" id="cols"></div></div></div></div></div>
+<div class="cols" id="cols"></div></div></div>
+<div id="analysis"></div></div></div>
 <script>window.AVLN_RUN={_script_json(page)};</script>
 <script>{_asset('page.js')}</script>
 </body></html>
