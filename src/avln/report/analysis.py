@@ -22,7 +22,6 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..graph import DataError
 from . import data as D
 
 

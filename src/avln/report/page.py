@@ -98,7 +98,8 @@ def write_page(run_json: str | Path, out: str | Path | None = None, episodes: st
         for eid, r in by_ep.get(label, {}).items():
             scan_of.setdefault(eid, r["scan"])
     scans = list(dict.fromkeys(scan_of[e] for e in ids))
-    graphs = D.scan_graphs(world_dir, scans, {k: [r for r in v if r["episode_id"] in set(ids)] for k, v in run.rows.items()})
+    shown = set(ids)
+    graphs = D.scan_graphs(world_dir, scans, {k: [r for r in v if r["episode_id"] in shown] for k, v in run.rows.items()})
     node_index = {scan: {v: i for i, v in enumerate(g["ids"])} for scan, g in graphs.items()}
     for d in ("data", "thumbs", "maps"):
         (out / d).mkdir(parents=True, exist_ok=True)
