@@ -408,6 +408,9 @@ class EpisodeRecord:
     #: views of the episode whose encoder input / output held a NaN or Inf (the run reports their total)
     nonfinite_inputs: int = 0
     nonfinite_outputs: int = 0
+    #: MACs of the agent's own policy over the episode (language encoding and every decision; thop's
+    #: convention, :mod:`avln.policy_compute`): what the encoder's ``macs_paper`` leaves out
+    macs_agent: int = 0
     #: the reference code's accounting (``fidelity="reference"``): it encodes the panorama once more after
     #: STOP (one more than the decisions); its MACs and their ViT-B/16 price, kept out of ``macs_paper``
     after_stop_macs_paper: int = 0

@@ -215,6 +215,8 @@ def summarise(logs: Sequence[EpisodeRecord], encoder: AdaptivePanoramaEncoder | 
         GMACs_full=float(np.mean([l.macs_full for l in logs])) / 1e9,
         GFLOPs=float(np.mean([l.flops for l in logs])) / 1e9,
         GMACs_vit_b16_equiv=float(np.mean([l.vitb16_macs_paper for l in logs])) / 1e9,
+        # the agent's own policy per trajectory (same convention as GMACs, which is the encoder's alone)
+        GMACs_agent=float(np.mean([l.macs_agent for l in logs])) / 1e9,
         # the reference's extra panorama after STOP (fidelity "reference" only; 0 otherwise), kept apart so it
         # cannot inflate a reduction unnoticed: the reference's own per-trajectory count adds it
         GMACs_after_stop=float(np.mean([l.after_stop_macs_paper for l in logs])) / 1e9,
@@ -239,6 +241,7 @@ def summarise(logs: Sequence[EpisodeRecord], encoder: AdaptivePanoramaEncoder | 
         "hits": stats["hits"], "evictions": stats["evictions"], "peak_bytes": stats["peak_bytes"],
         "max_bytes": cache.config.max_bytes, **hit_fidelity(logs),
     }
+    out["GMACs_total"] = out["GMACs"] + out["GMACs_agent"]
     out["wall_ms_per_step"] = (
         1000.0 * sum(l.encoder_seconds + l.agent_seconds for l in logs) / panos if timed else None
     )
@@ -344,6 +347,11 @@ class Evaluator:
             self.bank = FeatureBank.lazy(self.vit, self.panorama, self.bundle.preprocess)
         self.b16 = _vitb16_cost()
         self.env = GraphEnv(self.connectivity, objects=objects)
+        from .policy_compute import PolicyCounter, policy_modules
+
+        backbones = [m for m in (self.vit, self.bundle.backbone) if isinstance(m, torch.nn.Module)]
+        #: counts the agent's own MACs, episode by episode (EpisodeRecord.macs_agent)
+        self.policy_macs = PolicyCounter(policy_modules(self.agent, exclude=backbones), exclude=backbones)
         #: the chosen setting ``avln eval --chosen`` adds as the row labelled ``calibrated``
         #: (:class:`avln.protocol.ChosenSetting`; None: every row is typed by hand)
         self.calibrated = None
@@ -455,15 +463,17 @@ class Evaluator:
         fresh_extra: list[dict] = []
 
         def on_record(record: EpisodeRecord) -> None:  # right after the episode: extra sees only its own
+            record.macs_agent = self.policy_macs.take().paper  # batch size 1: this episode's policy calls
             measured = {} if extra is None else extra(record)
             fresh_extra.append(measured)
             if self.log is not None:
                 self.log.append(key, label, record, measured if extra is not None else None)
 
         hooked = self.log is not None or extra is not None
-        fresh = run_episodes(todo, self.task, self.env, self.agent, observer, batch_size=1, seed=self.cfg.seed,
-                             progress=label if self.progress else None, leave=False,
-                             on_record=on_record if hooked else None)
+        self.policy_macs.take()
+        with self.policy_macs:
+            fresh = run_episodes(todo, self.task, self.env, self.agent, observer, batch_size=1, seed=self.cfg.seed,
+                                 progress=label if self.progress else None, leave=False, on_record=on_record)
         fresh = [record_from_row(record_to_row(r)) for r in fresh]
         if not hooked:
             fresh_extra = [{} for _ in fresh]
@@ -641,7 +651,8 @@ CACHE_COLUMNS = ("hit_rate", "fidelity_median", "share_fidelity_ge_0.9")
 def markdown_table(report: dict) -> str:
     cols = [("label", "method", "{}"), ("TL", "TL", "{:.2f}"), ("NE", "NE", "{:.2f}"), ("OSR", "OSR", "{:.1f}"),
             ("SR", "SR", "{:.1f}"), ("SPL", "SPL", "{:.1f}"), ("nDTW", "nDTW", "{:.1f}"), ("SDTW", "SDTW", "{:.1f}"),
-            ("GMACs", "GMACs", "{:.1f}"), ("GMACs_reduction", "MACs red.", "{:.2f}x"),
+            ("GMACs", "encoder GMACs", "{:.1f}"), ("GMACs_agent", "agent GMACs", "{:.3f}"),
+            ("GMACs_total", "total GMACs", "{:.1f}"), ("GMACs_reduction", "MACs red.", "{:.2f}x"),
             ("GFLOPs", "GFLOPs", "{:.1f}"), ("GMACs_vit_b16_equiv", "B/16-eq. GMACs", "{:.0f}"),
             ("mean_exit_layer", "exit layer", "{:.1f}"), ("hit_rate", "cache hit", "{:.2f}"),
             ("fidelity_median", "hit fidelity (median)", "{:.2f}"),
