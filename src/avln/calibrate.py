@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import math
 import shlex
 import sys
 import time
@@ -37,7 +36,7 @@ from typing import Callable, Iterable, Sequence
 
 from tqdm import tqdm
 
-from .evaluation import EvalConfig, Evaluator, MethodParams
+from .evaluation import EvalConfig, Evaluator, MethodParams, ratio
 from .graph import DataError, MissingDataError
 from .plots import SRComputePlot, pareto_front, plot_sr_vs_compute
 
@@ -343,7 +342,7 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
             "label": s.label, "k": s.k, "aggressiveness": s.aggressiveness, "lsh_threshold": s.lsh_threshold,
             "tome_r": s.tome_r,
             "method": s.method, "step": r["step"], "SR": r["SR"], "SPL": r["summary"]["SPL"], "GMACs": r["GMACs"],
-            "GMACs_reduction": base["GMACs"] / r["GMACs"] if r["GMACs"] else math.inf,
+            "GMACs_reduction": ratio(base["GMACs"], r["GMACs"]),
             "SR_drop": budget.drop(r["SR"]), "paired_SR": (r["summary"].get("paired_vs_base") or {}).get("SR"),
             "within_budget": r["within_budget"], "pareto": id(r) in front,
             "chosen": s == chosen, "summary": r["summary"],
@@ -372,6 +371,11 @@ def calibrate(cfg: CalibrationConfig, progress: bool = True, log: Callable[[str]
         report["chosen"] = {**{k: v for k, v in rec.items() if k != "summary"}, "eval_args": args,
                             "eval_command": shlex.join(["avln", "eval", *args])}
     return report
+
+
+def _times(x: float | None) -> str:
+    """``2.50x``, or ``-`` for a reduction that has no value (settings priced at 0 GMACs)."""
+    return "-" if x is None else f"{x:.2f}x"
 
 
 def _cache_cell(record: dict) -> str:
@@ -417,7 +421,7 @@ def markdown(report: dict) -> str:
         lines.append("**no setting within budget** (run base)")
     else:
         lines += [f"**chosen: {ch['label']}** ({ch['method']}): SR {ch['SR']:.1f}, {ch['GMACs']:.2f} GMACs "
-                  f"({ch['GMACs_reduction']:.2f}x less than base)", "", f"    {ch['eval_command']}"]
+                  f"({_times(ch['GMACs_reduction'])} less than base)", "", f"    {ch['eval_command']}"]
     from .evaluation import paired_cell
 
     lines += ["", "| setting | method | SR | SPL | SR drop | SR - base, paired | GMACs | MACs red. | cache hit / fidelity "
@@ -426,7 +430,7 @@ def markdown(report: dict) -> str:
         name = f"**{r['label']}**" if r["chosen"] else r["label"]
         lines.append(f"| {name} | {r['method']} | {r['SR']:.1f} | {r['SPL']:.1f} | {r['SR_drop']:+.3f} | "
                      f"{paired_cell(r.get('paired_SR'))} | "
-                     f"{r['GMACs']:.2f} | {r['GMACs_reduction']:.2f}x | {_cache_cell(r)} | "
+                     f"{r['GMACs']:.2f} | {_times(r['GMACs_reduction'])} | {_cache_cell(r)} | "
                      f"{'yes' if r['within_budget'] else 'no'} | {'*' if r['pareto'] else ''} |")
     return "\n".join(lines) + "\n"
 

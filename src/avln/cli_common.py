@@ -105,14 +105,23 @@ def add_agent_arguments(p: argparse.ArgumentParser) -> None:
                         "its backbone: base and kext only (see avln features export and docs/INTEROP.md)")
     p.add_argument("--features-columns", type=int, default=None, metavar="N",
                    help="--features: keep the first N columns (HAMT files saved with image logits)")
+    p.add_argument("--cost-model", default=None, choices=["vit-b16", "vit-tiny"],
+                   help="--features: price each kept view as one full pass of this backbone (vit-b16: ViT-B/16 at 224 "
+                        "px, HAMT's and DUET's features; vit-tiny: the reference ViT-Tiny/16 at 112 px) when the file "
+                        "does not record its backbone (avln features export files do)")
 
 
 def resolve_agent(args: argparse.Namespace, methods) -> tuple[str, dict[str, str]]:
     """(agent spec, agent options) of :func:`add_agent_arguments`' flags: with ``--features``, the named agent
     wrapped to read the file (``avln.features_io.features_factory``; ``methods`` it cannot give are refused)."""
     agent, options = args.agent, dict(args.agent_option)
+    if getattr(args, "cost_model", None) and not getattr(args, "features", None):
+        from .graph import DataError
+
+        raise DataError("--cost-model prices the views of a --features file; without one the backbone is priced itself")
     if getattr(args, "features", None):
         from .features_io import imported_agent
 
-        agent, options = imported_agent(agent, options, args.features, args.features_columns, list(methods))
+        agent, options = imported_agent(agent, options, args.features, args.features_columns, list(methods),
+                                        getattr(args, "cost_model", None))
     return agent, options

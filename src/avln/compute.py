@@ -148,3 +148,40 @@ def cost_model(backbone) -> ViTCost:
 
 def gmacs(macs: float) -> float:
     return macs / 1e9
+
+
+#: backbones a feature file's kept views can be priced as (``avln eval --features F --cost-model NAME``, when
+#: the file records none): ViT-B/16 at 224 px (HAMT's and DUET's features) and the reference agent's
+#: ViT-Tiny/16 at 112 px (avln's embedded world); each kept view costs one full forward pass
+COST_MODELS = ("vit-b16", "vit-tiny")
+
+
+def named_cost_model(name: str) -> ViTCost:
+    from .graph import DataError
+    from .models.vit import VIT_B16_CONFIG, ViTConfig
+
+    configs = {"vit-b16": VIT_B16_CONFIG, "vit-tiny": ViTConfig(img_size=112, embed_dim=192, depth=12, num_heads=3)}
+    if name not in configs:
+        raise DataError(f"unknown cost model {name!r}; valid: {', '.join(COST_MODELS)}")
+    return ViTCost.from_config(configs[name])
+
+
+def recorded_cost_model(attrs: dict) -> tuple[str, ViTCost] | None:
+    """(name, cost model) of the backbone a feature file's provenance records: the ``cost_model`` that
+    ``avln features export`` writes ("recorded"), else its ``model`` width / depth and ``preprocess`` input
+    size when they are one of :data:`COST_MODELS`; None when the file records none (HAMT's and DUET's
+    files) or another backbone."""
+    recorded = attrs.get("cost_model")
+    if isinstance(recorded, dict):  # avln features export writes the backbone's own cost model
+        try:
+            return "recorded", ViTCost(**{**recorded, "schedule": tuple(recorded.get("schedule", ()))})
+        except TypeError:
+            pass  # another avln's fields: read the shape below
+    model, pre = attrs.get("model"), attrs.get("preprocess")
+    if not isinstance(model, dict) or not isinstance(pre, dict):
+        return None
+    size = pre.get("input_size")
+    shape = (model.get("embed_dim"), model.get("depth"), tuple(size) if isinstance(size, (list, tuple)) else None)
+    known = {(768, 12, (224, 224)): "vit-b16", (192, 12, (112, 112)): "vit-tiny"}
+    name = known.get(shape)
+    return None if name is None else (name, named_cost_model(name))

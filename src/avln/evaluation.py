@@ -414,7 +414,7 @@ class Evaluator:
             if merging:
                 raise DataError(f"method {name!r} merges tokens inside the backbone; this agent reads "
                                 "precomputed features, so only base and kext apply")
-            return None, precomputed_observer(self.bundle.features, config)
+            return None, precomputed_observer(self.bundle.features, config, self.b16)
         # the reference MuE compares the whole panorama's tokens: the bank keeps per-view similarities only
         panorama_mue = getattr(getattr(encoder, "reference", None), "mode", None) == "mue"
         bank = None if online or merging or panorama_mue else self.bank
@@ -527,11 +527,11 @@ class Evaluator:
                 paired = paired_vs(twin["label"], {twin["label"]: episodes[twin["label"]],
                                                    r["label"]: episodes[r["label"]]}, seed=cfg.seed)[r["label"]]
                 r["cache_vs_uncached"] = {"against": twin["label"],
-                                          "GMACs_saving": twin["GMACs"] / r["GMACs"] if r["GMACs"] else math.inf,
+                                          "GMACs_saving": ratio(twin["GMACs"], r["GMACs"]),
                                           **paired}
         for r in results:
             if base is not None:
-                r["GMACs_reduction"] = base["GMACs"] / r["GMACs"] if r["GMACs"] else math.inf
+                r["GMACs_reduction"] = ratio(base["GMACs"], r["GMACs"])
                 r["SR_drop_relative"] = (base["SR"] - r["SR"]) / base["SR"] if base["SR"] else None
                 if r.get("wall_ms_per_step") and base.get("wall_ms_per_step"):
                     r["wall_speedup"] = base["wall_ms_per_step"] / r["wall_ms_per_step"]
@@ -545,6 +545,11 @@ class Evaluator:
             "episodes": episodes,
             "chosen": None if self.calibrated is None else self.calibrated.source,
         }
+
+
+def ratio(base: float, other: float) -> float | None:
+    """``base / other``, or None when ``other`` costs nothing (an unpriced feature file): never inf."""
+    return base / other if other else None
 
 
 def uncached_twin(result: dict, results: Sequence[dict]) -> dict | None:
@@ -601,17 +606,40 @@ def run_key(name: str, params: MethodParams, online: bool, scope: str | None = N
     return json.dumps(parts if scope is None else [scope, *parts], sort_keys=True)
 
 
-def precomputed_observer(features, config: AdaptiveConfig):
+def precomputed_observer(features, config: AdaptiveConfig, b16: ViTCost | None = None):
     """Observer for an agent fed by precomputed features: only k-extension applies (masked views are
-    zero rows); exits and the cache need a backbone to run."""
+    zero rows); exits and the cache need a backbone to run. A source that knows what made its features
+    (``features.cost``: :func:`avln.features_io.feature_cost`) has each kept view priced as one full pass."""
     from .episodes import FeatureObserver
 
     if config.exit is not None or config.lsh is not None:
         raise DataError(f"method {config.name!r} needs a backbone to run (early exit / LSH); this agent reads "
                          "precomputed features, so only base and kext apply")
-    if config.kext is None:
-        return FeatureObserver(features)
-    return MaskedFeatureObserver(features, config.kext)
+    observer = FeatureObserver(features) if config.kext is None else MaskedFeatureObserver(features, config.kext)
+    cost = getattr(features, "cost", None)
+    return observer if cost is None else PricedFeatureObserver(observer, cost, b16 or _vitb16_cost())
+
+
+class PricedFeatureObserver:
+    """Precomputed features priced as the backbone that made them would cost online: every view the agent
+    is given (not masked) is one full forward pass, in both conventions, and in ViT-B/16 equivalents."""
+
+    def __init__(self, inner, cost: ViTCost, b16: ViTCost):
+        self.inner, self.cost, self.b16 = inner, cost, b16
+
+    def begin(self, ep) -> None:
+        self.inner.begin(ep)
+
+    def end(self, ep) -> None:
+        self.inner.end(ep)
+
+    def observe(self, ep):
+        feats, step = self.inner.observe(ep)
+        kept = len(feats) if step.status is None else int((np.asarray(step.status) == int(ViewStatus.FULL)).sum())
+        c = self.cost
+        return feats, replace(step, macs_paper=kept * c.full_view_macs("paper"), macs_full=kept * c.full_view_macs("full"),
+                              flops=kept * c.flop_counter_flops(c.depth),
+                              vitb16_macs_paper=kept * self.b16.full_view_macs("paper"))
 
 
 class MaskedFeatureObserver:

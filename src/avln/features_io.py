@@ -185,6 +185,8 @@ def scan_viewpoints(connectivity: str | Path, scans: Iterable[str]) -> list[Key]
 
 #: ``--agent-option`` keys :func:`features_factory` consumes; every other option goes to the inner agent
 OPTION_FILE, OPTION_AGENT, OPTION_COLUMNS = "features", "features_agent", "features_columns"
+#: ``--cost-model``: what a kept view costs when the file records no backbone (:data:`avln.compute.COST_MODELS`)
+OPTION_COST_MODEL = "features_cost_model"
 
 
 def features_factory(ctx: "AgentContext") -> "AgentBundle":
@@ -203,6 +205,7 @@ def features_factory(ctx: "AgentContext") -> "AgentBundle":
         raise DataError(f"{__name__}:features_factory needs --agent-option {OPTION_FILE}=FILE.hdf5")
     inner_spec = options.pop(OPTION_AGENT, "reference") or "reference"
     columns = options.pop(OPTION_COLUMNS, None)
+    cost_name = options.pop(OPTION_COST_MODEL, None) or None
     try:
         columns = int(columns) if columns not in (None, "") else None
     except ValueError:
@@ -211,10 +214,26 @@ def features_factory(ctx: "AgentContext") -> "AgentBundle":
                                                 device=getattr(ctx, "device", "cpu")))
     dim = inner.backbone.embed_dim if inner.backbone is not None else None
     source = HDF5Features(path, dim=dim, columns=columns)
+    source.cost_name, source.cost = feature_cost(source.attrs, cost_name, path)
     meta = {**inner.meta, "features_file": str(path), "features_agent": inner_spec, "features_dim": source.dim,
+            "features_cost_model": source.cost_name,
             "features_attrs": {k: source.attrs[k] for k in ("method", "weights_sha256", "avln_format")
                                if k in source.attrs}}
     return AgentBundle(inner.agent, features=source, meta=meta)
+
+
+def feature_cost(attrs: dict, name: str | None, path) -> tuple[str | None, "ViTCost | None"]:
+    """(name, cost model) pricing a file's kept views: the backbone its provenance records
+    (:func:`avln.compute.recorded_cost_model`), else ``--cost-model``; (None, None) with neither (0 GMACs)."""
+    from .compute import named_cost_model, recorded_cost_model
+
+    recorded = recorded_cost_model(attrs)
+    if recorded is not None:
+        if name is not None and name != recorded[0]:
+            raise DataError(f"{path}: the file records its backbone's cost ({recorded[0]}); --cost-model {name} "
+                            "would price another backbone: drop --cost-model")
+        return recorded
+    return (None, None) if name is None else (name, named_cost_model(name))
 
 
 def import_spec() -> str:
@@ -242,13 +261,15 @@ def refuse_reencoding_methods(methods: Iterable[str]) -> None:
 
 
 def imported_agent(agent: str, options: Mapping[str, str], path: str, columns: int | None,
-                   methods: Iterable[str]) -> tuple[str, dict[str, str]]:
+                   methods: Iterable[str], cost_model: str | None = None) -> tuple[str, dict[str, str]]:
     """``--agent`` and ``--agent-option``s of ``avln eval --features FILE``: :func:`features_factory` around
     the agent the user named (methods a file cannot give are refused first)."""
     refuse_reencoding_methods(methods)
     options = {**options, OPTION_FILE: str(path), OPTION_AGENT: agent}
     if columns is not None:
         options[OPTION_COLUMNS] = str(columns)
+    if cost_model is not None:
+        options[OPTION_COST_MODEL] = cost_model
     return import_spec(), options
 
 
@@ -386,6 +407,7 @@ def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np
 
     from . import __version__
     from .bank import vit_fingerprint
+    from .compute import cost_model as backbone_cost
     from .encoder import AdaptivePanoramaEncoder
     from .episodes import EncoderObserver, GraphEnv
     from .evaluation import MethodParams, method_config, relevant_params
@@ -423,6 +445,8 @@ def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np
         "model": json.dumps({"class": type(backbone).__name__, "embed_dim": int(backbone.embed_dim),
                              "depth": int(backbone.depth)}),
         "weights_sha256": vit_fingerprint(backbone),
+        # what one full pass of this backbone costs (avln.compute.ViTCost): how avln eval --features prices a view
+        "cost_model": json.dumps(asdict(backbone_cost(backbone))),
         "device": encoder.device.type,  # cpu or cuda (the same on every rank)
         "torch_version": str(torch.__version__),
         "avln_version": __version__,
