@@ -267,3 +267,15 @@ def test_keys_and_probes_are_those_of_float_vectors(preset):
             eid = cache.insert(keys[j], probe, torch.zeros(2))
             assert cache.entries[eid][1].probe.dtype == (torch.uint8 if metric == "cosine" and preset == "paper"
                                                           else torch.float32)
+
+
+@pytest.mark.parametrize("shape", [(5, 112, 112), (3, 32, 48)])
+def test_thumbnails_equal_the_single_reduction_over_cells(shape):
+    """Cell sums taken band by band are the same integers as one reduction over the (rows, columns) of
+    each cell, so the thumbnails (and the keys and probes made from them) are bit for bit as before."""
+    n, h, w = shape
+    images = np.random.default_rng(h).integers(0, 256, (n, h, w, 3), dtype=np.uint8)
+    cells = torch.from_numpy(images).view(n, 16, h // 16, 16, w // 16, 3).sum((2, 4), dtype=torch.int32)
+    area = (h // 16) * (w // 16)
+    assert torch.equal(lsh.thumbnails(images, 16, True), cells.reshape(n, -1).float() / float(area))
+    assert torch.equal(lsh.thumbnails(images, 16, False), cells.sum(-1).reshape(n, -1).float() / float(3 * area))

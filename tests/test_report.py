@@ -175,7 +175,8 @@ return [...document.querySelectorAll('.grid')].map(g => {
   const counts = {full: 0, exited: 0, cached: 0, masked: 0, other: 0};
   g.querySelectorAll('.cell').forEach(c => counts[byColour[getComputedStyle(c).borderTopColor] || 'other']++);
   return {method: g.dataset.method, step: +g.dataset.step, counts, nav: g.querySelectorAll('.cell.nav').length,
-          cells: g.querySelectorAll('.cell').length};
+          cells: g.querySelectorAll('.cell').length,
+          cached: [...g.querySelectorAll('.cell.st-cached')].map(c => [+c.dataset.view, c.title])};
 });
 """
 
@@ -213,6 +214,13 @@ def test_page_in_headless_chromium(tiny_run, tiny_world, tmp_path):
             assert g["counts"] == {**want, "other": 0}
             nav = load_graph(Path(tiny_world) / "connectivity", r["scan"]).navigable_views(r["viewpoints"][step])
             assert g["nav"] == len(nav)
+            # each cached cell names the step, viewpoint and view it was served from (the record's hit_sources)
+            before = sum(st.count("2") for st in r["view_status"][:step])
+            sources = r["hit_sources"][before: before + want["cached"]]
+            cached = sorted(g["cached"])  # the grid lists the top row (views 24..35) first
+            assert [v for v, _ in cached] == [v for v, s in enumerate(r["view_status"][step]) if s == "2"]
+            for (_, title), (src_step, src_view) in zip(cached, sources):
+                assert f"served from step {src_step} (viewpoint {r['viewpoints'][src_step]}) view {src_view}," in title
         a, b = rows["base"][eid], rows[method][eid]
         differ = next((i for i in range(len(a["actions"])) if a["viewpoints"][i:i + 1] != b["viewpoints"][i:i + 1]
                        or a["actions"][i] != b["actions"][i]), None)

@@ -44,6 +44,7 @@ import torch
 from torch import Tensor
 
 from ..graph import DataError
+from ..registry import Registry
 
 Metric = Literal["cosine", "ssim", "vit1", "ncc"]
 #: what the cache hashes (and makes its own probes from): the raw RGB vector, or a downsampled thumbnail
@@ -93,22 +94,21 @@ class LSHConfig:
     @staticmethod
     def preset(name: str, **overrides) -> "LSHConfig":
         """The named design (:data:`PRESETS`) with ``overrides`` (None values: the design's own)."""
-        if name not in PRESETS:
-            raise DataError(f"unknown LSH cache design {name!r}; choose from {', '.join(PRESETS)}")
+        design = PRESETS.get(name)
         known = {f.name for f in fields(LSHConfig)}
         bad = set(overrides) - known
         if bad:
             raise TypeError(f"unknown LSHConfig fields {sorted(bad)}")
-        return LSHConfig(**{**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}})
+        return LSHConfig(**{**design, **{k: v for k, v in overrides.items() if v is not None}})
 
 
 #: the named cache designs (see the module docstring); thresholds are for standard VLN (continuous VLN
 #: passes its own, :data:`avln.continuous.encoding.CE_LSH_THRESHOLD`)
-PRESETS: dict[str, dict] = {
+PRESETS: Registry[dict] = Registry("LSH cache design", {
     "paper": dict(key="rgb", metric="cosine", bits=10, threshold=0.85, probe_radius=0),
     "honest": dict(key="thumbnail", thumbnail=16, colour=True, metric="ncc", bits=10, threshold=0.95,
                    probe_radius=2),
-}
+})
 #: the design the harness (``avln eval``, continuous VLN) uses unless told otherwise
 DEFAULT_PRESET = "honest"
 
@@ -167,7 +167,10 @@ def thumbnails(images: np.ndarray, size: int, colour: bool) -> Tensor:
     n, h, w, _ = images.shape
     x = torch.from_numpy(np.ascontiguousarray(images))
     if h % size == 0 and w % size == 0:
-        cells = x.view(n, size, h // size, size, w // size, 3).sum((2, 4), dtype=torch.int32)  # (n, s, s, 3)
+        # rows of each band of cells first (contiguous rows of pixels), then the columns of each cell: two
+        # short reductions in memory order, ~50x faster than one over the strided (2, 4) dimensions
+        rows = x.view(n * size, h // size, w * 3).sum(1, dtype=torch.int32)
+        cells = rows.view(n, size, size, w // size, 3).sum(3)  # (n, s, s, 3)
         area = (h // size) * (w // size)
         if not colour:
             return cells.sum(-1).reshape(n, -1).float() / float(3 * area)
