@@ -164,7 +164,7 @@ def test_config_apply(batch: np.ndarray) -> None:
     plain = CorruptionConfig("defocus_blur", 2)
     assert plain.label == "defocus_blur-s2"
     np.testing.assert_array_equal(plain.apply(batch), corrupt(batch, "defocus_blur", 2))
-    with pytest.raises(ValueError, match="valid: speckle_noise"):
+    with pytest.raises(ValueError, match="choose from speckle_noise"):
         CorruptionConfig("fog", 1)
     with pytest.raises(ValueError, match="1..5"):
         CorruptionConfig("spatter", 6)
@@ -175,7 +175,7 @@ def test_config_apply(batch: np.ndarray) -> None:
 
 
 def test_errors(img: np.ndarray) -> None:
-    with pytest.raises(ValueError, match="unknown corruption 'fog'; valid: " + ", ".join(NAMES)):
+    with pytest.raises(ValueError, match="unknown corruption 'fog'; choose from " + ", ".join(NAMES)):
         corrupt(img, "fog", 1)
     for sev in (0, 6, 2.5, True, "3", None):
         with pytest.raises(ValueError, match="severity must be an integer in 1..5"):
@@ -193,7 +193,7 @@ def test_errors(img: np.ndarray) -> None:
             corrupt(bad, "spatter", 1)  # type: ignore[arg-type]
         with pytest.raises(ValueError, match="images|views"):
             denoise(bad)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="unknown denoiser 'gauss'; valid: median5"):
+    with pytest.raises(ValueError, match="unknown denoiser 'gauss'; choose from median5"):
         denoise(img, "gauss")
     with pytest.raises(ValueError, match="seed"):
         corrupt(img, "defocus_blur", 1, seed=-1)

@@ -14,21 +14,22 @@ from typing import Callable
 
 from .graph import DataError
 from .interfaces import AgentBundle, AgentContext
+from .registry import Registry
 
 AgentFactory = Callable[[AgentContext], AgentBundle]
 
 #: built-in agents by name (module:function, imported only when chosen)
-REGISTRY: dict[str, str] = {
+REGISTRY: Registry[str] = Registry("agent", {
     "reference": "avln.agent.adapter:reference_factory",
     "duet": "avln.duet.agent:duet_factory",
-}
+}, hint="or package.module:factory")
 
 
 def resolve_factory(spec: str) -> AgentFactory:
     """A registry name or ``package.module:factory`` -> the factory callable."""
     target = REGISTRY.get(spec, spec)
     if ":" not in target:
-        raise DataError(f"unknown agent {spec!r}: use one of {sorted(REGISTRY)} or package.module:factory")
+        raise REGISTRY.unknown(spec)
     module_name, _, attr = target.partition(":")
     try:
         module = importlib.import_module(module_name)

@@ -48,8 +48,11 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from .registry import Registry
+
 #: names accepted by :func:`apply_backend` (and ``avln eval --backend``)
-BACKENDS = ("eager", "int8-dynamic", "compile", "onnxruntime", "onnxruntime-int8", "openvino", "openvino-int8")
+BACKENDS = Registry.of_names("backend", ("eager", "int8-dynamic", "compile", "onnxruntime", "onnxruntime-int8",
+                                          "openvino", "openvino-int8"))
 DEFAULT_BACKEND = "eager"
 
 #: the pip packages each optional backend needs, and the avln extra that installs them (none pulls torch)
@@ -301,10 +304,9 @@ def apply_backend(vit: nn.Module, name: str = DEFAULT_BACKEND, threads: int | No
     backend returns a converted copy and leaves ``vit`` alone. ``threads``: the runtime's threads (default
     ``torch.get_num_threads()``). ``calibration``: preprocessed images (N, 3, H, W) for ``openvino-int8``.
 
-    ValueError for an unknown name or a model that is not avln's ViT; :class:`BackendUnavailable` (naming
+    DataError (a ValueError) for an unknown name, ValueError for a model that is not avln's ViT; :class:`BackendUnavailable` (naming
     the pip package) when the runtime is not installed."""
-    if name not in BACKENDS:
-        raise ValueError(f"unknown backend {name!r}; choose from {', '.join(BACKENDS)}")
+    BACKENDS.check(name)
     if name == DEFAULT_BACKEND:
         return vit
     _check_vit(vit)

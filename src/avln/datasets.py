@@ -68,9 +68,10 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from .graph import DataError, connectivity_path, load_graph
+from .registry import Registry
 
 #: Names accepted by :func:`load_dataset`.
-DATASETS = ("r2r", "r2r_last", "r2r_back", "reverie", "cvdn", "soon")
+DATASETS = Registry.of_names("dataset", ("r2r", "r2r_last", "r2r_back", "reverie", "cvdn", "soon"))
 #: Splits of the public files; the embedded world writes train / val_seen / val_unseen only.
 R2R_SPLITS = ("train", "val_seen", "val_unseen", "test")
 REVERIE_SPLITS = ("train", "val_seen", "val_unseen", "test")  # train: the embedded world's
@@ -157,8 +158,7 @@ def soon_annotation_paths(split: str, data_dir: str | Path) -> tuple[Path, ...]:
 
 
 def _check_name(name: str) -> None:
-    if name not in DATASETS:
-        raise DataError(f"unknown dataset {name!r} (choose from {', '.join(DATASETS)})")
+    DATASETS.check(name)
 
 
 def _read_json_list(path: Path) -> list:

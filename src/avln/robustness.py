@@ -31,6 +31,7 @@ from scipy import ndimage
 from scipy.signal import fftconvolve
 
 from .graph import DataError
+from .registry import Registry
 
 __all__ = [
     "CORRUPTIONS",
@@ -105,13 +106,6 @@ def _check_severity(severity: Any) -> int:
     ):
         raise DataError(f"severity must be an integer in 1..5, got {severity!r}")
     return int(severity)
-
-
-def _lookup(name: str) -> "Corruption":
-    try:
-        return CORRUPTIONS[name]
-    except (KeyError, TypeError):
-        raise DataError(f"unknown corruption {name!r}; valid: {', '.join(CORRUPTIONS)}") from None
 
 
 # ----------------------------------------------------------------------------- corruptions
@@ -338,7 +332,7 @@ class Corruption:
         return self.fn(x, self.params[severity - 1], rngs)
 
 
-CORRUPTIONS: dict[str, Corruption] = {
+CORRUPTIONS: Registry[Corruption] = Registry("corruption", {
     c.name: c
     for c in (
         Corruption("speckle_noise", "Speckle Noise", (0.15, 0.2, 0.35, 0.45, 0.6), _speckle_noise, True),
@@ -363,7 +357,7 @@ CORRUPTIONS: dict[str, Corruption] = {
         ),
         Corruption("low_lighting", "Low Lighting", (0.1, 0.2, 0.3, 0.4, 0.5), _low_lighting, False),
     )
-}
+})
 
 
 def corrupt(
@@ -382,7 +376,7 @@ def corrupt(
     Output is rounded to the nearest level (the reference truncates, biasing results 0.5 level dark).
     """
     images = _check_images(images)
-    corruption = _lookup(name)
+    corruption = CORRUPTIONS.get(name)
     severity = _check_severity(severity)
     batch = images if images.ndim == 4 else images[None]
     n = len(batch)
@@ -411,16 +405,14 @@ def _median5(images: np.ndarray) -> np.ndarray:
     return ndimage.median_filter(images, size=(1, 5, 5, 1), mode="nearest")
 
 
-DENOISERS: dict[str, Callable[[np.ndarray], np.ndarray]] = {"median5": _median5}
+DENOISERS: Registry[Callable[[np.ndarray], np.ndarray]] = Registry("denoiser", {"median5": _median5})
 
 
 def denoise(images: np.ndarray, method: str = "median5") -> np.ndarray:
     """Denoise raw uint8 view(s) (H,W,3) or (N,H,W,3) before encoding; returns a new array."""
     images = _check_images(images)
-    if method not in DENOISERS:
-        raise DataError(f"unknown denoiser {method!r}; valid: {', '.join(DENOISERS)}")
     batch = images if images.ndim == 4 else images[None]
-    out = DENOISERS[method](batch)
+    out = DENOISERS.get(method)(batch)
     return out if images.ndim == 4 else out[0]
 
 
@@ -437,11 +429,11 @@ class CorruptionConfig:
     denoise: str | None = None
 
     def __post_init__(self) -> None:
-        _lookup(self.name)
+        CORRUPTIONS.get(self.name)
         _check_severity(self.severity)
         _key_int(self.seed, "seed")
-        if self.denoise is not None and self.denoise not in DENOISERS:
-            raise DataError(f"unknown denoiser {self.denoise!r}; valid: {', '.join(DENOISERS)} or None")
+        if self.denoise is not None:
+            DENOISERS.check(self.denoise)
 
     @property
     def label(self) -> str:

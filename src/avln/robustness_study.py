@@ -83,16 +83,16 @@ class StudyConfig:
             raise DataError(f"severity must be one of {SEVERITIES}, got {self.severity!r}")
         if self.limit is not None and self.limit < 1:
             raise DataError(f"limit must be a positive number of instructions, got {self.limit}")
-        if self.denoise is not None and self.denoise not in DENOISERS:
-            raise DataError(f"unknown denoiser {self.denoise!r}; valid: {', '.join(DENOISERS)}")
+        if self.denoise is not None:
+            DENOISERS.check(self.denoise)
         for name in self.corruptions + self.table2_corruptions:
-            if name not in CORRUPTIONS:
-                raise DataError(f"unknown corruption {name!r}; valid: {', '.join(CORRUPTIONS)}")
+            CORRUPTIONS.check(name)
         if self.max_steps < 1:
             raise DataError(f"max_steps must be >= 1, got {self.max_steps}")
-        bad = [c for c in self.lsh_caches if c not in PRESETS]
-        if bad or not self.lsh_caches:
-            raise DataError(f"unknown LSH cache design(s) {bad or self.lsh_caches}; valid: {', '.join(PRESETS)}")
+        if not self.lsh_caches:
+            raise PRESETS.unknown(self.lsh_caches)
+        for c in self.lsh_caches:
+            PRESETS.check(c)
         missing = set(self.table2_corruptions) - set(self.corruptions)
         if missing:
             raise DataError(f"table-2 corruptions {sorted(missing)} are not among the studied corruptions")

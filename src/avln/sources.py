@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from .geometry import ELEVATIONS, NUM_HEADINGS, NUM_VIEWS, view_elevation, view_heading
+from .registry import Registry
 
 
 class MatterSimPanoramas:
@@ -131,58 +132,60 @@ class HabitatPanoramas:
 
 # ------------------------------------------------------------------ choosing a source by name
 
-#: ``avln eval --source NAME``: where panoramas come from
-SOURCES = ("world", "mattersim", "habitat", "none")
-
-
 def open_source(name: str, world_dir, options: dict | None = None):
     """The panorama source ``name`` for a world or data directory (``connectivity/`` + annotations).
 
     * ``world``: the embedded world's HDF5 panorama stores (``avln world build``).
     * ``mattersim``: a MatterSim simulator over Matterport3D skyboxes; options ``mp3d_dir`` (the
       ``v1/scans`` folder, default ``$MATTERPORT_DATA_DIR``), ``width`` / ``height`` (640 x 480), ``size``
-      (square side the views are resized to, default 224).
+      (square side the views are resized to, default 224), ``resize`` (``squash``, the default, or ``crop``:
+      the reference HAMT's transform; with ``width=330 height=248`` and mean = std = 0.5 it feeds the ViT
+      what the reference code's ViT saw).
     * ``habitat``: habitat-sim over MP3D ``.glb`` scenes; options ``scenes_dir`` (holding
       ``<scan>/<scan>.glb``), ``size`` as above.
     * ``none``: no panoramas (returns None), for agents fed from a feature file (HAMT/DUET HDF5): the
       real R2R annotations and graphs then need neither Matterport3D images nor a simulator.
     """
+    return SOURCES.get(name)(world_dir, dict(options or {}))
+
+
+def _open_world(world_dir, options: dict):
+    from .world.store import PanoramaStore
+
+    return PanoramaStore(world_dir)
+
+
+def _open_mattersim(world_dir, options: dict):
     import os
-    from pathlib import Path
 
     from .graph import DataError
 
-    options = dict(options or {})
-    if name == "none":  # no pixels: only agents that read precomputed features (``avln eval --features``)
-        return None
-    if name == "world":
-        from .world.store import PanoramaStore
-
-        return PanoramaStore(world_dir)
-    if name not in SOURCES:
-        raise DataError(f"unknown panorama source {name!r}; choose from {SOURCES}")
     size = int(options.get("size", 224))
-    connectivity = Path(world_dir) / "connectivity"
-    if name == "mattersim":
-        try:
-            import MatterSim  # type: ignore[import-not-found]
-        except ImportError as exc:
-            raise DataError("--source mattersim needs the MatterSim Python module (build Matterport3DSimulator "
-                             "and put its build dir on PYTHONPATH)") from exc
-        mp3d = options.get("mp3d_dir") or os.environ.get("MATTERPORT_DATA_DIR")
-        if not mp3d:
-            raise DataError("--source mattersim needs --source-option mp3d_dir=DIR (or $MATTERPORT_DATA_DIR)")
-        sim = MatterSim.Simulator()
-        sim.setNavGraphPath(str(connectivity))
-        sim.setDatasetPath(str(mp3d))
-        sim.setCameraResolution(int(options.get("width", 640)), int(options.get("height", 480)))
-        sim.setCameraVFOV(math.radians(60.0))
-        sim.setDiscretizedViewingAngles(True)
-        sim.setDepthEnabled(False)
-        sim.setRenderingEnabled(True)
-        sim.setBatchSize(1)
-        sim.initialize()
-        return ResizedPanoramas(MatterSimPanoramas(sim), size)
+    try:
+        import MatterSim  # type: ignore[import-not-found]
+    except ImportError as exc:
+        raise DataError("--source mattersim needs the MatterSim Python module (build Matterport3DSimulator "
+                        "and put its build dir on PYTHONPATH)") from exc
+    mp3d = options.get("mp3d_dir") or os.environ.get("MATTERPORT_DATA_DIR")
+    if not mp3d:
+        raise DataError("--source mattersim needs --source-option mp3d_dir=DIR (or $MATTERPORT_DATA_DIR)")
+    sim = MatterSim.Simulator()
+    sim.setNavGraphPath(str(Path(world_dir) / "connectivity"))
+    sim.setDatasetPath(str(mp3d))
+    sim.setCameraResolution(int(options.get("width", 640)), int(options.get("height", 480)))
+    sim.setCameraVFOV(math.radians(60.0))
+    sim.setDiscretizedViewingAngles(True)
+    sim.setDepthEnabled(False)
+    sim.setRenderingEnabled(True)
+    sim.setBatchSize(1)
+    sim.initialize()
+    return ResizedPanoramas(MatterSimPanoramas(sim), size, options.get("resize", "squash"))
+
+
+def _open_habitat(world_dir, options: dict):
+    from .graph import DataError
+
+    size = int(options.get("size", 224))
     try:
         import habitat_sim  # type: ignore[import-not-found]  # noqa: F401
     except ImportError as exc:
@@ -190,26 +193,60 @@ def open_source(name: str, world_dir, options: dict | None = None):
     scenes = options.get("scenes_dir")
     if not scenes:
         raise DataError("--source habitat needs --source-option scenes_dir=DIR (holding <scan>/<scan>.glb)")
-    return ResizedPanoramas(HabitatGraphPanoramas(connectivity, lambda scan: _habitat_sim(scenes, scan, size)), size)
+    return ResizedPanoramas(HabitatGraphPanoramas(Path(world_dir) / "connectivity",
+                                                  lambda scan: _habitat_sim(scenes, scan, size)), size,
+                            options.get("resize", "squash"))
+
+
+#: ``avln eval --source NAME``: where panoramas come from (name -> opener(world_dir, options));
+#: ``none``: no pixels, only agents that read precomputed features (``avln eval --features``)
+SOURCES: Registry = Registry("panorama source", {"world": _open_world, "mattersim": _open_mattersim,
+                                                 "habitat": _open_habitat, "none": lambda world_dir, options: None})
+
+
+#: how :class:`ResizedPanoramas` makes a square view: ``squash`` (the whole view resized to the square,
+#: bilinear) or ``crop`` (HAMT's end-to-end ViT transform: shorter side to size / 0.9, bicubic, then the
+#: centre size x size crop; on its 248 x 330 renders that keeps about 55 x 55 of the 75 x 60 degrees)
+RESIZE_MODES = ("squash", "crop")
+CROP_PCT = 0.9
 
 
 class ResizedPanoramas:
-    """Resize a source's views to ``size`` x ``size`` (bilinear, antialiased), as HAMT's feature extraction
-    resizes the simulator's 640 x 480 views before the ViT."""
+    """A source's views as ``size`` x ``size`` squares (:data:`RESIZE_MODES`): ``squash`` resizes the whole
+    view (bilinear, antialiased); ``crop`` follows the reference HAMT's transform (shorter side to
+    ``size / 0.9``, bicubic, centre crop)."""
 
-    def __init__(self, source, size: int):
-        self.source, self.size = source, int(size)
+    def __init__(self, source, size: int, mode: str = "squash"):
+        from .graph import DataError
+
+        if mode not in RESIZE_MODES:
+            raise DataError(f"unknown resize mode {mode!r}; use one of {', '.join(RESIZE_MODES)}")
+        self.source, self.size, self.mode = source, int(size), mode
 
     def panorama(self, scan: str, viewpoint: str) -> np.ndarray:
-        import torch
-
         views = np.asarray(self.source.panorama(scan, viewpoint))
-        if views.shape[1:3] == (self.size, self.size):
-            return views
-        x = torch.from_numpy(np.ascontiguousarray(views)).permute(0, 3, 1, 2).float()
-        y = torch.nn.functional.interpolate(x, size=(self.size, self.size), mode="bilinear", antialias=True,
+        return resize_views(views, self.size, self.mode)
+
+
+def resize_views(views: np.ndarray, size: int, mode: str = "squash") -> np.ndarray:
+    """uint8 (N, H, W, 3) views as (N, size, size, 3) (see :class:`ResizedPanoramas`)."""
+    import torch
+
+    if views.shape[1:3] == (size, size):
+        return views
+    x = torch.from_numpy(np.ascontiguousarray(views)).permute(0, 3, 1, 2).float()
+    if mode == "crop":
+        h, w = x.shape[-2:]
+        short = int(math.floor(size / CROP_PCT))  # 224 / 0.9 -> 248
+        nh, nw = (short, int(short * w / h)) if h <= w else (int(short * h / w), short)
+        if (nh, nw) != (h, w):
+            x = torch.nn.functional.interpolate(x, size=(nh, nw), mode="bicubic", antialias=True, align_corners=False)
+        top, left = int(round((nh - size) / 2.0)), int(round((nw - size) / 2.0))
+        y = x[..., top : top + size, left : left + size]
+    else:
+        y = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", antialias=True,
                                             align_corners=False)
-        return y.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous().numpy()
+    return y.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous().numpy()
 
 
 class HabitatGraphPanoramas:

@@ -13,6 +13,7 @@ from typing import Sequence
 from .graph import DataError, NavGraph
 from .interfaces import EpisodeStart, Stop
 from .metrics import SUCCESS_RADIUS, episode_metrics, grounding_metrics, region_distance, region_metrics
+from .registry import Registry
 
 STOP_ACTION = -1
 
@@ -114,7 +115,7 @@ class Task:
 
 
 #: the task families avln evaluates; step limits as HAMT / the R2R-Back and CVDN set-ups use them
-TASKS: dict[str, Task] = {
+TASKS: Registry[Task] = Registry("task", {
     "r2r": Task("r2r", 15),
     "r2r_last": Task("r2r_last", 15),
     "r2r_back": Task("r2r_back", 30),
@@ -124,12 +125,10 @@ TASKS: dict[str, Task] = {
     "soon": Task("soon", 20, grounding=True),
     # CVDN's NDH: navigate towards the target room from the dialog so far; 30 actions, as the paper's HAMT
     "cvdn": Task("cvdn", 30, goal_region=True),
-}
+})
 
 
 def task_for(dataset: str, max_steps: int | None = None) -> Task:
     """The task of a dataset name; ``max_steps`` overrides its step limit."""
-    if dataset not in TASKS:
-        raise DataError(f"unknown task {dataset!r}; choose from {sorted(TASKS)}")
-    task = TASKS[dataset]
+    task = TASKS.get(dataset)
     return task if max_steps is None else replace(task, max_steps=int(max_steps))

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import importlib
 
+from ..registry import Registry
+
 
 def _delegate(adder: str, runner: str):
     """Sub-command whose arguments come from ``adder`` and whose work is ``runner`` (each "module:function");
@@ -26,7 +28,7 @@ def _delegate(adder: str, runner: str):
 
 
 #: name -> (help, "module:adder", "module:runner")
-SUBCOMMANDS = {
+SUBCOMMANDS: Registry[tuple[str, str, str]] = Registry("train command", {
     "vit": ("pretrain the reference ViT on rendered views", "avln.agent.pretrain_vit:add_arguments",
             "avln.agent.pretrain_vit:run"),
     "agent": ("train the reference agent by imitation", "avln.agent.cli_args:add_arguments",
@@ -45,7 +47,7 @@ SUBCOMMANDS = {
             "avln.continuous.train_sgm:run"),
     "ce": ("train the continuous (VLN-CE-style) agent", "avln.continuous.train_agent:add_arguments",
            "avln.continuous.train_agent:run"),
-}
+})
 
 
 def register(sub: argparse._SubParsersAction) -> None:

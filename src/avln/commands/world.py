@@ -7,6 +7,8 @@ import json
 import time
 from pathlib import Path
 
+from ..registry import Registry
+
 
 def _build(args: argparse.Namespace) -> int:
     from avln.world.build import WorldConfig, build_world
@@ -37,9 +39,9 @@ def _objects(args: argparse.Namespace) -> int:
 
 
 #: ``avln world tasks --kind``: which generator writes each kind (module:function(world_dir) -> counts)
-TASK_KINDS: dict[str, str] = {"reverie": "avln.world.object_tasks:write_reverie",
-                              "soon": "avln.world.object_tasks:write_soon",
-                              "cvdn": "avln.world.dialog:write_ndh"}
+TASK_KINDS: Registry[str] = Registry("task kind", {"reverie": "avln.world.object_tasks:write_reverie",
+                                                   "soon": "avln.world.object_tasks:write_soon",
+                                                   "cvdn": "avln.world.dialog:write_ndh"})
 
 
 def _tasks(args: argparse.Namespace) -> int:
@@ -51,7 +53,7 @@ def _tasks(args: argparse.Namespace) -> int:
         raise DataError("--out is for --format public (avln-layout files are written into the world)")
     t0 = time.perf_counter()
     for kind in args.kind:
-        module, _, func = TASK_KINDS[kind].partition(":")
+        module, _, func = TASK_KINDS.get(kind).partition(":")
         public = kind == "soon" and args.format == "public"  # reverie / cvdn files are in public layouts anyway
         options = {"layout": "public", "out_dir": args.out} if public else {}
         counts = getattr(importlib.import_module(module), func)(args.world, **options)

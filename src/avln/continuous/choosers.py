@@ -14,6 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from ..episodes import episode_seed
+from ..registry import Registry
 from .subgoals import Subgoal
 
 STOP = -1
@@ -60,4 +61,5 @@ class OracleChooser:
         return teacher_choice(env, subgoals, self.stop_radius, self.min_progress)
 
 
-CHOOSERS = {"random": RandomChooser, "oracle": OracleChooser}
+#: the reference bounds ``avln continuous eval --methods random,oracle`` runs in place of the policy
+CHOOSERS: Registry[type] = Registry("chooser", {"random": RandomChooser, "oracle": OracleChooser})

@@ -60,10 +60,9 @@ def lsh_designs(lsh_cache: str | Sequence[str]) -> list[str]:
     in order, without repeats; DataError for an unknown or empty one."""
     names = lsh_cache.split(",") if isinstance(lsh_cache, str) else list(lsh_cache)
     names = list(dict.fromkeys(str(n).strip() for n in names if n is not None and str(n).strip()))
-    bad = [n for n in names if n not in PRESETS]
-    if bad or not names:
-        raise DataError(f"unknown LSH cache design(s) {bad or names}; choose from {', '.join(PRESETS)}")
-    return names
+    if not names:
+        raise PRESETS.unknown(lsh_cache)
+    return [PRESETS.check(n) for n in names]
 
 
 def method_runs(methods: Sequence[str], designs: Sequence[str]) -> list[tuple[str, str, str | None]]:

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from ..registry import Registry
 from .vit import preprocess  # same ImageNet normalisation
 
 __all__ = ["ResNet", "ResNetConfig", "MacCount", "resnet", "preprocess", "RESNETS"]
@@ -194,7 +195,7 @@ class ResNet(nn.Module):
         return self.mac_count(height, width).macs
 
 
-RESNETS: dict[str, ResNetConfig] = {
+RESNETS: Registry[ResNetConfig] = Registry("ResNet", {
     "resnet10-narrow": ResNetConfig("basic", (1, 1, 1, 1), 16),
     "resnet18-narrow": ResNetConfig("basic", (2, 2, 2, 2), 16),
     "resnet18": ResNetConfig("basic", (2, 2, 2, 2)),
@@ -202,14 +203,12 @@ RESNETS: dict[str, ResNetConfig] = {
     "resnet50": ResNetConfig("bottleneck", (3, 4, 6, 3)),
     "resnet101": ResNetConfig("bottleneck", (3, 4, 23, 3)),
     "resnet152": ResNetConfig("bottleneck", (3, 8, 36, 3)),
-}
+})
 
 
 def resnet(name: str, num_classes: int = 0) -> ResNet:
     """A ResNet by name (``RESNETS``); ``num_classes=1000`` gives the torchvision ImageNet layout with fc."""
-    if name not in RESNETS:
-        raise ValueError(f"unknown ResNet {name!r}; choose from {sorted(RESNETS)}")
-    cfg = RESNETS[name]
+    cfg = RESNETS.get(name)
     return ResNet(ResNetConfig(cfg.block, cfg.layers, cfg.base_width, num_classes))
 
 

@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from ..graph import DataError
+from ..registry import Registry
 from .furniture import COLOURS, OBJECT_CATEGORIES, ROOM_TYPES
 
-PRESETS: dict[str, dict] = {
+PRESETS: Registry[dict] = Registry("world preset", {
     # 112 px is the reference agent's ViT input: 224 px would make CPU training/evaluation ~4x slower.
     # 26 held-out houses (1092 val_unseen instructions; 6 until session 10, 252): houses are seeded by
     # (seed, index), so the 18 train houses, val_seen and the first 6 held-out houses are the same as before
@@ -46,7 +47,7 @@ PRESETS: dict[str, dict] = {
                   house_size=(10.0, 8.5), rooms=(5, 7), train_paths=22, val_seen_paths=4, val_unseen_paths=14),
     "test": dict(seed=3, train_houses=0, val_unseen_houses=64, image_size=112, label_size=32,
                  house_size=(10.0, 8.5), rooms=(5, 7), train_paths=22, val_seen_paths=4, val_unseen_paths=14),
-}
+})
 
 #: what each split of a preset's world is for (written to ``world.json`` as ``split_roles``): ``train``
 #: (agents and recipes are fitted on it), ``calibration`` (adaptive settings are chosen on it),
@@ -88,9 +89,7 @@ class WorldConfig:
 
     @staticmethod
     def from_preset(name: str, **overrides) -> "WorldConfig":
-        if name not in PRESETS:
-            raise DataError(f"unknown world preset {name!r} (choose from {', '.join(PRESETS)})")
-        values = {**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}}
+        values = {**PRESETS.get(name), **{k: v for k, v in overrides.items() if v is not None}}
         return WorldConfig(preset=name, **values)
 
     def with_houses(self, n: int) -> "WorldConfig":

@@ -25,6 +25,7 @@ import numpy as np
 
 from ..atomic import atomic_write_text
 from ..graph import DataError, NavGraph, load_graph
+from ..registry import Registry
 from .house import House, load_house
 from .instructions import reverie_instruction, soon_description
 from .objects import ObjectIndex
@@ -32,7 +33,7 @@ from .tasks import spread_sample
 
 #: an object is a goal from viewpoints that see it this close (metres, camera to box centre)
 GOAL_RANGE = 3.0
-KINDS = ("reverie", "soon")
+KINDS = Registry.of_names("object task kind", ("reverie", "soon"))
 SPLITS = ("train", "val_seen", "val_unseen")
 
 
@@ -99,15 +100,14 @@ def candidate_episodes(kind: str, graph: NavGraph, rooms: dict[str, int], tgts: 
 
 def house_seed(world_seed: int, index: int, kind: str) -> int:
     """A seed per (world seed, house index, task kind): each kind's tasks are reproducible on their own."""
-    return int(np.random.SeedSequence([world_seed, index, 7919, KINDS.index(kind)]).generate_state(1)[0])
+    return int(np.random.SeedSequence([world_seed, index, 7919, KINDS.names().index(kind)]).generate_state(1)[0])
 
 
 def generate(world_dir: str | Path, kind: str, cfg: ObjectTaskConfig | None = None, seed: int | None = None,
              houses: tuple[list[str], list[str]] | None = None) -> dict[str, list[dict]]:
     """Episodes per split of ``kind`` (reverie / soon) for the world in ``world_dir``; the world seed and the
     (train, val_unseen) houses default to world.json's."""
-    if kind not in KINDS:
-        raise DataError(f"unknown object task kind {kind!r} (choose from {', '.join(KINDS)})")
+    KINDS.check(kind)
     cfg = cfg or ObjectTaskConfig()
     root = Path(world_dir)
     if seed is None or houses is None:
@@ -206,7 +206,7 @@ def to_public_soon(rows: list[dict]) -> list[dict]:
 
 
 #: how ``write_tasks`` can write the files: avln's layout, or (soon) the public release's as DUET reads it
-LAYOUTS = ("avln", "public")
+LAYOUTS = Registry.of_names("task file layout", ("avln", "public"))
 
 
 def write_tasks(world_dir: str | Path, kind: str, cfg: ObjectTaskConfig | None = None, seed: int | None = None,
@@ -217,8 +217,7 @@ def write_tasks(world_dir: str | Path, kind: str, cfg: ObjectTaskConfig | None =
     (:func:`to_public_soon`) instead of ``soon/SOON_<split>.json``, which it leaves as they are."""
     from ..datasets import soon_public_path
 
-    if layout not in LAYOUTS:
-        raise DataError(f"unknown task file layout {layout!r} (choose from {', '.join(LAYOUTS)})")
+    LAYOUTS.check(layout)
     if layout == "public" and kind != "soon":
         raise DataError(f"{kind} has no second layout: its files are in the public {kind.upper()} layout already")
     root = Path(world_dir)
