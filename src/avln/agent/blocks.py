@@ -1,4 +1,5 @@
-"""The transformer pieces both policies are built from: attention, feed-forward and one pre-norm block.
+"""The transformer pieces both policies are built from: attention, feed-forward, one pre-norm block, and the
+instruction encoder they share (:class:`InstructionPolicy`).
 
 The reference agent's cross-modal layers and the DUET-like policy's local and global branches are the same
 block: self-attention over a few query tokens (masked by key padding, or biased per head by DUET's map
@@ -9,8 +10,13 @@ state dict loads into it as it was saved.
 
 from __future__ import annotations
 
+from typing import Sequence
+
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from ..text import PAD_ID
 
 
 class FeedForward(nn.Sequential):
@@ -82,3 +88,41 @@ class PreNormBlock(nn.Module):
         x = x + self.drop(self.self_attn(q, k, v, key_pad, bias))
         x = x + self.drop(self.cross_attn(self.norm_cross(x), mem_k, mem_v, mem_pad))
         return x + self.drop(self.ff(self.norm_ff(x)))
+
+
+class InstructionPolicy(nn.Module):
+    """Base of both policies: the instruction encoder (word + position embeddings, a pre-norm transformer
+    encoder; encoded once per episode) and the env-dropout mask. :meth:`_init_language` puts its modules on
+    the policy itself (``word_embed``, ``lang_encoder``, ...), so the policies' state-dict keys, and the order
+    their weights are drawn in, are the ones they always had. A subclass defines ``cfg`` and ``embed_drop``."""
+
+    def _init_language(self, cfg) -> None:
+        h = cfg.hidden
+        self.word_embed = nn.Embedding(cfg.vocab_size, h, padding_idx=PAD_ID)
+        self.word_pos = nn.Embedding(cfg.max_instr_len, h)
+        self.word_norm = nn.LayerNorm(h)
+        layer = nn.TransformerEncoderLayer(h, cfg.heads, int(h * cfg.mlp_ratio), cfg.dropout,
+                                           activation="gelu", batch_first=True, norm_first=True)
+        self.lang_encoder = nn.TransformerEncoder(layer, cfg.lang_layers, enable_nested_tensor=False)
+        self.lang_norm = nn.LayerNorm(h)
+
+    def encode_ids(self, ids: Sequence[Sequence[int]]) -> tuple[Tensor, Tensor]:
+        """Pad token id lists -> (ids (B, L) int64, padding mask (B, L) bool, True = pad)."""
+        length = max(len(s) for s in ids)
+        out = torch.full((len(ids), length), PAD_ID, dtype=torch.int64)
+        for i, s in enumerate(ids):
+            out[i, : len(s)] = torch.as_tensor(list(s), dtype=torch.int64)
+        return out, out == PAD_ID
+
+    def encode_language(self, ids: Tensor, pad: Tensor) -> Tensor:
+        """(B, L) ids -> (B, L, H) contextual word states."""
+        pos = torch.arange(ids.shape[1], device=ids.device)
+        x = self.word_norm(self.word_embed(ids) + self.word_pos(pos))
+        return self.lang_norm(self.lang_encoder(self.embed_drop(x), src_key_padding_mask=pad))
+
+    def _env_mask(self, n: int, dim: int, device: torch.device) -> Tensor | None:
+        """One feature-channel dropout mask (N, 1, ``dim``) per sample: training with ``env_dropout`` only."""
+        p = self.cfg.feat_dropout
+        if not (self.training and self.cfg.env_dropout and p > 0):
+            return None
+        return torch.bernoulli(torch.full((n, 1, dim), 1 - p, device=device)) / (1 - p)

@@ -194,28 +194,58 @@ def link_banks(src: str | Path, out: Path) -> list[str]:
     return linked
 
 
-def run(args: argparse.Namespace) -> int:
-    from ..paired import paired_metrics
-    from .checkpoint import default_checkpoint_path, file_sha256, load_reference, publish, save_agent_only
-    from .cli_args import feature_layers
-    from .history import extend_history, extend_vocabulary
-    from .pipeline import ensure_features, with_agent_worlds
-    from .rollouts import evaluate, items_task, rollouts
-    from .trainer import Policy, Trainer, task_names, train_loop
-
-    cfg = config_from_args(args)
-    torch.set_num_threads(cfg.threads)
+def run_dir(args: argparse.Namespace) -> Path:
+    """A fine-tune's ``--out`` directory, with ``--features-from``'s cached banks linked in."""
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.features_from:
         print(f"linked {link_banks(args.features_from, out)} from {args.features_from}")
-    t0 = time.time()
-    base = load_reference(args.init)
+    return out
+
+
+def feature_data(args: argparse.Namespace, cfg: AgentTrainConfig, vit, out: Path):
+    """The feature banks of ``vit`` over the world (cached in ``out``) and its connectivity, joined with each
+    ``--agent-world``'s: (bank, connectivity directory)."""
+    from .cli_args import feature_layers
+    from .pipeline import ensure_features, with_agent_worlds
+
     layers = feature_layers(args)
-    bank = ensure_features(base.vit, args.world, out, layers)
+    bank = ensure_features(vit, args.world, out, layers)
     conn = Path(args.world) / "connectivity"
     if cfg.agent_worlds:
-        bank, conn, _ = with_agent_worlds(base.vit, args.world, out, cfg, bank, layers)
+        bank, conn, _ = with_agent_worlds(vit, args.world, out, cfg, bank, layers)
+    return bank, conn
+
+
+def paired_vs_base(base, tuned, sets: dict[str, list], conn, bank, rollouts) -> dict[str, dict]:
+    """Per validation set: the base agent and the fine-tune through ``rollouts`` on the same episodes (clean
+    features), SR / SPL / OSR (and GP on CVDN) paired, fine-tune minus base."""
+    from ..paired import paired_metrics
+    from .rollouts import items_task
+
+    final = {}
+    for key, its in sets.items():
+        task = items_task(its)
+        recs = {who: rollouts(a, its, conn, bank, desc=f"{who} {key}", task=task)
+                for who, a in (("base", base), ("finetuned", tuned))}
+        metrics = ("SR", "SPL", "OSR") + (("GP",) if task == "cvdn" else ())
+        final[key] = {"n": len(its), **paired_metrics([r.metrics for r in recs["base"]],
+                                                      [r.metrics for r in recs["finetuned"]], metrics)}
+    return final
+
+
+def run(args: argparse.Namespace) -> int:
+    from .checkpoint import default_checkpoint_path, file_sha256, load_reference, publish, save_agent_only
+    from .history import extend_history, extend_vocabulary
+    from .rollouts import evaluate, rollouts
+    from .trainer import Policy, Trainer, task_names, train_loop
+
+    cfg = config_from_args(args)
+    torch.set_num_threads(cfg.threads)
+    out = run_dir(args)
+    t0 = time.time()
+    base = load_reference(args.init)
+    bank, conn = feature_data(args, cfg, base.vit, out)
     tasks = task_names(cfg.task)
     items = training_items(cfg.task, args.world, cfg)
     # validation sets: per split, and per task and split for a multi-task fine-tune ("reverie/val_seen")
@@ -231,15 +261,7 @@ def run(args: argparse.Namespace) -> int:
     policy = Policy(build=lambda *_: agent, trainer=Trainer,
                     evaluate=partial(evaluate, task=cfg.task if len(tasks) == 1 else None))
     tuned, summary = train_loop(items, conn, bank, cfg, val, None, None, policy=policy)
-    # paired: the base agent and the fine-tune on the same validation episodes, clean features
-    final = {}
-    for split, its in val.items():
-        task = items_task(its)
-        recs = {name: rollouts(a, its, conn, bank, desc=f"{name} {split}", task=task)
-                for name, a in (("base", base.agent), ("finetuned", tuned))}
-        row = paired_metrics([r.metrics for r in recs["base"]], [r.metrics for r in recs["finetuned"]],
-                             ("SR", "SPL", "OSR") + (("GP",) if task == "cvdn" else ()))  # fine-tune minus base
-        final[split] = {"n": len(its), **row}
+    final = paired_vs_base(base.agent, tuned, val, conn, bank, rollouts)
     print(json.dumps(final, indent=1, default=float))
     meta = {
         "trained_with": "avln train finetune",

@@ -23,8 +23,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..geometry import NUM_VIEWS, Candidate, angle_feature, view_angles
-from ..text import PAD_ID, Tokenizer
-from .blocks import PreNormBlock
+from ..text import Tokenizer
+from .blocks import InstructionPolicy, PreNormBlock
 
 ANGLE_DIM = 4  # HAMT's (sin h, cos h, sin e, cos e)
 TYPE_HISTORY_CLS, TYPE_HISTORY, TYPE_VIEW, TYPE_CANDIDATE, TYPE_STOP = range(5)
@@ -247,7 +247,7 @@ class ViewEmbedding(nn.Module):
         return torch.where(missing, self.missing, self.feat(feat)) + self.angle(angle)
 
 
-class NavAgent(nn.Module):
+class NavAgent(InstructionPolicy):
     """HAMT-like policy. Inference: :meth:`start`, then :meth:`act` once per step (greedy)."""
 
     def __init__(self, cfg: AgentConfig, tokenizer: Tokenizer | None = None):
@@ -255,13 +255,7 @@ class NavAgent(nn.Module):
         self.cfg = cfg
         self.tokenizer = tokenizer or Tokenizer()
         h = cfg.hidden
-        self.word_embed = nn.Embedding(cfg.vocab_size, h, padding_idx=PAD_ID)
-        self.word_pos = nn.Embedding(cfg.max_instr_len, h)
-        self.word_norm = nn.LayerNorm(h)
-        layer = nn.TransformerEncoderLayer(h, cfg.heads, int(h * cfg.mlp_ratio), cfg.dropout,
-                                           activation="gelu", batch_first=True, norm_first=True)
-        self.lang_encoder = nn.TransformerEncoder(layer, cfg.lang_layers, enable_nested_tensor=False)
-        self.lang_norm = nn.LayerNorm(h)
+        self._init_language(cfg)
         self.view_embed = ViewEmbedding(cfg)
         self.type_embed = nn.Embedding(5, h)
         self.nav_embed = nn.Embedding(2, h)  # panorama view holds a candidate or not
@@ -277,21 +271,6 @@ class NavAgent(nn.Module):
         self.score = nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, 1))
         nn.init.normal_(self.hist_cls, std=0.02)
         nn.init.normal_(self.stop, std=0.02)
-
-    # ---------------------------------------------------------------- language
-    def encode_ids(self, ids: Sequence[Sequence[int]]) -> tuple[Tensor, Tensor]:
-        """Pad token id lists -> (ids (B, L) int64, padding mask (B, L) bool, True = pad)."""
-        length = max(len(s) for s in ids)
-        out = torch.full((len(ids), length), PAD_ID, dtype=torch.int64)
-        for i, s in enumerate(ids):
-            out[i, : len(s)] = torch.as_tensor(list(s), dtype=torch.int64)
-        return out, out == PAD_ID
-
-    def encode_language(self, ids: Tensor, pad: Tensor) -> Tensor:
-        """(B, L) ids -> (B, L, H) contextual word states."""
-        pos = torch.arange(ids.shape[1], device=ids.device)
-        x = self.word_norm(self.word_embed(ids) + self.word_pos(pos))
-        return self.lang_norm(self.lang_encoder(self.embed_drop(x), src_key_padding_mask=pad))
 
     # ---------------------------------------------------------------- decision
     def forward(self, lang: Tensor, lang_pad: Tensor, b: StepBatch) -> Tensor:
@@ -324,13 +303,6 @@ class NavAgent(nn.Module):
         logits = self.score(scored).squeeze(-1)
         mask = torch.cat([b.cand_mask, ~false], dim=1)
         return logits.masked_fill(~mask, -math.inf)
-
-    def _env_mask(self, n: int, dim: int, device: torch.device) -> Tensor | None:
-        """One feature-channel dropout mask per sample (training with ``env_dropout`` only)."""
-        p = self.cfg.feat_dropout
-        if not (self.training and self.cfg.env_dropout and p > 0):
-            return None
-        return torch.bernoulli(torch.full((n, 1, dim), 1 - p, device=device)) / (1 - p)
 
     # ---------------------------------------------------------------- inference API
     def start(self, instruction: str, viewpoint: str | None = None, ids: Sequence[int] | None = None) -> "EpisodeState":

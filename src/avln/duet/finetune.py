@@ -21,7 +21,6 @@ import sys
 import time
 from dataclasses import asdict, replace
 from functools import partial
-from pathlib import Path
 
 import torch
 
@@ -92,14 +91,11 @@ def config_from_args(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..agent.cli_args import feature_layers
     from ..agent.checkpoint import file_sha256, publish, write_card
-    from ..agent.finetune import NEW_WORD_TASKS, link_banks, task_items, training_items
+    from ..agent.finetune import (NEW_WORD_TASKS, feature_data, paired_vs_base, run_dir, task_items,
+                                  training_items)
     from ..agent.history import extend_vocabulary
-    from ..agent.pipeline import ensure_features, with_agent_worlds
-    from ..agent.rollouts import items_task
     from ..agent.trainer import Policy, task_names, train_loop
-    from ..paired import paired_metrics
     from .agent import default_checkpoint_path, load_duet, resolve_duet_checkpoint, save_duet_agent_only
     from .train import DuetTrainer, check, evaluate, rollouts
 
@@ -107,18 +103,11 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(cfg.threads)
     tasks = task_names(cfg.task)
     name = args.name or "duet_" + "_".join(tasks)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    if args.features_from:
-        print(f"linked {link_banks(args.features_from, out)} from {args.features_from}")
+    out = run_dir(args)
     t0 = time.time()
     init = resolve_duet_checkpoint(args.init)
     base = load_duet(init)
-    layers = feature_layers(args)
-    bank = ensure_features(base.vit, args.world, out, layers)
-    conn = Path(args.world) / "connectivity"
-    if cfg.agent_worlds:
-        bank, conn, _ = with_agent_worlds(base.vit, args.world, out, cfg, bank, layers)
+    bank, conn = feature_data(args, cfg, base.vit, out)
     items = training_items(cfg.task, args.world, cfg)
     val = {f"{t}/{s}": task_items(t, args.world, s) for t in tasks for s in ("val_seen", "val_unseen")}
     agent = extend_steps(base.agent, args.max_history + 1)  # visit step t + 1 <= the step limit
@@ -131,15 +120,8 @@ def run(args: argparse.Namespace) -> int:
           f"{'on' if args.revisit else 'off'}; data ready in {time.time() - t0:.0f} s")
     policy = Policy(build=lambda *_: agent, trainer=DuetTrainer, evaluate=partial(evaluate, task=None))
     tuned, summary = train_loop(items, conn, bank, cfg, val, None, None, policy=policy)
-    # paired: the base agent (as shipped) and the fine-tune on the same validation episodes, clean features
-    final = {}
-    for key, its in paired_sets(val, args.paired_items, cfg.seed).items():
-        task = items_task(its)
-        recs = {who: rollouts(a, its, conn, bank, desc=f"{who} {key}", task=task)
-                for who, a in (("base", base.agent), ("finetuned", tuned))}
-        metrics = ("SR", "SPL", "OSR") + (("GP",) if task == "cvdn" else ())
-        final[key] = {"n": len(its), **paired_metrics([r.metrics for r in recs["base"]],
-                                                      [r.metrics for r in recs["finetuned"]], metrics)}
+    # the base agent as shipped (no revisits)
+    final = paired_vs_base(base.agent, tuned, paired_sets(val, args.paired_items, cfg.seed), conn, bank, rollouts)
     print(json.dumps({k: {m: (v if m == "n" else {x: round(v[x], 2) for x in ("base", "finetuned")})
                           for m, v in row.items()} for k, row in final.items()}, indent=1))
     meta = {

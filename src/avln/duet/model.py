@@ -38,10 +38,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..agent.blocks import PreNormBlock
+from ..agent.blocks import InstructionPolicy, PreNormBlock
 from ..agent.model import ANGLE_DIM, AgentConfig, ViewEmbedding, candidate_angle, relative_angles
 from ..geometry import NUM_VIEWS, Candidate
-from ..text import PAD_ID, Tokenizer
+from ..text import Tokenizer
 from .map import FRONTIER, VISITED, TopoMap
 
 TYPE_VIEW, TYPE_CAND, TYPE_LOCAL_STOP, TYPE_GLOBAL_STOP = range(4)
@@ -220,7 +220,7 @@ def upgrade_state(state: dict[str, Tensor]) -> dict[str, Tensor]:
     return out
 
 
-class DuetPolicy(nn.Module):
+class DuetPolicy(InstructionPolicy):
     """The DUET-like policy; :class:`avln.duet.agent.DuetAgent` runs it through the harness."""
 
     def __init__(self, cfg: DuetConfig, tokenizer: Tokenizer | None = None):
@@ -229,13 +229,7 @@ class DuetPolicy(nn.Module):
         self.tokenizer = tokenizer or Tokenizer()
         h = cfg.hidden
         lcfg = cfg.layer_config()
-        self.word_embed = nn.Embedding(cfg.vocab_size, h, padding_idx=PAD_ID)
-        self.word_pos = nn.Embedding(cfg.max_instr_len, h)
-        self.word_norm = nn.LayerNorm(h)
-        layer = nn.TransformerEncoderLayer(h, cfg.heads, int(h * cfg.mlp_ratio), cfg.dropout,
-                                           activation="gelu", batch_first=True, norm_first=True)
-        self.lang_encoder = nn.TransformerEncoder(layer, cfg.lang_layers, enable_nested_tensor=False)
-        self.lang_norm = nn.LayerNorm(h)
+        self._init_language(cfg)  # as the reference agent's
         # the reference agent's view embedding: all-zero features -> its learned "missing" vector
         self.view_embed = ViewEmbedding(lcfg)
         self.type_embed = nn.Embedding(NODE_TYPE_OFFSET + 3, h)
@@ -262,30 +256,11 @@ class DuetPolicy(nn.Module):
             self.dist_bias.weight.fill_(-1.0)  # start by favouring nearby nodes, as a locality prior
             self.dist_bias.bias.zero_()
 
-    # ---------------------------------------------------------------- language (as the reference agent)
-    def encode_ids(self, ids: Sequence[Sequence[int]]) -> tuple[Tensor, Tensor]:
-        length = max(len(s) for s in ids)
-        out = torch.full((len(ids), length), PAD_ID, dtype=torch.int64)
-        for i, s in enumerate(ids):
-            out[i, : len(s)] = torch.as_tensor(list(s), dtype=torch.int64)
-        return out, out == PAD_ID
-
-    def encode_language(self, ids: Tensor, pad: Tensor) -> Tensor:
-        pos = torch.arange(ids.shape[1], device=ids.device)
-        x = self.word_norm(self.word_embed(ids) + self.word_pos(pos))
-        return self.lang_norm(self.lang_encoder(self.embed_drop(x), src_key_padding_mask=pad))
-
-    def _env_mask(self, n: int, device) -> Tensor | None:
-        p = self.cfg.feat_dropout
-        if not (self.training and self.cfg.env_dropout and p > 0):
-            return None
-        return torch.bernoulli(torch.full((n, 1, self.cfg.img_dim), 1 - p, device=device)) / (1 - p)
-
     # ---------------------------------------------------------------- decision
     def forward(self, lang: Tensor, lang_pad: Tensor, b: DuetBatch) -> DuetOutput:
         n, g_len = b.pano.shape[0], b.node_kind.shape[1]
         h, te, dev = self.cfg.hidden, self.type_embed.weight, b.pano.device
-        mask = self._env_mask(n, dev)
+        mask = self._env_mask(n, self.cfg.img_dim, dev)
         false = torch.zeros(n, 1, dtype=torch.bool, device=dev)
         pad_rows = lang_pad[b.episode]
 
