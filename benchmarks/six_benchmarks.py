@@ -42,6 +42,9 @@ TASK_METRIC = {"reverie": "RGS", "soon": "RGSPL", "cvdn": "GP"}
 FALLBACK = {("r2r", "reference"): "eval_paper_methods.json", ("r2r_last", "reference"): "eval_r2r_last.json",
             ("r2r", "duet"): "duet/eval_paper_methods.json", ("r2r_last", "duet"): "duet/eval_r2r_last.json"}
 PAPER = {"reduction": 2.3, "relative_sr_drop": 0.117}
+#: this project's budget: a setting is within it when its mean relative SR drop over the tasks is at most 5%
+#: (``within_budget``); ``beats_paper_on_both`` is the other question, a comparison with the paper's 2.3x / 11.7%
+SR_BUDGET = 0.05
 #: the checkpoint trained for each (task, agent) (names in avln/checkpoints; None: the agent's packaged R2R one)
 TASK_CHECKPOINTS = {
     ("r2r", "reference"): None, ("r2r_last", "reference"): None, ("r2r_back", "reference"): "reference_r2r_back",
@@ -155,10 +158,11 @@ def collect(results: Path = RESULTS) -> dict:
                 averages[f"{agent}/{method}"] = {
                     "tasks": [r["task"] for r in sel], "reduction": sum(r["reduction"] for r in sel) / len(sel),
                     "relative_sr_drop": sum(drops) / len(drops) if drops else math.nan,
-                    "beats_paper_on_both": None}
+                    "beats_paper_on_both": None, "within_budget": None}
                 a = averages[f"{agent}/{method}"]
                 a["beats_paper_on_both"] = bool(a["reduction"] > PAPER["reduction"]
                                                 and a["relative_sr_drop"] < PAPER["relative_sr_drop"])
+                a["within_budget"] = bool(a["relative_sr_drop"] <= SR_BUDGET)  # nan (no finite drop): False
     cal = results / CALIBRATED
     setting = json.loads(cal.read_text()).get("chosen") if cal.is_file() else None
     return {"paper": PAPER, "rows": rows, "averages": averages, "missing": missing,
@@ -204,12 +208,14 @@ def markdown(summary: dict) -> str:
         lines.append(f"| {AGENT_NAMES[r['agent']]} | {NAMES[r['task']]} | {r['method']} | {r['episodes']} | {r['SR']:.1f} | "
                      f"{val} | {r['GMACs']:.1f} | {r['reduction']:.2f}x | {100 * r['relative_sr_drop']:.1f}% | "
                      f"{_ci(r['paired_SR'])} | {pm} |")
-    lines += ["", "| agent / method | tasks | mean MACs reduction | mean rel. SR drop | paper (HAMT/DUET, six benchmarks) |",
-              "|---|---|---|---|---|"]
+    lines += ["", f"| agent / method | tasks | mean MACs reduction | mean rel. SR drop | within the {100 * SR_BUDGET:g}% "
+                  "budget | beats the paper on both | paper (HAMT/DUET, six benchmarks) |",
+              "|---|---|---|---|---|---|---|"]
     for key, a in summary["averages"].items():
         agent, method = key.split("/")
         lines.append(f"| {AGENT_NAMES[agent]} / {method} | {len(a['tasks'])}: {', '.join(NAMES[t] for t in a['tasks'])} | "
                      f"{a['reduction']:.2f}x | {100 * a['relative_sr_drop']:.1f}% | "
+                     f"{'yes' if a['within_budget'] else 'no'} | {'yes' if a['beats_paper_on_both'] else 'no'} | "
                      f"{PAPER['reduction']}x at {100 * PAPER['relative_sr_drop']:.1f}% |")
     chosen = (summary.get("calibrated_setting") or {}).get("chosen")
     if chosen and any(r["method"] == "calibrated" for r in summary["rows"]):

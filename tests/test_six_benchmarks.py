@@ -46,7 +46,15 @@ def test_rows_averages_and_missing_reports(tmp_path):
     avg = summary["averages"]["reference/all"]
     assert avg["tasks"] == ["r2r", "cvdn"] and avg["reduction"] == pytest.approx((2.5 + 5.0) / 2)
     assert avg["relative_sr_drop"] == pytest.approx((0.04 + 0.25) / 2) and avg["beats_paper_on_both"] is False
+    assert avg["within_budget"] is False
     assert "reference/all_paper_cache" in summary["averages"]  # only r2r has it
+    # 5.0x at a 10% drop beats the paper's 2.3x at 11.7% on both, yet is outside the 5% budget: two flags
+    paper_cache = summary["averages"]["reference/all_paper_cache"]
+    assert paper_cache["relative_sr_drop"] == pytest.approx(0.10)
+    assert paper_cache["beats_paper_on_both"] is True and paper_cache["within_budget"] is False
+    kext = summary["averages"]["reference/kext"]  # 2x at 2% and 4x at 0%: within budget, and beats the paper
+    assert kext["relative_sr_drop"] == pytest.approx(0.01) and kext["within_budget"] is True
+    assert kext["beats_paper_on_both"] is True
     assert "r2r_back_reference" in summary["missing"] and "cvdn_reference" not in summary["missing"]
     md = six.markdown(summary)
     assert "GP 1.50 m" in md and "-0.5 m [-0.9, -0.1]" in md and "No report (no row)" in md
