@@ -301,3 +301,21 @@ def test_reference_accounting_counts_n_plus_one_panoramas(tiny_world, tiny_check
     assert ref["GMACs"] == pytest.approx(own["GMACs"])
     assert ref["GMACs_vit_b16_equiv_with_stop"] == pytest.approx(
         ref["GMACs_vit_b16_equiv"] + vit_b16_panorama_gmacs(), rel=1e-9)
+
+
+def test_hamt_crop_preprocessing():
+    """``resize=crop``: HAMT's transform (shorter side to 224 / 0.9 = 248, bicubic, centre 224 crop). On its
+    248 x 330 renders the resize is a no-op and the crop is the centre, exactly."""
+    from avln.sources import ResizedPanoramas, resize_views
+
+    rng = np.random.default_rng(0)
+    views = rng.integers(0, 256, (2, 248, 330, 3), dtype=np.uint8)
+    out = resize_views(views, 224, "crop")
+    assert out.shape == (2, 224, 224, 3)
+    assert np.array_equal(out, views[:, 12:236, 53:277])
+    big = resize_views(rng.integers(0, 256, (1, 480, 640, 3), dtype=np.uint8), 224, "crop")
+    assert big.shape == (1, 224, 224, 3) and big.dtype == np.uint8
+    squashed = resize_views(views, 224, "squash")
+    assert squashed.shape == (2, 224, 224, 3) and not np.array_equal(squashed, out)
+    with pytest.raises(Exception, match="resize mode"):
+        ResizedPanoramas(object(), 224, "stretch")
