@@ -319,3 +319,19 @@ def test_hamt_crop_preprocessing():
     assert squashed.shape == (2, 224, 224, 3) and not np.array_equal(squashed, out)
     with pytest.raises(Exception, match="resize mode"):
         ResizedPanoramas(object(), 224, "stretch")
+
+
+def test_reference_rows_report_the_reduction_with_the_panorama_after_stop(tiny_world, tiny_checkpoint):
+    from avln.evaluation import EvalConfig, Evaluator, MethodParams, markdown_table
+
+    ev = Evaluator(EvalConfig(str(tiny_world), split="val_unseen", methods=("base", "kext"), limit=2,
+                              params=MethodParams(k=1), sweeps={"fidelity": ("reference", "avln")},
+                              checkpoint=str(tiny_checkpoint)), progress=False)
+    report = ev.run()
+    rows = {r["label"]: r for r in report["results"]}
+    ref_base, ref_kext = rows["base[fidelity=reference]"], rows["kext[fidelity=reference]"]
+    expected = (ref_base["GMACs"] + ref_base["GMACs_after_stop"]) / (ref_kext["GMACs"] + ref_kext["GMACs_after_stop"])
+    assert ref_kext["GMACs_reduction_with_stop"] == pytest.approx(expected)
+    assert "GMACs_reduction_with_stop" not in rows["kext[fidelity=avln]"]
+    table = markdown_table(report)
+    assert "the paper's HAMT: 4763 GMACs" in table and "after STOP" in table

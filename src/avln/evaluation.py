@@ -535,6 +535,12 @@ class Evaluator:
                 r["SR_drop_relative"] = (base["SR"] - r["SR"]) / base["SR"] if base["SR"] else None
                 if r.get("wall_ms_per_step") and base.get("wall_ms_per_step"):
                     r["wall_speedup"] = base["wall_ms_per_step"] / r["wall_ms_per_step"]
+        for r in results:  # the reference's own per-trajectory count: decisions + the panorama after STOP
+            same = next((b for b in results if b["method"] == "base"
+                         and b["params"].get("fidelity") == r["params"].get("fidelity")), None)
+            if r["params"].get("fidelity") == "reference" and same is not None:
+                r["GMACs_reduction_with_stop"] = ratio(same["GMACs"] + same["GMACs_after_stop"],
+                                                       r["GMACs"] + r["GMACs_after_stop"])
         return {
             "config": {**asdict(cfg), "params": asdict(cfg.params)},
             "agent": self.meta,
@@ -704,7 +710,27 @@ def markdown_table(report: dict) -> str:
         vps = r["views_per_step"]
         cells.append("/".join(f"{vps[k]:.1f}" for k in ("full", "exited", "cached", "masked")))
         lines.append("| " + " | ".join(cells) + " |")
+    lines += reference_base_note(report)
     return "\n".join(lines)
+
+
+#: the paper's HAMT base on R2R val-unseen: GMACs per trajectory as its reference code logs them
+PAPER_BASE_GMACS = 4763.0
+
+
+def reference_base_note(report: dict) -> list[str]:
+    """A line under the table for a run with reference-fidelity rows: its base per trajectory in the
+    reference's convention, priced as ViT-B/16 at 224 px, beside the paper's 4763 GMACs."""
+    base = next((r for r in report["results"] if r["method"] == "base"
+                 and (r.get("params") or {}).get("fidelity") == "reference"), None)
+    if base is None:
+        return []
+    panos = base["panoramas_per_trajectory"] + 1
+    return ["", f"Reference convention, base, priced as ViT-B/16 at 224 px: {base['GMACs_vit_b16_equiv_with_stop']:.0f} "
+                f"GMACs per trajectory ({panos:.2f} panoramas: {base['panoramas_per_trajectory']:.2f} decisions + 1 "
+                f"after STOP) + {base.get('GMACs_agent', 0.0):.3f} GMACs of this agent's policy; the paper's HAMT: "
+                f"{PAPER_BASE_GMACS:.0f} GMACs (its trajectories' length and HAMT's own transformer, not measured "
+                "here, make the difference)."]
 
 
 def plot_sr_vs_gmacs(report: dict, out_png: str | Path) -> "SRComputePlot":
