@@ -238,6 +238,10 @@ def test_evaluate_continuous_report(continuous_world, tiny_agent):
     assert 0 < views <= 5 * traj.decisions and m["decisions"] == traj.decisions == len(counts)
     assert m["views_encoded"] == views and m["views_per_decision"] == pytest.approx(views / len(counts))
     assert m["GMACs_R152"] == pytest.approx(views * _resnet152_macs_by_hand(480, 640) / 1e9, rel=1e-12)
+    # the policy's own MACs: counted on every decision it made (the replay decides the same), none for the
+    # random chooser, which runs no policy
+    assert m["GMACs_agent"] == pytest.approx(traj.policy_macs / 1e9) and traj.policy_macs > 0
+    assert rep["methods"]["random"]["GMACs_agent"] == 0
     assert m["GMACs"] == pytest.approx(views * tiny_agent.backbone.cost_model().macs_per_view / 1e9, rel=1e-12)
     with pytest.raises(ValueError):
         evaluate_continuous(continuous_world, ["kext"], agent=tiny_agent)

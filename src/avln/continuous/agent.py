@@ -62,6 +62,7 @@ class Trajectory:
     vitb16_macs: int = 0  # the same views priced as ViT-B/16 at 224 (0 when the backbone is not a ViT)
     sgm_macs: int = 0  # subgoal module (and the CNN of its image branch, if any)
     sgm_r152_macs: int = 0  # the image branch's views priced as ResNet-152 at 480x640 (0 for a scan-only SGM)
+    policy_macs: int = 0  # the cross-modal policy's own MACs over the episode (thop's, avln.policy_compute)
     #: per cache hit, in order: cosine of the served embedding and the view's own (cache off); only with a cache
     hit_fidelity: list[float] = field(default_factory=list)
     fidelity_seconds: float = 0.0  # wall time of that side pass (not part of the episode's cost)
@@ -140,6 +141,15 @@ class ContinuousAgent:
         text = self.encode_text(episode.instruction)
         state = self.policy.initial_state(1)
         traj = Trajectory(episode.episode_id, [env.position], 0, 0, False)
+        from ..policy_compute import PolicyCounter
+
+        with PolicyCounter([self.policy]) as policy_macs:
+            self._decide(env, encoder, text, state, traj)
+        traj.policy_macs = policy_macs.take().paper
+        return traj
+
+    def _decide(self, env: WorldEnv, encoder, text: torch.Tensor, state: torch.Tensor, traj: Trajectory) -> Trajectory:
+        """The episode's decisions (:meth:`run_episode`), until STOP or the decision limit."""
         for step in range(self.config.max_decisions):
             dec = self.observe(env, encoder, step, traj)
             self.last_decision = dec  # for privileged reference policies (evaluate's oracle)

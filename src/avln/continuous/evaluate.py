@@ -142,7 +142,8 @@ def _run_method(agent, env, episodes, label: str, method: str, design: str | Non
             m.update(GMACs=traj.macs / 1e9, GMACs_R152=traj.views_encoded * r152 / 1e9,
                      GMACs_vit_b16=traj.vitb16_macs / 1e9, views_encoded=traj.views_encoded,
                      views_cached=traj.views_cached, decisions=traj.decisions, actions=traj.actions,
-                     stopped=float(traj.stopped), SGM_GMACs=traj.sgm_macs / 1e9, SGM_GMACs_R152=traj.sgm_r152_macs / 1e9)
+                     stopped=float(traj.stopped), SGM_GMACs=traj.sgm_macs / 1e9, SGM_GMACs_R152=traj.sgm_r152_macs / 1e9,
+                     GMACs_agent=traj.policy_macs / 1e9)
             if traj.offnode:
                 m["offnode_m"] = float(np.mean(traj.offnode))
             rows.append({"episode_id": ep.episode_id, **m})
@@ -258,7 +259,7 @@ def markdown(report: dict) -> str:
     (older reports, without them, print '-'); then the other paired comparisons (agents, discrete)."""
     from ..evaluation import paired_cell
 
-    cols = ("TL", "NE", "OSR", "SR", "SPL", "GMACs", "GMACs_vit_b16", "GMACs_R152", "SGM_GMACs", "SGM_GMACs_R152",
+    cols = ("TL", "NE", "OSR", "SR", "SPL", "GMACs", "GMACs_vit_b16", "GMACs_R152", "GMACs_agent", "SGM_GMACs", "SGM_GMACs_R152",
             "views_per_decision", "cache_hit_rate", "decisions", "fidelity_median", "fidelity_p10")
     lines = ["| method | " + " | ".join(cols) + " | SR - base [95% CI] (McNemar p) |", "|---" * (len(cols) + 2) + "|"]
     for name, m in report["methods"].items():

@@ -170,6 +170,16 @@ class TransferredAgent:
 
     @torch.no_grad()
     def run_episode(self, env: WorldEnv, episode: Episode, encoder, seed: int = 0) -> Trajectory:
+        """One episode; the agent's own MACs (its policy, not the backbone) go to ``policy_macs``."""
+        from ..policy_compute import PolicyCounter, policy_modules
+
+        exclude = [self.backbone] if self.backbone is not None else []
+        with PolicyCounter(policy_modules(self.agent, exclude), exclude=exclude) as counter:
+            traj = self._episode(env, episode, encoder, seed)
+        traj.policy_macs = counter.take().paper
+        return traj
+
+    def _episode(self, env: WorldEnv, episode: Episode, encoder, seed: int) -> Trajectory:
         env.reset(episode)
         encoder.reset_episode()
         if self.chooser is not None:
