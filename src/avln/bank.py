@@ -4,7 +4,7 @@ One class serves both uses:
 
 * **evaluation / calibration** replay early exits without running the backbone: per viewpoint the bank
   keeps the CLS feature after *every* block, each block's MuE similarity and (for the ``vit1`` cache metric)
-  the first-layer probes; :meth:`FeatureBank.get` returns them as a :class:`~avln.encoder.BankEntry`, and a
+  the first-layer probes; :meth:`FeatureBank.get` returns them as a :class:`BankEntry`, and a
   bank made with :meth:`FeatureBank.lazy` encodes a viewpoint the first time it is asked for;
 * **agent training** reads features, not pixels (as HAMT trains on pre-extracted ViT features): the full-depth
   feature (``bank(scan, vp)``) and a few intermediate blocks (``bank.all_layers``) stored as float16, saved to
@@ -23,11 +23,12 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import torch
+from torch import Tensor
 from tqdm import tqdm
 
 from .device import module_device
-from .encoder import BankEntry
 from .interfaces import EarlyExitBackbone, PanoramaSource, ProbingBackbone
+from .mechanisms.early_exit import exit_mask
 from .models.vit import preprocess as default_preprocess
 
 Key = tuple[str, str]
@@ -44,6 +45,31 @@ def encode_layers(model: EarlyExitBackbone, images: np.ndarray, preprocess: Call
         return BankEntry(_host(feats), _host(sims), _host(probes))
     feats, sims = model.forward_layers(x)
     return BankEntry(_host(feats), _host(sims))
+
+
+@dataclass
+class BankEntry:
+    """One panorama's every exit candidate: CLS features after each block (36, depth, D) and the MuE
+    similarity of each block's output to its input (36, depth), from ``forward_layers``."""
+
+    features: Tensor
+    similarities: Tensor
+    probes: Tensor | None = None  # (36, D) first-layer probes of the ``vit1`` cache metric
+
+    def run(self, views: np.ndarray, thresholds: np.ndarray, min_layers: int | None) -> tuple[Tensor, np.ndarray, list[int]]:
+        """What ``forward_early_exit`` would return for ``views`` (``min_layers`` None: no early exit)."""
+        depth = self.features.shape[1]
+        idx = torch.from_numpy(np.asarray(views, dtype=np.int64))
+        layers = np.full(len(views), depth, dtype=np.int64)
+        if min_layers is not None:
+            sims = self.similarities[idx].numpy()
+            thr = np.asarray(thresholds, dtype=np.float32)[:, None]
+            ok = exit_mask(sims, thr, np.arange(1, depth + 1), min_layers, depth)
+            first = np.where(ok.any(1), ok.argmax(1) + 1, depth)
+            layers = first.astype(np.int64)
+        feats = self.features[idx, torch.from_numpy(layers - 1)]
+        rows = [int((layers >= b).sum()) for b in range(1, depth + 1)]
+        return feats, layers, [r for r in rows if r]
 
 
 def _host(t: torch.Tensor) -> torch.Tensor:

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import argparse
 
+# the --device pieces live with the device code; re-exported for the commands that import them from here
+from .device import DEFAULT_DEVICE, DEVICE_CHOICES, add_device_argument, parse_device  # noqa: F401
+
 #: where ``avln world build`` / ``avln demo`` put the embedded world, and where every command looks
 DEFAULT_WORLD = "worlds/default"
 
@@ -44,29 +47,6 @@ def key_value(text: str) -> tuple[str, str]:
     if not sep or not key.strip():
         raise argparse.ArgumentTypeError(f"expected key=value, got {text!r}")
     return key.strip(), value.strip()
-
-
-#: what ``--device`` accepts (``cuda:N`` for any N); resolved by :func:`avln.device.resolve_device`
-DEVICE_CHOICES = ("cpu", "cuda", "cuda:N", "auto")
-DEFAULT_DEVICE = "cpu"
-
-
-def parse_device(text: str) -> str:
-    """argparse type of ``--device``: the spec, lower-cased, if it is one of :data:`DEVICE_CHOICES`."""
-    spec = str(text).strip().lower()
-    head, sep, index = spec.partition(":")
-    if not (spec in ("cpu", "cuda", "auto") or (head == "cuda" and sep and index.isdigit())):
-        raise argparse.ArgumentTypeError(f"expected one of {', '.join(DEVICE_CHOICES)}, got {text!r}")
-    return spec
-
-
-def add_device_argument(p: argparse.ArgumentParser) -> None:
-    """``--device``, the same for every command that runs the encoder: eval, calibrate and robustness
-    (through :func:`add_agent_choice`), bench encoder, features export."""
-    p.add_argument("--device", type=parse_device, default=DEFAULT_DEVICE, metavar="{cpu,cuda,cuda:N,auto}",
-                   help="where the encoder, feature bank and agent run (default cpu; auto: cuda if available; under "
-                        "torchrun / --procs, cuda is each rank's LOCAL_RANK GPU); results come back to the CPU and "
-                        "MACs do not depend on it")
 
 
 def add_trust_argument(p: argparse.ArgumentParser) -> None:

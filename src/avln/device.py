@@ -26,7 +26,6 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from .cli_common import DEFAULT_DEVICE, DEVICE_CHOICES, add_device_argument, parse_device
 from .graph import DataError
 
 if TYPE_CHECKING:
@@ -34,6 +33,29 @@ if TYPE_CHECKING:
 
 __all__ = ["DEFAULT_DEVICE", "DEVICE_CHOICES", "add_device_argument", "parse_device", "canonical", "resolve_device",
            "module_device", "check_backend", "device_info", "to_cpu", "local_rank"]
+
+
+#: what ``--device`` accepts (``cuda:N`` for any N); resolved by :func:`avln.device.resolve_device`
+DEVICE_CHOICES = ("cpu", "cuda", "cuda:N", "auto")
+DEFAULT_DEVICE = "cpu"
+
+
+def parse_device(text: str) -> str:
+    """argparse type of ``--device``: the spec, lower-cased, if it is one of :data:`DEVICE_CHOICES`."""
+    spec = str(text).strip().lower()
+    head, sep, index = spec.partition(":")
+    if not (spec in ("cpu", "cuda", "auto") or (head == "cuda" and sep and index.isdigit())):
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(DEVICE_CHOICES)}, got {text!r}")
+    return spec
+
+
+def add_device_argument(p: argparse.ArgumentParser) -> None:
+    """``--device``, the same for every command that runs the encoder: eval, calibrate and robustness
+    (through :func:`avln.cli_common.add_agent_choice`), bench encoder, features export."""
+    p.add_argument("--device", type=parse_device, default=DEFAULT_DEVICE, metavar="{cpu,cuda,cuda:N,auto}",
+                   help="where the encoder, feature bank and agent run (default cpu; auto: cuda if available; under "
+                        "torchrun / --procs, cuda is each rank's LOCAL_RANK GPU); results come back to the CPU and "
+                        "MACs do not depend on it")
 
 
 def _no_cuda(spec: str) -> DataError:

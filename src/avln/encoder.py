@@ -351,27 +351,5 @@ class AdaptivePanoramaEncoder:
         return feats, int(layers[0])
 
 
-
-@dataclass
-class BankEntry:
-    """One panorama's every exit candidate: CLS features after each block (36, depth, D) and the MuE
-    similarity of each block's output to its input (36, depth), from ``forward_layers``."""
-
-    features: Tensor
-    similarities: Tensor
-    probes: Tensor | None = None  # (36, D) first-layer probes of the ``vit1`` cache metric
-
-    def run(self, views: np.ndarray, thresholds: np.ndarray, min_layers: int | None) -> tuple[Tensor, np.ndarray, list[int]]:
-        """What ``forward_early_exit`` would return for ``views`` (``min_layers`` None: no early exit)."""
-        depth = self.features.shape[1]
-        idx = torch.from_numpy(np.asarray(views, dtype=np.int64))
-        layers = np.full(len(views), depth, dtype=np.int64)
-        if min_layers is not None:
-            sims = self.similarities[idx].numpy()
-            thr = np.asarray(thresholds, dtype=np.float32)[:, None]
-            ok = exit_mask(sims, thr, np.arange(1, depth + 1), min_layers, depth)
-            first = np.where(ok.any(1), ok.argmax(1) + 1, depth)
-            layers = first.astype(np.int64)
-        feats = self.features[idx, torch.from_numpy(layers - 1)]
-        rows = [int((layers >= b).sum()) for b in range(1, depth + 1)]
-        return feats, layers, [r for r in rows if r]
+# the bank's entry type lives with the bank; re-exported for the imports that name it here
+from .bank import BankEntry  # noqa: E402,F401
