@@ -61,6 +61,10 @@ def _call(module: str, func: str, *args, **kw):
     ("backend", "avln.backends:BACKENDS", _call("avln.backends", "apply_backend", None, "nope")),
     ("world preset", "avln.world.build:PRESETS", _call("avln.world.build", "WorldConfig.from_preset", "nope")),
     ("object task kind", "avln.world.object_tasks:KINDS", _call("avln.world.object_tasks", "generate", ".", "nope")),
+    ("continuous method", "avln.continuous.evaluate:ALL_METHODS",
+     _call("avln.continuous.evaluate", "evaluate_continuous", ".", methods=("base", "nope"))),
+    ("denoiser", "avln.robustness:DENOISERS", _call("avln.robustness", "denoise", __import__("numpy").zeros(
+        (32, 32, 3), "uint8"), "nope")),
     ("chooser", "avln.continuous.choosers:CHOOSERS", lambda: __import__(
         "avln.continuous.choosers", fromlist=["CHOOSERS"]).CHOOSERS.get("nope")),
 ])

@@ -112,10 +112,7 @@ def image_transform(args: argparse.Namespace):
     from ..robustness import DENOISERS, CorruptionConfig, denoise
 
     if args.corruption is None:  # clean views, denoised (what a denoiser costs on clean input)
-        if args.denoise not in DENOISERS:
-            from ..graph import DataError
-
-            raise DataError(f"unknown denoiser {args.denoise!r}; valid: {', '.join(DENOISERS)}")
+        DENOISERS.check(args.denoise)
         return lambda images, key: denoise(images, args.denoise)
     cfg = CorruptionConfig(args.corruption, args.severity, args.seed, denoise=args.denoise)
     return lambda images, key: cfg.apply(images, *key)

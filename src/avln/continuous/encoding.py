@@ -27,8 +27,9 @@ from ..geometry import NUM_VIEWS
 from ..mechanisms.kext import KExtConfig
 from ..mechanisms.lsh import DEFAULT_PRESET, LSHConfig
 from ..models.resnet import ResNet, resnet
+from ..registry import Registry
 
-METHODS = ("base", "sgm", "sgm+lsh")
+METHODS = Registry.of_names("continuous method", ("base", "sgm", "sgm+lsh"))
 CE_LSH_THRESHOLD = 0.95
 #: the continuous cache's design (``paper``: the paper's raw-RGB cosine)
 CE_LSH_CACHE = DEFAULT_PRESET
@@ -102,7 +103,7 @@ def make_encoder(method: str, backbone, lsh_threshold: float = CE_LSH_THRESHOLD,
         enc = AdaptivePanoramaEncoder(backbone, AdaptiveConfig(kext=KExtConfig(k=0), lsh=lsh, cache_navigable=True),
                                       preprocess)
     else:
-        raise ValueError(f"unknown continuous method {method!r}; choose from {METHODS}")
+        raise METHODS.unknown(method)
     enc.method = method  # type: ignore[attr-defined]
     return enc
 

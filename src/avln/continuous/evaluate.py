@@ -34,13 +34,15 @@ from ..cli_common import DEFAULT_WORLD
 from ..graph import DataError
 from ..mechanisms.lsh import PRESETS
 from ..metrics import success_metrics
+from ..registry import Registry
 from .agent import DEFAULT_AGENT_CHECKPOINT, Trajectory, load_agent
 from .choosers import CHOOSERS
 from .encoding import CE_LSH_CACHE, CE_LSH_THRESHOLD, METHODS, make_encoder, r152_view_macs
 from .env import load_episodes, open_env
 
 SUCCESS_DISTANCE = 3.0
-ALL_METHODS = METHODS + ("random", "oracle")
+#: the encoders, then the reference choosers
+ALL_METHODS = Registry.of_names("continuous method", (*METHODS, *CHOOSERS))
 #: methods whose encoder has an LSH cache: one run per requested cache design
 CACHED_METHODS = ("sgm+lsh",)
 #: what a cached run reports about its hits (the keys of :func:`avln.evaluation.hit_fidelity` kept here:
@@ -165,7 +167,7 @@ def _run_method(agent, env, episodes, label: str, method: str, design: str | Non
     return agg, rows
 
 
-def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS, split: str = "val_unseen",
+def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS.names(), split: str = "val_unseen",
                         limit: int | None = None, agent=None, lsh_threshold: float = CE_LSH_THRESHOLD, seed: int = 0,
                         progress: bool = True, per_path: int | None = None,
                         lsh_cache: str | Sequence[str] = CE_LSH_CACHE,
@@ -184,8 +186,7 @@ def evaluate_continuous(world_dir: str | Path, methods: Sequence[str] = METHODS,
     ran the same episodes.
     Returns {'methods': {label: metrics}, 'per_episode': {label: [row, ...]}, 'paired': {...}, ...}."""
     for m in list(methods) + [m for _, ms in (others or {}).values() for m in ms]:
-        if m not in ALL_METHODS:
-            raise DataError(f"unknown continuous method {m!r}; choose from {ALL_METHODS}")
+        ALL_METHODS.check(m)
     designs = lsh_designs(lsh_cache)
     agent = agent or load_agent()
     episodes = load_episodes(world_dir, split, limit, per_path, stride)
