@@ -243,11 +243,13 @@ def test_a_tiny_world_eval_on_cuda_gives_the_cpus_metrics(tiny_world, walking_ch
 def test_a_log_from_before_device_existed_resumes_on_the_cpu_only(tmp_path):
     """Partial logs written before ``--device`` ran on the CPU: their header lacks the setting and is read
     as cpu, so such a run resumes with --device cpu and is refused with cuda, naming it."""
-    from avln.resume import FORMAT, HEADER_KEY, EpisodeLog, partial_path
+    from avln import __version__
+    from avln.resume import FORMAT, HEADER_KEY, VERSION_KEY, EpisodeLog, partial_path
 
     out = tmp_path / "eval.json"
     old = {"command": "avln eval", "config": {"world_dir": "w", "split": "val_seen"}}
-    partial_path(out).write_text(json.dumps({HEADER_KEY: FORMAT, "settings": old}) + "\n")
+    header = {HEADER_KEY: FORMAT, VERSION_KEY: __version__, "settings": old}  # this version's header, no device
+    partial_path(out).write_text(json.dumps(header) + "\n")
     now = lambda device: {"command": "avln eval", "config": {"world_dir": "w", "split": "val_seen", "device": device}}
     log = EpisodeLog(out, now("cpu"), resume=True, note=lambda msg: None).open()
     log.close()

@@ -51,6 +51,14 @@ per (path, description), ``extra["end_panos"]`` the goal viewpoints (success: st
   annotated viewpoint, so where ``path[-1]`` is annotated every stop DUET counts avln counts too, and a
   few more. Test items without ``bboxes`` have no goal (``goal`` None, no ``end_panos``).
 
+Every value is checked as it is read: a heading must be a finite number of radians within one turn either way
+(``|heading| <= 2 pi``: more is taken for degrees or a broken file), a distance a finite number >= 0, a scan
+a plain name (no path separators: it names a file), ids of the types the public files use; two items of one
+file with the same ``instr_id`` are refused (their episodes would overwrite each other's records), and so is a
+public SOON item without ``bboxes`` outside the test split (it would have no goal). ``validate`` also refuses
+a path that steps between viewpoints no edge joins (it leaves the graph). Problems raise :class:`DataError`,
+one line naming the file and the item.
+
 :func:`annotation_path` finds a SOON split under ``DIR/soon`` as ``SOON_<split>.json`` (either layout),
 ``<split>.json`` (the official file names) or DUET's ``bert_enc/<split>_enc_pseudo_obj_label.jsonl`` /
 ``bert_enc/<split>_enc.jsonl`` (JSON lines), the first that exists.
@@ -61,6 +69,7 @@ from __future__ import annotations
 import functools
 import itertools
 import json
+import math
 import os
 import re
 from dataclasses import dataclass, field, replace
@@ -91,6 +100,8 @@ CVDN_SPLITS = ("train", "val_seen", "val_unseen", "test")
 CVDN_ROLES = ("navigator", "oracle")
 #: Appended to every R2R-Back instruction (our choice; see module docstring).
 RETURN_PHRASE = "Then go back to where you started."
+#: the largest heading magnitude accepted (radians): one turn either way
+MAX_HEADING = 2 * math.pi
 #: Environment variable that overrides the default data directory.
 DATA_DIR_ENV = "AVLN_DATA_DIR"
 
@@ -171,6 +182,8 @@ def _read_json_list(path: Path) -> list:
         data = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: not valid JSON ({exc})") from exc
+    except RecursionError:
+        raise DataError(f"{path}: not valid JSON (nested too deeply)") from None
     if not isinstance(data, list):
         raise DataError(f"{path}: expected a JSON list of items, got {type(data).__name__}")
     return data
@@ -188,15 +201,60 @@ def _read_json_lines(path: Path) -> list:
                 items.append(json.loads(line))
             except json.JSONDecodeError as exc:
                 raise DataError(f"{path}: line {n} is not valid JSON ({exc})") from exc
+            except RecursionError:
+                raise DataError(f"{path}: line {n} is not valid JSON (nested too deeply)") from None
     return items
 
 
 def _item_label(i: int, raw: Any) -> str:
     if isinstance(raw, dict):
         for key in ("id", "path_id", "inst_idx"):
-            if raw.get(key) is not None:
-                return f"item #{i} ({key} {raw[key]})"
+            value = raw.get(key)
+            if value is not None:
+                shown = str(value) if isinstance(value, (int, str)) and str(value).isprintable() else repr(value)
+                return f"item #{i} ({key} {shown if len(shown) <= 60 else shown[:57] + '...'})"
     return f"item #{i}"
+
+
+def _number(value: Any, key: str) -> float:
+    """A finite JSON number (not a bool, not a string) as float."""
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise ValueError(f"'{key}' must be a finite number, got {_shown(value)}")
+    return float(value)
+
+
+def _heading(value: Any, key: str = "heading") -> float:
+    heading = _number(value, key)
+    if abs(heading) > MAX_HEADING:
+        raise ValueError(f"'{key}' {heading!r} is more than a turn (|heading| <= 2 pi radians)")
+    return heading
+
+
+def _distance(value: Any, key: str = "distance") -> float | None:
+    if value is None:
+        return None
+    distance = _number(value, key)
+    if distance < 0:
+        raise ValueError(f"'{key}' {distance!r} is negative")
+    return distance
+
+
+def _integer(value: Any, key: str) -> int:
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise TypeError(f"'{key}' must be an integer, got {_shown(value)}")
+    return value
+
+
+def _scan(value: Any) -> str:
+    """A scan name: it names ``<scan>_connectivity.json``, so no path separators, NUL or dot names."""
+    if not isinstance(value, str) or not value or value in (".", "..") or any(c in value for c in "/\\\0"):
+        raise ValueError(f"'scan' must be a scan name (no path separators), got {_shown(value)}")
+    return value
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return f"{type(value).__name__} {text if len(text) <= 40 else text[:37] + '...'}"
 
 
 def _parse_r2r(raw: dict, split: str) -> list[NavItem]:
@@ -205,15 +263,16 @@ def _parse_r2r(raw: dict, split: str) -> list[NavItem]:
     path_id = raw["path_id"]
     if not isinstance(path_id, (int, str)) or isinstance(path_id, bool):
         raise TypeError(f"path_id must be int or str, got {type(path_id).__name__}")
-    distance = None if raw.get("distance") is None else float(raw["distance"])
+    distance = _distance(raw.get("distance"))
     goal = path[-1] if (distance is not None or len(path) > 1) else None
+    scan, heading = _scan(raw["scan"]), _heading(raw["heading"])
     return [
         NavItem(
             instr_id=f"{path_id}_{k}",
-            scan=str(raw["scan"]),
+            scan=scan,
             path_id=path_id,
             path=path,
-            heading=float(raw["heading"]),
+            heading=heading,
             instruction=text,
             distance=distance,
             instr_index=k,
@@ -228,20 +287,23 @@ def _parse_r2r(raw: dict, split: str) -> list[NavItem]:
 def _parse_reverie(raw: dict, split: str) -> list[NavItem]:
     path = _viewpoint_list(raw["path"])
     instructions = _instruction_list(raw["instructions"])
+    if not isinstance(raw["id"], (int, str)) or isinstance(raw["id"], bool):
+        raise TypeError(f"'id' must be a string or an integer, got {_shown(raw['id'])}")
     ident = str(raw["id"])
-    distance = None if raw.get("distance") is None else float(raw["distance"])
-    obj_id = None if raw.get("objId") is None else int(raw["objId"])
+    distance = _distance(raw.get("distance"))
+    obj_id = None if raw.get("objId") is None else _integer(raw["objId"], "objId")
     goal = path[-1] if (distance is not None or len(path) > 1) else None
+    scan, heading = _scan(raw["scan"]), _heading(raw["heading"])
     extra = {k: raw[k] for k in ("path_id", "ix", "instructions_l") if k in raw}
     if raw.get("end_panos") is not None:  # the embedded world's: every viewpoint that sees the target within 3 m
         extra["end_panos"] = _viewpoint_list(raw["end_panos"], "end_panos")
     return [
         NavItem(
             instr_id=f"{ident}_{k}",
-            scan=str(raw["scan"]),
+            scan=scan,
             path_id=ident,
             path=path,
-            heading=float(raw["heading"]),
+            heading=heading,
             instruction=text,
             distance=distance,
             instr_index=k,
@@ -283,16 +345,26 @@ def _parse_soon_avln(raw: dict, split: str) -> list[NavItem]:
     if raw["start"] != path[0]:
         raise ValueError(f"'path' starts at {path[0]!r}, not at start {raw['start']!r}")
     target = raw["target"]
-    if not isinstance(target, dict) or not isinstance(target.get("obj_id"), int):
+    if not isinstance(target, dict) or not isinstance(target.get("obj_id"), int) or isinstance(target["obj_id"], bool):
         raise ValueError("'target' must be an object with an integer 'obj_id'")
     end_panos = _viewpoint_list(raw["end_panos"], "end_panos")
+    if not isinstance(raw["id"], (int, str)) or isinstance(raw["id"], bool):
+        raise TypeError(f"'id' must be a string or an integer, got {_shown(raw['id'])}")
     ident = str(raw["id"])
-    extra = {"end_panos": end_panos, "target_object": dict(target),
-             "description_parts": raw.get("description_parts")}
-    return [NavItem(instr_id=f"{ident}_{k}", scan=str(raw["scan"]), path_id=ident, path=path,
-                    heading=float(raw["heading"]), instruction=text, distance=float(raw["distance"]), instr_index=k,
+    instructions = _instruction_list(raw["instructions"])
+    parts = raw.get("description_parts")
+    if parts is not None and (not isinstance(parts, list) or len(parts) != len(instructions)
+                              or not all(p is None or isinstance(p, dict) for p in parts)):
+        raise ValueError(f"'description_parts' must be a list of one object per instruction ({len(instructions)})")
+    distance = _distance(raw["distance"])
+    if distance is None:
+        raise ValueError("'distance' must be a finite number, got None")
+    scan, heading = _scan(raw["scan"]), _heading(raw["heading"])
+    extra = {"end_panos": end_panos, "target_object": dict(target), "description_parts": parts}
+    return [NavItem(instr_id=f"{ident}_{k}", scan=scan, path_id=ident, path=path,
+                    heading=heading, instruction=text, distance=distance, instr_index=k,
                     dataset="soon", split=split, goal=path[-1], obj_id=int(target["obj_id"]), extra=extra)
-            for k, text in enumerate(_instruction_list(raw["instructions"]))]
+            for k, text in enumerate(instructions)]
 
 
 #: top-level keys of a public SOON item that :func:`_parse_soon_public` maps (the others go to ``extra``)
@@ -302,13 +374,16 @@ _SOON_PUBLIC_KEYS = ("scan", "path", "path_id", "heading", "distance", "instruct
 def _parse_soon_public(raw: dict, split: str, numbering: Iterator[int]) -> list[NavItem]:
     """A public SOON item (DUET's: one path with its ``path_id``; the official files': several paths,
     numbered from ``numbering``): one NavItem per (path, description)."""
-    boxes = raw.get("bboxes") or []
+    boxes = [] if raw.get("bboxes") is None else raw["bboxes"]
     if not isinstance(boxes, list) or not all(isinstance(b, dict) and isinstance(b.get("image_id"), str)
                                               for b in boxes):
         raise ValueError("'bboxes' must be a list of objects, each with an 'image_id' viewpoint")
+    if not boxes and split != "test":
+        raise ValueError(f"no 'bboxes': the goal's boxes may be missing only from test items, not {split!r}")
     scan = raw["scan"] if "scan" in raw else (boxes[0].get("scan") if boxes else None)
     if not isinstance(scan, str):
         raise KeyError("scan (neither the item nor its first box names a scan)")
+    scan = _scan(scan)
     paths = _soon_paths(raw["path"])
     if "path_id" in raw:
         path_id = raw["path_id"]
@@ -324,8 +399,8 @@ def _parse_soon_public(raw: dict, split: str, numbering: Iterator[int]) -> list[
         raise ValueError(f"'instr_encodings' must be a list with one entry per instruction ({len(descriptions)})")
     end_panos = tuple(dict.fromkeys(b["image_id"] for b in boxes))
     obj_id = _soon_target_id(boxes)
-    distance = None if raw.get("distance") is None else float(raw["distance"])
-    heading = float(raw.get("heading", SOON_START_HEADING))
+    distance = _distance(raw.get("distance"))
+    heading = _heading(raw.get("heading", SOON_START_HEADING))
     extra: dict[str, Any] = {k: v for k, v in raw.items() if k not in _SOON_PUBLIC_KEYS}
     extra["description_parts"] = [{own: d[pub] for pub, own in SOON_PART_KEYS.items() if pub in d}
                                   for d in descriptions]
@@ -403,13 +478,17 @@ def _parse_cvdn(raw: dict, split: str) -> list[NavItem]:
     target = raw["target"]
     if not isinstance(target, str):
         raise TypeError(f"'target' must be a string, got {type(target).__name__}")
-    game, inst = int(raw["game_idx"]), int(raw["inst_idx"])
+    game, inst = _integer(raw["game_idx"], "game_idx"), _integer(raw["inst_idx"], "inst_idx")
+    history = raw.get("nav_history") or []
+    if not isinstance(history, list) or not all(isinstance(v, str) for v in history):
+        raise ValueError("'nav_history' must be a list of viewpoint ids")
+    heading = _heading(start.get("heading", 0.0), "start_pano.heading")
     extra = {"player_path": player, "end_panos": end_panos, "target": target, "dialog_history": list(turns),
              # what the harness hands a dialog-reading agent (avln.tasks.Task.start): (speaker, utterance) pairs
              "dialog": tuple((t["role"], str(t["message"]).strip()) for t in turns),
-             "nav_history": tuple(raw.get("nav_history") or ()), "game_idx": game}
-    return [NavItem(instr_id=f"{game}_{inst}", scan=str(raw["scan"]), path_id=f"{game}_{inst}", path=planner,
-                    heading=float(start.get("heading", 0.0)), instruction=dialog_text(target, turns), distance=None,
+             "nav_history": tuple(history), "game_idx": game}
+    return [NavItem(instr_id=f"{game}_{inst}", scan=_scan(raw["scan"]), path_id=f"{game}_{inst}", path=planner,
+                    heading=heading, instruction=dialog_text(target, turns), distance=None,
                     instr_index=inst, dataset="cvdn", split=split, goal=planner[-1], extra=extra)]
 
 
@@ -500,6 +579,7 @@ def load_dataset(
     conn_dir = data_dir / "connectivity"
     known_scans: dict[str, bool] = {}
     items: list[NavItem] = []
+    first_item: dict[str, str] = {}  # instr_id -> the label of the item that gave it
     for i, raw in enumerate(raw_items):
         label = _item_label(i, raw)
         try:
@@ -513,13 +593,27 @@ def load_dataset(
             known_scans[scan] = connectivity_path(conn_dir, scan).is_file()
         if not known_scans[scan]:
             raise DataError(f"{src}: {label}: unknown scan {scan!r} (no {connectivity_path(conn_dir, scan)})")
+        for it in parsed:
+            if first_item.setdefault(it.instr_id, label) != label:
+                raise DataError(f"{src}: {label}: instr_id {it.instr_id!r} is {first_item[it.instr_id]}'s too (two "
+                                "episodes with one id would overwrite each other's records)")
         if validate:
             graph = load_graph(conn_dir, scan)
             missing = [vp for it in parsed for vp in item_viewpoints(it) if vp not in graph]
             if missing:
                 raise DataError(f"{src}: {label}: viewpoint {missing[0]!r} is not in the graph of scan {scan!r}")
+            for it in parsed:
+                for key, walk in (("path", it.path), ("player_path", it.extra.get("player_path", ()))):
+                    jump = next(((a, b) for a, b in zip(walk, walk[1:]) if a != b and b not in graph.edges.get(a, {})),
+                                None)
+                    if jump is not None:
+                        raise DataError(f"{src}: {label}: '{key}' leaves the graph of scan {scan!r}: no edge joins "
+                                        f"{jump[0]!r} and {jump[1]!r}")
         if derive is not None:
-            parsed = [derive(it) for it in parsed]
+            try:
+                parsed = [derive(it) for it in parsed]
+            except DataError as exc:
+                raise DataError(f"{src}: {label}: {exc}") from exc
         items.extend(parsed)
     return items
 

@@ -30,10 +30,12 @@ from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
+from .geometry import NUM_VIEWS
 from .graph import DataError
-from .resume import FORMAT, _differences, fingerprint, normalise, read_log
+from .resume import _differences, log_header, normalise, read_log
 
-#: the header's marker (its value is :data:`avln.resume.FORMAT`)
+#: the header's marker (its value is :data:`avln.resume.FORMAT`; the header also records the avln version, and
+#: ``--resume`` refuses a log of another format or version as :func:`avln.resume.read_log` does)
 MARKER = "avln_feature_log"
 #: features are logged as this dtype (what the HDF5 file holds)
 DTYPE = "<f4"
@@ -54,7 +56,11 @@ def feature_row(name: str, features: np.ndarray, entry: dict) -> dict:
 def row_features(row: dict) -> np.ndarray:
     """The (36, D) float32 array of a :func:`feature_row` (ValueError if its bytes do not fit its shape)."""
     raw = base64.b64decode(row["data"], validate=True)
-    shape = tuple(int(v) for v in row["shape"])
+    shape = row["shape"]
+    if not isinstance(shape, list) or len(shape) != 2 or shape[0] != NUM_VIEWS or type(shape[1]) is not int \
+            or shape[1] < 1:
+        raise ValueError(f"shape {shape!r} is not ({NUM_VIEWS}, D)")
+    shape = tuple(shape)
     if len(raw) != int(np.prod(shape)) * np.dtype(DTYPE).itemsize:
         raise ValueError(f"{len(raw)} bytes for shape {shape}")
     return np.frombuffer(raw, dtype=DTYPE).reshape(shape).astype(np.float32)
@@ -69,7 +75,7 @@ def _parse(line: bytes) -> dict | None:
             return None
         row_features(row)  # the features decode to their shape
         return {"name": row["name"], "entry": row["entry"]}
-    except (ValueError, TypeError, KeyError):
+    except (ValueError, TypeError, KeyError, RecursionError):
         return None
 
 
@@ -117,8 +123,7 @@ class FeatureLog:
             self._file = open(self.path, "ab", buffering=0)
         else:
             self._file = open(self.path, "wb", buffering=0)
-            header = {MARKER: FORMAT, "fingerprint": fingerprint(self.settings), "settings": self.settings}
-            self._write(json.dumps(header, sort_keys=True))
+            self._write(json.dumps(log_header(MARKER, self.settings), sort_keys=True))
         return done
 
     def append(self, name: str, features: np.ndarray, entry: dict) -> None:

@@ -78,7 +78,14 @@ def _open_h5(path: str | Path, what: str = "feature file"):
 
 def _layout(f, path: Path) -> tuple[list[str], int]:
     """Dataset names and the feature width D of a HAMT/DUET-layout file; every entry must be a floating
-    (36, D) dataset of one common D. Only metadata is read, so this is quick on a full R2R file."""
+    (36, D) dataset of one common D >= 1. Only metadata is read, so this is quick on a full R2R file."""
+    try:
+        return _datasets(f, path)
+    except (OSError, RuntimeError, KeyError) as exc:  # a damaged file's metadata (h5py raises these)
+        raise DataError(f"{path}: cannot read the HDF5 file ({' '.join(str(exc).split())[:200]})") from exc
+
+
+def _datasets(f, path: Path) -> tuple[list[str], int]:
     import h5py
 
     if {"features", "keys"} <= set(f.keys()) and getattr(f.get("features"), "ndim", 0) == 4:
@@ -90,7 +97,7 @@ def _layout(f, path: Path) -> tuple[list[str], int]:
         if not isinstance(obj, h5py.Dataset):
             raise DataError(f"{path}: entry {name!r} is a group; a HAMT/DUET feature file holds one (36, D) "
                             "dataset per viewpoint at its top level")
-        if obj.ndim != 2 or obj.shape[0] != NUM_VIEWS:
+        if obj.ndim != 2 or obj.shape[0] != NUM_VIEWS or obj.shape[1] < 1:
             raise DataError(f"{path}: dataset {name!r} has shape {tuple(obj.shape)}, expected ({NUM_VIEWS}, D): "
                             "one row per view of the 36-view panorama")
         if obj.dtype.kind != "f":
@@ -103,6 +110,27 @@ def _layout(f, path: Path) -> tuple[list[str], int]:
         shown = ", ".join(f"{w} ({k!r})" for w, k in sorted(widths.items()))
         raise DataError(f"{path}: datasets of different widths D: {shown}")
     return keys, next(iter(widths))
+
+
+def _checked_attrs(f, path: Path, keys: list[str], width: int) -> dict[str, Any]:
+    """The file's attributes as plain Python. A file avln wrote (``avln_format``) must be whole: of this
+    format, with ``viewpoints`` and ``feature_dim`` matching what it holds (a file cut short or edited would
+    otherwise be read as a smaller export). HAMT's files carry no attributes and need none."""
+    try:
+        attrs = {k: _attr_value(v) for k, v in f.attrs.items()}
+    except (OSError, RuntimeError, TypeError) as exc:
+        raise DataError(f"{path}: cannot read the file's attributes ({' '.join(str(exc).split())[:200]})") from exc
+    if "avln_format" not in attrs:
+        return attrs
+    if attrs["avln_format"] != FORMAT:
+        raise DataError(f"{path}: avln_format {str(attrs['avln_format'])[:40]!r} is not {FORMAT!r} (written by "
+                        "another avln version?)")
+    for name, holds in (("viewpoints", len(keys)), ("feature_dim", width)):
+        if name not in attrs:
+            raise DataError(f"{path}: an avln feature file without its {name!r} attribute")
+        if attrs[name] != holds or isinstance(attrs[name], bool):
+            raise DataError(f"{path}: attribute {name!r} says {str(attrs[name])[:40]}, the file holds {holds}")
+    return attrs
 
 
 def _attr_value(v: Any) -> Any:
@@ -142,14 +170,23 @@ class HDF5Features:
             hint = (f"; keep the first {dim} columns with --features-columns {dim} (HAMT files saved with image "
                     "logits are features + 1000 logits wide)" if dim < self.stored_width else "")
             raise DataError(f"{self.path}: features are {self.dim} wide, the agent reads {dim}-wide features{hint}")
-        self.attrs = {k: _attr_value(v) for k, v in self._f.attrs.items()}
+        self.attrs = _checked_attrs(self._f, self.path, keys, self.stored_width)
 
     def __call__(self, scan: str, viewpoint: str) -> np.ndarray:
+        """The viewpoint's (36, D) features; a dataset that cannot be read (a file cut short) or holds NaN or
+        infinite values is refused, naming it (never handed to the agent)."""
         key = feature_key(scan, viewpoint)
         if key not in self.keys:
             raise DataError(f"{self.path}: no features for viewpoint {viewpoint!r} of scan {scan!r} (key {key!r})")
-        rows = self._f[key][...]
-        return np.ascontiguousarray(rows[:, : self.dim], dtype=np.float32)
+        try:
+            rows = self._f[key][...]
+        except (OSError, RuntimeError) as exc:
+            raise DataError(f"{self.path}: dataset {key!r} cannot be read ({' '.join(str(exc).split())[:200]})") from exc
+        out = np.ascontiguousarray(rows[:, : self.dim], dtype=np.float32)
+        bad = out.size - int(np.isfinite(out).sum())
+        if bad:
+            raise DataError(f"{self.path}: dataset {key!r} holds {bad} NaN or infinite value(s)")
+        return out
 
     def __contains__(self, key: Key) -> bool:
         return feature_key(*key) in self.keys

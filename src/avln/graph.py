@@ -124,23 +124,23 @@ class NavGraph:
 
 
 def parse_connectivity(scan: str, items: list, source: str = "<memory>") -> NavGraph:
-    """Build a NavGraph from the parsed JSON list of a connectivity file."""
+    """Build a NavGraph from the parsed JSON list of a connectivity file. Every viewpoint must be an object with
+    a unique string ``image_id``, a ``pose`` of 16 finite numbers (a row-major 4x4 camera-to-world matrix),
+    a boolean ``included``, an optional finite ``height`` and an ``unobstructed`` list of one boolean per
+    viewpoint of the file (a square matrix); anything else is refused, never read as a default."""
     if not isinstance(items, list):
         raise DataError(f"{source}: expected a JSON list of viewpoints, got {type(items).__name__}")
+    if not items:
+        raise DataError(f"{source}: holds no viewpoints")
     vps: dict[str, Viewpoint] = {}
     ids: list[str] = []
     for i, item in enumerate(items):
         try:
-            pose = np.asarray(item["pose"], dtype=np.float64)
-            if pose.shape != (16,):
-                raise ValueError(f"pose has {pose.size} values, expected 16")
-            vid = str(item["image_id"])
-            vps[vid] = Viewpoint(
-                vid, pose.reshape(4, 4)[:3, 3].copy(), float(item.get("height", 1.5)), bool(item["included"])
-            )
+            vid, viewpoint = _parse_viewpoint(item, len(items))
+            if vid in vps:
+                raise ValueError(f"image_id {vid!r} names viewpoint #{ids.index(vid)} too")
+            vps[vid] = viewpoint
             ids.append(vid)
-            if len(item["unobstructed"]) != len(items):
-                raise ValueError(f"'unobstructed' has {len(item['unobstructed'])} entries, expected {len(items)}")
         except (KeyError, TypeError, ValueError) as exc:
             raise DataError(f"{source}: malformed viewpoint #{i}: {exc!r}") from exc
     graph = NavGraph(scan, {v: vps[v] for v in ids if vps[v].included})
@@ -155,6 +155,36 @@ def parse_connectivity(scan: str, items: list, source: str = "<memory>") -> NavG
                 graph.edges.setdefault(u, {})[v] = w
                 graph.edges.setdefault(v, {})[u] = w
     return graph
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _parse_viewpoint(item, count: int) -> tuple[str, Viewpoint]:
+    """One entry of a connectivity file (ValueError / TypeError / KeyError saying what is wrong)."""
+    if not isinstance(item, dict):
+        raise TypeError(f"expected an object, got {type(item).__name__}")
+    vid = item["image_id"]
+    if not isinstance(vid, str) or not vid:
+        raise TypeError(f"image_id must be a non-empty string, got {type(vid).__name__}")
+    pose = item["pose"]
+    if not isinstance(pose, list) or len(pose) != 16 or not all(_is_number(v) for v in pose):
+        shown = f"{len(pose)} values" if isinstance(pose, list) else type(pose).__name__
+        raise ValueError(f"pose must be 16 finite numbers (a 4x4 matrix), got {shown}")
+    included = item["included"]
+    if not isinstance(included, bool):
+        raise TypeError(f"included must be true or false, got {type(included).__name__}")
+    height = item.get("height", 1.5)
+    if not _is_number(height):
+        raise ValueError(f"height must be a finite number, got {height!r}"[:120])
+    row = item["unobstructed"]
+    if not isinstance(row, list) or not all(isinstance(v, bool) for v in row):
+        raise TypeError("'unobstructed' must be a list of true/false, one per viewpoint")
+    if len(row) != count:
+        raise ValueError(f"'unobstructed' has {len(row)} entries, expected {count}")
+    position = np.asarray(pose, dtype=np.float64).reshape(4, 4)[:3, 3].copy()
+    return vid, Viewpoint(vid, position, float(height), included)
 
 
 def connectivity_path(connectivity_dir: str | Path, scan: str) -> Path:
@@ -173,8 +203,10 @@ def _load_graph_cached(connectivity_dir: str, scan: str) -> NavGraph:
         raise DataError(f"unknown scan {scan!r}: no file {path}")
     try:
         items = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: not valid JSON ({exc})") from exc
+    except RecursionError:
+        raise DataError(f"{path}: not valid JSON (nested too deeply)") from None
     return parse_connectivity(scan, items, str(path))
 
 

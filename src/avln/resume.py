@@ -15,19 +15,29 @@ means the file was damaged some other way: refused, never guessed around.
 
 Episodes are seeded per episode (:func:`avln.episodes.episode_seed`) and each keeps its own LSH cache,
 so an episode run on resume gives the record it would have given in the first run.
+
+The header records the log format (:data:`FORMAT`) and the avln version that wrote it (``avln_version``).
+``--resume`` refuses a log of another format or another avln version, naming both: a record's fields and
+what they mean may change between versions, and a report that mixes episodes of two versions would measure
+neither. A header without ``avln_version`` was written by an avln from before versions were recorded; it
+is refused the same way (named as such), since nothing tells which version's episodes it holds.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
 import re
 import sys
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
+from . import __version__
 from .episodes import EpisodeRecord, record_from_row, record_to_row
 from .graph import DataError
 
@@ -37,6 +47,8 @@ if TYPE_CHECKING:
 #: the header's marker and format version
 HEADER_KEY = "avln_episode_log"
 FORMAT = 1
+#: the header's key for the avln version that wrote the log
+VERSION_KEY = "avln_version"
 #: a row's key for what a command measured per episode beside the record (ignored by record_from_row)
 EXTRA_KEY = "extra"
 
@@ -114,6 +126,11 @@ def _short(value, width: int = 60) -> str:
     return text if len(text) <= width else text[: width - 3] + "..."
 
 
+def _text(value) -> str:
+    """A version or format as a message shows it: plain if it is a short printable string, else its repr."""
+    return value if isinstance(value, str) and value.isprintable() and 0 < len(value) <= 30 else _short(value, 30)
+
+
 def _differences(old, new, prefix: str = "") -> list[str]:
     """``path: old in the log, new now`` for each setting that differs (nested dicts by dotted path)."""
     if isinstance(old, dict) and isinstance(new, dict):
@@ -134,9 +151,43 @@ class LogContents:
     dropped: int = 0  # lines not trusted (a last line cut short or unreadable)
 
 
+def log_header(marker: str, settings: dict) -> dict:
+    """Line 1 of a log: its marker with the format, the avln version writing it, the settings' fingerprint."""
+    return {marker: FORMAT, VERSION_KEY: __version__, "fingerprint": fingerprint(settings), "settings": settings}
+
+
+def _check_header(path: Path, line: bytes, marker: str, what: str) -> dict:
+    """The header of line 1, or a DataError naming the file and why it cannot be resumed (not a header, another
+    log format, another avln version or none recorded)."""
+    try:
+        header = json.loads(line)
+    except (ValueError, RecursionError):
+        header = None
+    if not isinstance(header, dict) or marker not in header:
+        raise DataError(f"{path}: line 1 is not an avln {what} header; delete the file to start afresh")
+    version = header.get(VERSION_KEY)
+    if type(header[marker]) is not int or header[marker] != FORMAT:
+        by = f"avln {_text(version)}" if version is not None else "an avln from before version recording"
+        raise DataError(f"{path}: {what} format {_text(header[marker])} (written by {by}); avln {__version__} "
+                        f"reads format {FORMAT}: delete the file (or run without --resume) to start afresh")
+    if version is None:
+        raise DataError(f"{path}: {what} written by avln before version recording (its header has no "
+                        f"{VERSION_KEY}); avln {__version__} resumes only its own logs: delete the file (or run "
+                        "without --resume) to start afresh")
+    if version != __version__:
+        raise DataError(f"{path}: {what} written by avln {_text(version)}, this is avln {__version__}: a "
+                        "resumed run keeps one version's episodes; delete the file (or run without --resume) "
+                        "to start afresh")
+    if not isinstance(header.get("settings"), dict):
+        raise DataError(f"{path}: line 1 is not an avln {what} header (no settings object); delete the file to "
+                        "start afresh")
+    return header
+
+
 def read_log(path: Path, parse: "Callable[[bytes], dict | None] | None" = None, marker: str = HEADER_KEY,
              what: str = "episode log") -> LogContents:
-    """Parse a partial log. A header cut short counts as an empty log; see the module doc for lines.
+    """Parse a partial log. A header cut short counts as an empty log; see the module doc for lines and for
+    the header's format and version (another one is refused).
     ``parse`` / ``marker`` / ``what``: another append-only log with the same rules (the header's marker,
     a line's parser returning its row or None; ``avln.export_log`` keeps a feature export's progress so)."""
     parse = parse or _parse_row
@@ -145,13 +196,7 @@ def read_log(path: Path, parse: "Callable[[bytes], dict | None] | None" = None, 
     tail = lines.pop()  # after the last newline: b"" if the file ends cleanly, else a line cut short
     if not lines:
         return LogContents(None, dropped=int(bool(tail)))
-    try:
-        header = json.loads(lines[0])
-        ok = isinstance(header, dict) and header.get(marker) == FORMAT and "settings" in header
-    except ValueError:
-        ok = False
-    if not ok:
-        raise DataError(f"{path}: line 1 is not an avln {what} header; delete the file to start afresh")
+    header = _check_header(path, lines[0], marker, what)
     out = LogContents(header["settings"], valid_bytes=len(lines[0]) + 1)
     for n, line in enumerate(lines[1:], start=2):
         row = parse(line)
@@ -168,14 +213,46 @@ def read_log(path: Path, parse: "Callable[[bytes], dict | None] | None" = None, 
 
 
 def _parse_row(line: bytes) -> dict | None:
+    """A line's row if it is a whole episode record of the right types (see :func:`_typed`), else None."""
     try:
         row = json.loads(line)
         if not isinstance(row, dict) or not isinstance(row.get("key"), str):
             return None
+        if not all(_typed(row[name], hint) for name, hint in _record_types().items() if name in row):
+            return None
         record_from_row(row)  # every field of a record present
         return row
-    except (ValueError, TypeError):
+    except (ValueError, TypeError, RecursionError):
         return None
+
+
+@functools.lru_cache(maxsize=1)
+def _record_types() -> dict:
+    """Field name -> type of :class:`EpisodeRecord` (resolved once)."""
+    return typing.get_type_hints(EpisodeRecord)
+
+
+def _typed(value, hint) -> bool:
+    """Whether a JSON value is of the record field type ``hint``: str, int, float, bool, None, list / tuple
+    (a JSON list), dict[str, ...] and unions of them. A float field takes an int too (a whole metric may be
+    written as one); bools are not numbers here; a type this does not know is not checked."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_typed(value, a) for a in args)
+    if hint is type(None):
+        return value is None
+    if origin in (list, tuple):
+        item = args[0] if args else typing.Any
+        return isinstance(value, list) and all(_typed(v, item) for v in value)
+    if origin is dict:
+        return isinstance(value, dict) and all(isinstance(k, str) and _typed(v, args[1]) for k, v in value.items())
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint in (str, bool):
+        return isinstance(value, hint)
+    return True
 
 
 def _stderr(msg: str) -> None:
@@ -240,8 +317,7 @@ class EpisodeLog:
             self._file = open(self.path, "ab", buffering=0)
         else:
             self._file = open(self.path, "wb", buffering=0)
-            header = {HEADER_KEY: FORMAT, "fingerprint": fingerprint(self.settings), "settings": self.settings}
-            self._write(json.dumps(header, sort_keys=True))
+            self._write(json.dumps(log_header(HEADER_KEY, self.settings), sort_keys=True))
         return self
 
     def done(self, key: str) -> dict[str, EpisodeRecord]:

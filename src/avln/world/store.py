@@ -6,6 +6,10 @@ multi-hot object categories, ``depth`` (N, 36) float16 mean depth in metres, and
 ``seg_class`` / ``seg_colour`` (N, 36, S, S) uint8 label maps at the label size (ids: :func:`dense_classes`,
 and 1 + index into ``COLOURS``). Attributes carry the vocabularies so a store can be read without
 world.json; format-1 stores (no dense maps) still read.
+
+A house's file is checked when it is first opened (:func:`check_layout`): every dataset there, of its dtype
+and of one shape per viewpoint, ``image_size`` matching ``rgb``, viewpoint ids unique; a file that is not HDF5,
+is cut short or holds anything else is refused with a :class:`DataError` naming it and what is wrong.
 """
 
 from __future__ import annotations
@@ -72,6 +76,52 @@ class StoreWriter:
         self.tmp.replace(self.path)
 
 
+#: dataset -> (its dtype's name, shape after (N, 36)); "S" = the image size, "L" = the label size; depth
+#: takes any float
+_LAYOUT = {"rgb": ("uint8", ("S", "S", 3)), "room": ("int8", ()),
+           "objects": ("uint8", ((len(OBJECT_CATEGORIES) + 7) // 8,)), "depth": ("float", ())}
+
+
+def check_layout(f, path: Path) -> dict[str, int]:
+    """Viewpoint id -> row of an open house file, once its layout is checked (see the module doc)."""
+    image_size = f.attrs.get("image_size")
+    if not isinstance(image_size, (int, np.integer)) or isinstance(image_size, (bool, np.bool_)) or image_size < 1:
+        raise DataError(f"{path}: attribute 'image_size' must be a positive integer, got {image_size!r}"[:200])
+    version = f.attrs.get("format_version", 1)
+    if version not in (1, FORMAT_VERSION):
+        raise DataError(f"{path}: panorama store format {version!r} is not 1 or {FORMAT_VERSION}"[:200])
+    if "viewpoints" not in f or not isinstance(f["viewpoints"], _h5py().Dataset) or f["viewpoints"].ndim != 1 \
+            or f["viewpoints"].dtype.kind != "S":
+        raise DataError(f"{path}: no 'viewpoints' dataset of (N,) byte strings")
+    try:
+        ids = [v.decode() for v in f["viewpoints"][:]]
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: a viewpoint id is not UTF-8 text") from None
+    if len(set(ids)) != len(ids):
+        dup = next(v for v in ids if ids.count(v) > 1)
+        raise DataError(f"{path}: viewpoint {dup!r} is listed twice")
+    n = len(ids)
+    label_size = f.attrs.get("label_size")
+    dense = {name: ("uint8", ("L", "L")) for name in DENSE_LABELS if name in f}
+    for name, (dtype, tail) in {**_LAYOUT, **dense}.items():
+        obj = f.get(name)
+        if not isinstance(obj, _h5py().Dataset):
+            raise DataError(f"{path}: no {name!r} dataset")
+        sizes = {"S": int(image_size), "L": label_size}
+        want = (n, NUM_VIEWS, *(sizes.get(t, t) if isinstance(t, str) else t for t in tail))
+        if (obj.dtype.kind != "f") if dtype == "float" else (obj.dtype != np.dtype(dtype)):
+            raise DataError(f"{path}: dataset {name!r} holds {obj.dtype}, expected {dtype}")
+        if tuple(obj.shape) != want:
+            raise DataError(f"{path}: dataset {name!r} has shape {tuple(obj.shape)}, expected {want}")
+    return {v: i for i, v in enumerate(ids)}
+
+
+def _h5py():
+    import h5py
+
+    return h5py
+
+
 class PanoramaStore:
     """Read access to the panoramas and labels of an embedded world directory."""
 
@@ -90,12 +140,29 @@ class PanoramaStore:
         if scan not in self._files:
             if scan not in self.scans:
                 raise DataError(f"unknown scan {scan!r} in panorama store {self.dir}")
-            import h5py
-
-            f = h5py.File(self.dir / f"{scan}.h5", "r")
+            path = self.dir / f"{scan}.h5"
+            try:
+                f = _h5py().File(path, "r")
+            except OSError as exc:
+                raise DataError(f"{path}: not a readable HDF5 file ({' '.join(str(exc).split())[:160]})") from exc
+            try:
+                self._index[scan] = check_layout(f, path)
+            except (OSError, RuntimeError, KeyError) as exc:
+                f.close()
+                raise DataError(f"{path}: cannot read the HDF5 file ({' '.join(str(exc).split())[:160]})") from exc
+            except DataError:
+                f.close()
+                raise
             self._files[scan] = f
-            self._index[scan] = {v.decode(): i for i, v in enumerate(f["viewpoints"][:])}
         return self._files[scan]
+
+    def _read(self, scan: str, name: str, row: int | slice) -> np.ndarray:
+        """``dataset[row]`` of a house's file; a file cut short (h5py's OSError) is refused, naming it."""
+        try:
+            return self._file(scan)[name][row]
+        except (OSError, RuntimeError) as exc:
+            raise DataError(f"{self.dir / f'{scan}.h5'}: dataset {name!r} cannot be read "
+                            f"({' '.join(str(exc).split())[:160]})") from exc
 
     def _row(self, scan: str, vp: str) -> int:
         self._file(scan)
@@ -113,22 +180,23 @@ class PanoramaStore:
 
     def panorama(self, scan: str, vp: str) -> np.ndarray:
         """(36, H, W, 3) uint8 views in the simulator's view order."""
-        return self._file(scan)["rgb"][self._row(scan, vp)]
+        return self._read(scan, "rgb", self._row(scan, vp))
 
     def all_panoramas(self, scan: str) -> tuple[list[str], np.ndarray]:
         """Viewpoint ids and all their panoramas (N, 36, H, W, 3) in one read (for feature extraction)."""
-        return self.viewpoints(scan), self._file(scan)["rgb"][:]
+        return self.viewpoints(scan), self._read(scan, "rgb", slice(None))
 
     def labels(self, scan: str, vp: str) -> dict[str, np.ndarray]:
         """{'room': (36,) int64 room-type id or -1, 'objects': (36, C) bool, 'depth': (36,) float32 metres}."""
-        f, i = self._file(scan), self._row(scan, vp)
-        objects = np.unpackbits(f["objects"][i], axis=-1)[:, : len(OBJECT_CATEGORIES)].astype(bool)
-        return {"room": f["room"][i].astype(np.int64), "objects": objects, "depth": f["depth"][i].astype(np.float32)}
+        i = self._row(scan, vp)
+        objects = np.unpackbits(self._read(scan, "objects", i), axis=-1)[:, : len(OBJECT_CATEGORIES)].astype(bool)
+        return {"room": self._read(scan, "room", i).astype(np.int64), "objects": objects,
+                "depth": self._read(scan, "depth", i).astype(np.float32)}
 
     def dense_labels(self, scan: str, vp: str) -> dict[str, np.ndarray]:
         """Per-pixel label maps {'seg_class', 'seg_colour'}: (36, S, S) uint8 each; {} for a format-1 store."""
         f, i = self._file(scan), self._row(scan, vp)
-        return {name: f[name][i] for name in DENSE_LABELS if name in f}
+        return {name: self._read(scan, name, i) for name in DENSE_LABELS if name in f}
 
     @property
     def dense_sizes(self) -> dict[str, int]:
