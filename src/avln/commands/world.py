@@ -107,7 +107,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     b = wsub.add_parser("build", help="build houses, graphs, panoramas and R2R tasks")
     b.add_argument("--out", required=True, help="output directory")
     b.add_argument("--preset", default="default", choices=list(PRESETS))
-    b.add_argument("--houses", type=int, default=None, help="number of houses (a quarter held out as val_unseen; all of them for calib and test)")
+    b.add_argument("--houses", type=int, default=None,
+                   help="number of houses (a quarter held out as val_unseen; all of them for calib and test)")
     b.add_argument("--seed", type=int, default=None, help="world seed (default: the preset's, 0 for most)")
     b.add_argument("--image-size", type=int, default=None, help="view size in pixels (preset: default 112, tiny 32)")
     b.add_argument("--workers", type=int, default=None, help="render processes (default: min(2, cores))")
