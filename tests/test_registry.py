@@ -65,6 +65,9 @@ def _call(module: str, func: str, *args, **kw):
      _call("avln.continuous.evaluate", "evaluate_continuous", ".", methods=("base", "nope"))),
     ("denoiser", "avln.robustness:DENOISERS", _call("avln.robustness", "denoise", __import__("numpy").zeros(
         (32, 32, 3), "uint8"), "nope")),
+    ("k-extension mode", "avln.mechanisms.kext:KEXT_MODES", _call("avln.mechanisms.kext", "kext_keep", [1], 2, "nope")),
+    ("compute convention", "avln.compute:CONVENTIONS", _call("avln.compute", "CONVENTIONS.check", "nope")),
+    ("search", "avln.calibrate:SEARCHES", _call("avln.calibrate", "SEARCHES.check", "nope")),
     ("chooser", "avln.continuous.choosers:CHOOSERS", lambda: __import__(
         "avln.continuous.choosers", fromlist=["CHOOSERS"]).CHOOSERS.get("nope")),
 ])

@@ -39,15 +39,16 @@ from tqdm import tqdm
 from .evaluation import EvalConfig, Evaluator, MethodParams, ratio
 from .graph import DataError, MissingDataError
 from .plots import SRComputePlot, pareto_front, plot_sr_vs_compute
+from .registry import Registry
 
 #: k = 0 is navigable-only encoding (the peer that NAP's pre-filter is): the search starts there, since on
 #: R2R-style graphs it can be the cheapest setting within budget
 K_VALUES = (0, 1, 2, 3, 4, 5, 6)
 A_VALUES = (0.0, 0.007, 0.009, 0.015, 0.022)
 LSH_VALUES: tuple[float | None, ...] = (None, 0.8, 0.85, 0.9, 0.95)
-SEARCHES = ("descent", "grid")
+SEARCHES = Registry.of_names("search", ("descent", "grid"))
 #: how "within budget" is decided: on the paired interval's lower bound, or on the point estimate
-DECISIONS = ("interval", "point")
+DECISIONS = Registry.of_names("budget decision", ("interval", "point"))
 #: tolerance of the budget comparison (SR fractions come from a few dozen episodes; exact ties count)
 EPS = 1e-9
 
@@ -166,8 +167,7 @@ class CalibrationConfig:
             raise DataError(f"max SR drop is a fraction in [0, 1] (0.05 = 5 points), got {self.max_sr_drop!r}")
         if self.limit is not None and self.limit < 1:
             raise DataError(f"limit must be a positive number of instructions, got {self.limit}")
-        if self.search not in SEARCHES:
-            raise DataError(f"unknown search {self.search!r}; valid: {', '.join(SEARCHES)}")
+        SEARCHES.check(self.search)
         if not self.k_values or any(k < 0 for k in self.k_values):
             raise DataError(f"k values must be >= 0 (0: navigable views only), got {self.k_values}")
         if not self.a_values or any(a < 0 for a in self.a_values):
@@ -178,8 +178,7 @@ class CalibrationConfig:
             raise DataError(f"LSH thresholds must be in (0, 1] or off, got {self.lsh_values}")
         if self.max_rounds < 1:
             raise DataError(f"max_rounds must be >= 1, got {self.max_rounds}")
-        if self.decide not in DECISIONS:
-            raise DataError(f"unknown budget decision {self.decide!r}; valid: {', '.join(DECISIONS)}")
+        DECISIONS.check(self.decide)
 
 
 Measure = Callable[[Setting], dict]
@@ -190,8 +189,7 @@ class Runs:
     ``decide="interval"`` carries ``paired_vs_base["SR"]`` (the paired comparison with base)."""
 
     def __init__(self, measure: Measure, budget: Budget, decide: str = "point"):
-        if decide not in DECISIONS:
-            raise ValueError(f"unknown budget decision {decide!r}; valid: {', '.join(DECISIONS)}")
+        DECISIONS.check(decide)
         self.measure, self.budget, self.decide = measure, budget, decide
         self.records: dict[Setting, dict] = {}
 

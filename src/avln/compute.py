@@ -17,8 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from .registry import Registry
+
 Convention = Literal["paper", "full"]
-CONVENTIONS: tuple[Convention, ...] = ("paper", "full")
+CONVENTIONS = Registry.of_names("compute convention", ("paper", "full"))
 
 
 @dataclass(frozen=True)
@@ -128,8 +130,7 @@ class ViTCost:
 
 
 def _check(convention: str) -> None:
-    if convention not in CONVENTIONS:
-        raise ValueError(f"unknown compute convention {convention!r}; use one of {CONVENTIONS}")
+    CONVENTIONS.check(convention)
 
 
 def scaled_tome_r(r: int, from_tokens: int, to_tokens: int) -> int:

@@ -21,9 +21,10 @@ import numpy as np
 
 from ..geometry import NUM_ELEVATIONS, NUM_HEADINGS, NUM_VIEWS, view_mask
 from ..graph import DataError
+from ..registry import Registry
 
 KextMode = Literal["index", "angular", "random"]
-KEXT_MODES = ("index", "angular", "random")
+KEXT_MODES = Registry.of_names("k-extension mode", ("index", "angular", "random"))
 
 
 @dataclass(frozen=True)
@@ -78,7 +79,7 @@ def kext_keep(navigable: Iterable[int], k: int, mode: KextMode = "index", neighb
         extra = int(kext_keep(idx, k, "index").sum()) - len(idx)
         keep[random_order(idx, seed)[:extra]] = True
     else:
-        raise DataError(f"unknown k-extension mode {mode!r} (use one of {', '.join(KEXT_MODES)})")
+        raise KEXT_MODES.unknown(mode)
     return keep
 
 
