@@ -463,5 +463,3 @@ def test_a_public_soon_file_missing_its_boxes_is_refused_outside_test(connectivi
     root, tmp = write_files(connectivity, {rel: serialise(raws)})
     with tmp:
         assert "bboxes" in str(refused(lambda: load_dataset("soon", split, root), root / rel))
-
-# chosen-settings files (issue 34's chosen.json) have no loader yet: their strategies go here when one exists.

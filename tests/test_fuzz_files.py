@@ -1,7 +1,7 @@
 """Fuzzed data files other than annotations: connectivity graphs (:func:`avln.graph.load_graph`), HAMT/DUET
 feature files (:class:`avln.features_io.HDF5Features`), panorama stores (:class:`avln.world.store.PanoramaStore`),
-resume logs (:func:`avln.resume.read_log`, :class:`avln.resume.EpisodeLog`) and feature-export logs
-(:mod:`avln.export_log`). Generated valid files read back to exactly what was written; generated malformed
+resume logs (:func:`avln.resume.read_log`, :class:`avln.resume.EpisodeLog`), feature-export logs
+(:mod:`avln.export_log`) and chosen-setting files (:func:`avln.protocol.chosen_for_eval`, ``avln eval --chosen``). Generated valid files read back to exactly what was written; generated malformed
 ones are refused with a one-line DataError naming the file (:func:`fuzz_support.refused`), never another
 exception, a default or part of the file.
 
@@ -613,3 +613,125 @@ def test_the_shipped_cards_describe_the_checkpoints_beside_them():
         assert isinstance(doc, dict), card
         if "sha256" in doc and "file" in doc:
             assert hashlib.sha256((folder / doc["file"]).read_bytes()).hexdigest() == doc["sha256"], card
+
+
+# ------------------------------------------------------------------ chosen-setting files (avln eval --chosen)
+
+
+def _valid_params():
+    from avln.evaluation import FIDELITIES
+    from avln.mechanisms.lsh import PRESETS
+
+    return st.fixed_dictionaries({}, optional={
+        "k": st.integers(0, 36), "kext_mode": st.just("index"), "aggressiveness": st.floats(0, 1),
+        "lsh_cache": st.sampled_from(sorted(PRESETS)), "lsh_threshold": st.none() | st.floats(0, 1),
+        "lsh_metric": st.none(), "lsh_bits": st.none() | st.integers(1, 64), "mue_threshold": st.floats(0, 1),
+        "tome_r": st.integers(0, 16), "fidelity": st.sampled_from(FIDELITIES)})
+
+
+@st.composite
+def chosen_file(draw, sha: str) -> dict:
+    """A calibration report's protocol entry as :func:`avln.protocol.chosen_record` writes it (the agent ``custom``
+    with the checkpoint of SHA-256 ``sha``), chosen on a split of another world."""
+    import avln
+
+    return {"protocol": {
+        "format": "avln-chosen", "version": 1, "avln_version": avln.__version__,
+        "searched": {"world": "worlds/calib", "dataset": "r2r", "split": draw(st.sampled_from(["val_seen", "cal"])),
+                     "role": "calibration", "world_fingerprint": draw(st.none() | st.text("0123456789abcdef", min_size=8)),
+                     "split_fingerprint": draw(st.none() | st.text("0123456789abcdef", min_size=8))},
+        "agent": {"agent": "custom", "checkpoint": "ckpt.pt", "checkpoint_sha256": sha, "agent_options": {}},
+        "grid": {"k": draw(st.lists(st.integers(0, 36), max_size=3)), "max_sr_drop": 0.05},
+        "setting": {"label": draw(st.text(max_size=8)),
+                    "method": draw(st.sampled_from(["base", "kext", "kext+thresholds", "all", "kext+lsh", "mue", "tome"])),
+                    "params": draw(_valid_params())}},
+        "frontier": []}
+
+
+def _chosen_setup(tmp: str) -> tuple[Path, Path, str]:
+    """(a world with a val_unseen file to report on, an agent checkpoint, its SHA-256) in ``tmp``."""
+    import hashlib
+
+    world = Path(tmp, "world")
+    (world / "r2r").mkdir(parents=True)
+    (world / "r2r" / "R2R_val_unseen.json").write_text("[]")
+    ckpt = Path(tmp, "ckpt.pt")
+    ckpt.write_bytes(b"weights")
+    return world, ckpt, hashlib.sha256(b"weights").hexdigest()
+
+
+def _eval_chosen(path: Path, world: Path, ckpt: Path):
+    from avln.protocol import chosen_for_eval
+
+    return chosen_for_eval(path, world, "r2r", "val_unseen", "custom", str(ckpt))
+
+
+@fuzz(60)
+@hypothesis_given(data=st.data())
+def test_valid_chosen_setting_files_run_their_setting(scratch, data):
+    from dataclasses import asdict
+
+    from avln.evaluation import MethodParams
+
+    with fresh(scratch) as tmp:
+        world, ckpt, sha = _chosen_setup(tmp)
+        doc = data.draw(chosen_file(sha))
+        given("chosen setting", "valid")
+        path = Path(tmp, "C.json")
+        path.write_text(json.dumps(doc))
+        chosen = _eval_chosen(path, world, ckpt)
+    setting = doc["protocol"]["setting"]
+    assert chosen.method == setting["method"]
+    assert asdict(chosen.params) == {**asdict(MethodParams()), **setting["params"]}
+    assert {k: v for k, v in chosen.source.items() if k not in ("file", "sha256")} == doc["protocol"]
+
+
+#: protocol key -> values that are wrong there
+CHOSEN_BAD = {
+    "format": st.sampled_from(["avln-chosen/2", None, 1]), "version": st.sampled_from([2, 0, "1", True, None, 1.0]),
+    "searched": st.sampled_from([None, "x", [], 1]), "agent": st.sampled_from(["x", [], 1]),
+    "setting": st.sampled_from([None, "x", [], {}, {"method": 5, "params": {}}, {"params": {}}, {"method": "kext"},
+                                {"method": "kext", "params": []}, {"method": "warp", "params": {}},
+                                {"method": "", "params": {}}, {"method": "mue+thresholds", "params": {}}]),
+}
+#: MethodParams field -> values that are wrong there
+PARAMS_BAD = {"k": ["4", 1.5, True, -1, None], "aggressiveness": ["x", math.nan, math.inf, None, [0.1]],
+              "lsh_threshold": ["0.5", math.nan, True], "lsh_bits": [2.5, -3, "8"], "tome_r": [-1, 1.5, "4"],
+              "fidelity": [3, None, ["avln"]], "kext_mode": [0, None], "no_such_knob": [1]}
+
+
+@st.composite
+def broken_chosen(draw, tmp: str, sha: str) -> bytes:
+    doc = draw(chosen_file(sha))
+    proto = doc["protocol"]
+    how = draw(st.sampled_from(["file", "protocol", "drop", "bad", "bad", "param", "param", "agent", "same split"]))
+    if how == "file":
+        return draw(broken_bytes(json.dumps(doc).encode()))
+    if how == "protocol":
+        doc = draw(st.sampled_from([{}, {"protocol": None}, {"protocol": "avln-chosen"}, {"frontier": []}]))
+    elif how == "drop":
+        del proto[draw(st.sampled_from(["format", "version", "searched", "setting"]))]
+    elif how == "bad":
+        key = draw(st.sampled_from(sorted(CHOSEN_BAD)))
+        proto[key] = draw(CHOSEN_BAD[key])
+    elif how == "param":
+        key = draw(st.sampled_from(sorted(PARAMS_BAD)))
+        proto["setting"]["params"][key] = draw(st.sampled_from(PARAMS_BAD[key]))
+    elif how == "agent":  # chosen for other weights
+        proto["agent"]["checkpoint_sha256"] = draw(st.sampled_from([None, "0" * 64, sha[:12]]))
+    else:  # chosen on the very file this run reports on
+        from avln.protocol import split_fingerprint
+
+        proto["searched"]["split_fingerprint"] = split_fingerprint(Path(tmp, "world"), "r2r", "val_unseen")
+    return json.dumps(doc).encode()
+
+
+@fuzz(120)
+@hypothesis_given(data=st.data())
+def test_malformed_chosen_setting_files_are_refused(scratch, data):
+    with fresh(scratch) as tmp:
+        world, ckpt, sha = _chosen_setup(tmp)
+        path = Path(tmp, "C.json")
+        path.write_bytes(data.draw(broken_chosen(tmp, sha)))
+        given("chosen setting", "malformed")
+        refused(lambda: _eval_chosen(path, world, ckpt), path)

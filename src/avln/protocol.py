@@ -24,8 +24,10 @@ from .graph import DataError
 if TYPE_CHECKING:
     from .evaluation import MethodParams
 
-#: ``format`` of a chosen-setting record (the ``protocol`` entry of a calibration report)
+#: ``format`` of a chosen-setting record (the ``protocol`` entry of a calibration report) and the record
+#: ``version`` this avln writes and reads
 CHOSEN_FORMAT = "avln-chosen"
+CHOSEN_VERSION = 1
 #: the label of the chosen setting's row in an ``avln eval --chosen`` report
 CALIBRATED_LABEL = "calibrated"
 
@@ -114,7 +116,7 @@ def chosen_record(cfg, setting, params: "MethodParams") -> dict:
     from . import __version__
 
     return {
-        "format": CHOSEN_FORMAT, "version": 1, "avln_version": __version__,
+        "format": CHOSEN_FORMAT, "version": CHOSEN_VERSION, "avln_version": __version__,
         "searched": searched(cfg.world_dir, cfg.dataset, cfg.split),
         "agent": {**agent_fingerprint(cfg.agent, cfg.checkpoint), "agent_options": dict(cfg.agent_options)},
         "grid": {"search": cfg.search, "k": list(cfg.k_values), "aggressiveness": list(cfg.a_values),
@@ -138,21 +140,57 @@ class ChosenSetting:
 
 def read_chosen(path: str | Path) -> dict:
     """The protocol entry of a chosen-setting file (an ``avln calibrate --json`` report); DataError when the
-    file is not one, or chose nothing."""
+    file is not one, or chose nothing, or its record is not one this avln can run (:func:`_check_chosen`)."""
     p = Path(path)
     try:
         report = json.loads(p.read_text())
     except FileNotFoundError:
         raise DataError(f"chosen-setting file {p} not found: write it with avln calibrate --json {p}") from None
     except (OSError, ValueError) as exc:
-        raise DataError(f"{p}: not a chosen-setting file ({exc})") from None
+        raise DataError(f"{p}: not a chosen-setting file ({' '.join(str(exc).split())[:200]})") from None
+    except RecursionError:
+        raise DataError(f"{p}: not a chosen-setting file (JSON nested too deeply)") from None
     proto = report.get("protocol") if isinstance(report, dict) else None
     if not isinstance(proto, dict) or proto.get("format") != CHOSEN_FORMAT:
         raise DataError(f"{p}: no chosen setting in it (write one with avln calibrate --json; calibration reports "
                         "from before the protocol have none)")
     if proto.get("setting") is None:
         raise DataError(f"{p}: its calibration found no setting within the budget (base is the only option)")
+    _check_chosen(p, proto)
     return proto
+
+
+def _check_chosen(path: Path, proto: dict) -> None:
+    """Refuse a record this avln cannot run as it was chosen: another record ``version``, no ``searched``
+    object, an ``agent`` that is not an object, a setting without a string ``method`` and a ``params`` object,
+    a parameter :class:`avln.evaluation.MethodParams` does not have or of another type (numbers finite, counts
+    not negative). A parameter the record lacks takes its default, as for records written before it existed."""
+    import math
+    import typing
+
+    from .evaluation import MethodParams
+    from .resume import _short, _typed
+
+    version = proto.get("version")
+    if type(version) is not int or version != CHOSEN_VERSION:
+        raise DataError(f"{path}: chosen-setting record version {_short(version, 30)}; avln reads version "
+                        f"{CHOSEN_VERSION} (recalibrate with this avln)")
+    if not isinstance(proto.get("searched"), dict):
+        raise DataError(f"{path}: the record has no 'searched' object (what the setting was chosen on)")
+    if not isinstance(proto.get("agent", {}), dict):
+        raise DataError(f"{path}: the record's 'agent' is not an object")
+    setting = proto["setting"]
+    if not isinstance(setting, dict) or not isinstance(setting.get("method"), str) \
+            or not isinstance(setting.get("params"), dict):
+        raise DataError(f"{path}: the chosen setting must be an object with a 'method' string and a 'params' object")
+    hints = typing.get_type_hints(MethodParams)
+    for key, value in setting["params"].items():
+        if key not in hints:
+            raise DataError(f"{path}: chosen parameter {_short(key, 30)} is not one of avln's ({', '.join(hints)})")
+        if not _typed(value, hints[key]) or (isinstance(value, float) and not math.isfinite(value)) \
+                or (type(value) is int and value < 0):
+            raise DataError(f"{path}: chosen parameter {key} = {_short(value, 30)} is not a valid "
+                            f"{getattr(hints[key], '__name__', hints[key])}")
 
 
 def chosen_for_eval(path: str | Path, world_dir: str | Path, dataset: str, split: str, agent: str,
@@ -177,10 +215,10 @@ def chosen_for_eval(path: str | Path, world_dir: str | Path, dataset: str, split
                         f"{str(theirs.get('checkpoint_sha256'))[:12]}), not this run's {mine['checkpoint']} (sha256 "
                         f"{str(mine['checkpoint_sha256'])[:12]}): calibrate this agent's checkpoint")
     setting = proto["setting"]
+    params = MethodParams(**setting["params"])  # read_chosen checked their names and types
     try:
-        params = MethodParams(**setting["params"])
-    except TypeError as exc:
-        raise DataError(f"{path}: unreadable chosen parameters ({exc})") from None
-    method_mechanisms(setting["method"])  # a DataError for a method this avln does not know
+        method_mechanisms(setting["method"])  # a DataError for a method this avln does not know
+    except DataError as exc:
+        raise DataError(f"{path}: {exc}") from None
     return ChosenSetting(setting["method"], params,
                          {"file": str(path), "sha256": _sha256_file(Path(path)), **proto})
