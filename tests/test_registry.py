@@ -68,6 +68,10 @@ def _call(module: str, func: str, *args, **kw):
     ("k-extension mode", "avln.mechanisms.kext:KEXT_MODES", _call("avln.mechanisms.kext", "kext_keep", [1], 2, "nope")),
     ("compute convention", "avln.compute:CONVENTIONS", _call("avln.compute", "CONVENTIONS.check", "nope")),
     ("search", "avln.calibrate:SEARCHES", _call("avln.calibrate", "SEARCHES.check", "nope")),
+    ("resize mode", "avln.sources:RESIZE_MODES", _call("avln.sources", "ResizedPanoramas", None, 8, "nope")),
+    ("cost model", "avln.compute:COST_MODELS", _call("avln.compute", "named_cost_model", "nope")),
+    ("reference mode", "avln.reference_encoder:REFERENCE_MODES", _call("avln.reference_encoder", "ReferenceConfig",
+                                                                       mode="nope")),
     ("chooser", "avln.continuous.choosers:CHOOSERS", lambda: __import__(
         "avln.continuous.choosers", fromlist=["CHOOSERS"]).CHOOSERS.get("nope")),
 ])

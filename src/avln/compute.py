@@ -154,17 +154,14 @@ def gmacs(macs: float) -> float:
 #: backbones a feature file's kept views can be priced as (``avln eval --features F --cost-model NAME``, when
 #: the file records none): ViT-B/16 at 224 px (HAMT's and DUET's features) and the reference agent's
 #: ViT-Tiny/16 at 112 px (avln's embedded world); each kept view costs one full forward pass
-COST_MODELS = ("vit-b16", "vit-tiny")
+COST_MODELS = Registry.of_names("cost model", ("vit-b16", "vit-tiny"))
 
 
 def named_cost_model(name: str) -> ViTCost:
-    from .graph import DataError
     from .models.vit import VIT_B16_CONFIG, ViTConfig
 
     configs = {"vit-b16": VIT_B16_CONFIG, "vit-tiny": ViTConfig(img_size=112, embed_dim=192, depth=12, num_heads=3)}
-    if name not in configs:
-        raise DataError(f"unknown cost model {name!r}; valid: {', '.join(COST_MODELS)}")
-    return ViTCost.from_config(configs[name])
+    return ViTCost.from_config(configs[COST_MODELS.check(name)])
 
 
 def recorded_cost_model(attrs: dict) -> tuple[str, ViTCost] | None:

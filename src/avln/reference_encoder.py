@@ -57,8 +57,10 @@ from .graph import DataError
 from .mechanisms.early_exit import NEVER_EXIT, ExitConfig
 from .mechanisms.kext import view_rank
 from .mechanisms.lsh import CacheStats, SimHash
+from .registry import Registry
 
-REFERENCE_MODES = ("baseline", "mue", "k_only", "ee_only", "k_ee", "lsh_only", "k_lsh", "ee_lsh", "efficient")
+REFERENCE_MODES = Registry.of_names("reference mode", ("baseline", "mue", "k_only", "ee_only", "k_ee", "lsh_only",
+                                                       "k_lsh", "ee_lsh", "efficient"))
 
 #: avln's method names -> the reference's modes
 MODE_OF_METHOD = {
@@ -96,8 +98,7 @@ class ReferenceConfig:
     max_bytes: int | None = None
 
     def __post_init__(self) -> None:
-        if self.mode not in REFERENCE_MODES:
-            raise DataError(f"unknown reference mode {self.mode!r}; use one of {', '.join(REFERENCE_MODES)}")
+        REFERENCE_MODES.check(self.mode)
         if self.k < 0:
             raise DataError(f"k must be >= 0, got {self.k}")
 

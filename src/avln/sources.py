@@ -207,7 +207,7 @@ SOURCES: Registry = Registry("panorama source", {"world": _open_world, "mattersi
 #: how :class:`ResizedPanoramas` makes a square view: ``squash`` (the whole view resized to the square,
 #: bilinear) or ``crop`` (HAMT's end-to-end ViT transform: shorter side to size / 0.9, bicubic, then the
 #: centre size x size crop; on its 248 x 330 renders that keeps about 55 x 55 of the 75 x 60 degrees)
-RESIZE_MODES = ("squash", "crop")
+RESIZE_MODES = Registry.of_names("resize mode", ("squash", "crop"))
 CROP_PCT = 0.9
 
 
@@ -217,10 +217,7 @@ class ResizedPanoramas:
     ``size / 0.9``, bicubic, centre crop)."""
 
     def __init__(self, source, size: int, mode: str = "squash"):
-        from .graph import DataError
-
-        if mode not in RESIZE_MODES:
-            raise DataError(f"unknown resize mode {mode!r}; use one of {', '.join(RESIZE_MODES)}")
+        RESIZE_MODES.check(mode)
         self.source, self.size, self.mode = source, int(size), mode
 
     def panorama(self, scan: str, viewpoint: str) -> np.ndarray:
