@@ -1,6 +1,5 @@
-"""Token merging with its cheaper steps (keys averaged in qkv's layout, merged A tokens picked before they
-are weighted) gives the very tokens and sizes the earlier block did, bit for bit: the reference below is
-that block, kept here."""
+"""Token merging with merged A tokens picked before they are weighted (r rows, not |A|) gives the very
+tokens and sizes the earlier block did, bit for bit: the reference below is that block, kept here."""
 
 import pytest
 import torch
@@ -69,7 +68,7 @@ def test_every_block_merges_the_same_tokens_as_before(model, n, r):
 
 
 def test_a_key_norm_is_applied_before_matching_as_before(model):
-    """timm's qk-norm blocks: the metric is the normed keys (the other branch of the block)."""
+    """timm's qk-norm blocks: the metric is the normed keys."""
     torch.manual_seed(5)
     blk = model.blocks[0]
     saved = blk.attn.__dict__.get("k_norm")

@@ -72,10 +72,8 @@ def merging_block(blk: nn.Module, state: TokenState, r: int) -> TokenState:
     b, n, c = y.shape
     heads = int(attn.num_heads)
     head_dim = int(getattr(attn, "head_dim", attn.qkv.out_features // (3 * heads)))
-    qkv = attn.qkv(y).reshape(b, n, 3, heads, head_dim)
-    q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)
-    q_norm, k_norm = getattr(attn, "q_norm", None), getattr(attn, "k_norm", None)
-    q, k = _identity(q_norm)(q), _identity(k_norm)(k)
+    q, k, v = attn.qkv(y).reshape(b, n, 3, heads, head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+    q, k = _identity(getattr(attn, "q_norm", None))(q), _identity(getattr(attn, "k_norm", None))(k)
     bias = size.log().to(q.dtype).transpose(1, 2).unsqueeze(1)  # (N, 1, 1, T): log size of each key
     if getattr(attn, "fused_attn", True):
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
@@ -85,10 +83,7 @@ def merging_block(blk: nn.Module, state: TokenState, r: int) -> TokenState:
     o = _identity(getattr(attn, "proj_drop", None))(attn.proj(_identity(getattr(attn, "norm", None))(o)))
     x = x + _identity(getattr(blk, "drop_path1", None))(_identity(getattr(blk, "ls1", None))(o))
     if r > 0:
-        # the keys averaged over heads; without a key norm read in qkv's own layout (heads next to head_dim:
-        # a short reduction over rows in memory order, not over the permuted view), the same values
-        plain_k = k_norm is None or isinstance(k_norm, nn.Identity)
-        x, size = merge_tokens(x, size, bipartite_soft_matching(qkv[:, :, 1].mean(dim=2) if plain_k else k.mean(dim=1), r))
+        x, size = merge_tokens(x, size, bipartite_soft_matching(k.mean(dim=1), r))
     m = blk.mlp(blk.norm2(x))
     x = x + _identity(getattr(blk, "drop_path2", None))(_identity(getattr(blk, "ls2", None))(m))
     return TokenState(x, size)
