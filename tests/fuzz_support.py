@@ -2,7 +2,8 @@
 malformed input must pass, and a count of the generated inputs each loader was given.
 
 Settings: a fixed number of examples per test, derandomised (the same inputs on every run, in CI and
-here), no deadline (the machine is shared), no example database (nothing written into the repository).
+here), no deadline (the machine is shared), no example database, and hypothesis's own cache in the temporary
+directory (nothing written into the repository).
 ``AVLN_FUZZ_EXAMPLES=N`` multiplies every test's examples by N for a longer local search; it is then
 randomised too (``derandomize`` off), so each long run tries new inputs.
 
@@ -15,11 +16,13 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 from collections import defaultdict
 from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, settings
+from hypothesis.configuration import set_hypothesis_home_dir
 from hypothesis import strategies as st
 
 from avln.graph import DataError
@@ -27,6 +30,8 @@ from avln.graph import DataError
 #: a longer local search: every test's examples times this (randomised then)
 SCALE = int(os.environ.get("AVLN_FUZZ_EXAMPLES", "1") or 1)
 
+# hypothesis keeps a cache (constants, unicode tables) even without a database: outside the repository
+set_hypothesis_home_dir(Path(tempfile.gettempdir()) / "avln-hypothesis")
 settings.register_profile(
     "avln-fuzz", derandomize=SCALE == 1, deadline=None, database=None, print_blob=True,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much])
