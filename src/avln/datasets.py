@@ -560,8 +560,9 @@ def load_dataset(
 ) -> list[NavItem]:
     """All instructions of ``name``/``split``, in file order.
 
-    Every item's scan must have a connectivity file. With ``validate`` the scan graphs are loaded and every
-    path viewpoint must be in its scan's graph. Problems raise :class:`DataError` naming file and item.
+    Every item's scan must have a connectivity file. With ``validate`` the scan graphs are loaded, every
+    viewpoint an item names must be in its scan's graph and every step of its path (and CVDN's player path)
+    must follow one of the graph's edges. Problems raise :class:`DataError` naming file and item.
     """
     _check_name(name)
     data_dir = Path(data_dir) if data_dir is not None else default_data_dir()
