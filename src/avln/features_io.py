@@ -466,7 +466,8 @@ def export_features(out: str | Path, backbone, panorama: Callable[[str, str], np
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".partial")
-    settings = {f: getattr(params, f) for f in relevant_params(method)}
+    # an export always runs avln's encoder (the reference fidelity is an evaluation mode), so fidelity is no setting here
+    settings = {f: getattr(params, f) for f in relevant_params(method) if f != "fidelity"}
     if config.kext is not None:
         settings.update(kext_mode=config.kext.mode, kext_seed=config.kext.seed)
     attrs: dict[str, Any] = {
