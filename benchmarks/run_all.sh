@@ -23,6 +23,10 @@ avln eval --world worlds/default --threads 1 --lsh-cache honest,paper --json "$O
 avln eval --world worlds/default --threads 1 --online --limit 40 --lsh-cache honest,paper --json "$OUT/eval_paper_methods_timed.json"
 python benchmarks/encoder_timing_paths.py --world worlds/default --limit 40 --repeats 2 --lsh-cache paper --json "$OUT/encoder_timing_paths.json"
 python benchmarks/encoder_timing_paths.py --world worlds/default --limit 20 --repeats 3 --methods base,kext,kext+lsh --lsh-cache honest,paper --json "$OUT/encoder_timing_honest.json"
+# each overhead (hash, lookup, insert, exit check, merge) beside encode time, against the four files at fd99b04 (issue 39)
+PREV39="--previous fd99b04 --previous-files models/vit.py,models/tome_patch.py,mechanisms/lsh.py,mechanisms/tome.py"
+OMP_NUM_THREADS=1 python benchmarks/encoder_timing_paths.py --world worlds/default --limit 15 --repeats 1 --threads 1 --lsh-cache honest,paper --methods base,kext,kext+thresholds,kext+lsh,all,nav-only,nav-only+tome,kext+tome $PREV39 --previous-methods "kext+thresholds,kext+lsh[honest],kext+lsh[paper],all[honest],all[paper],nav-only+tome,kext+tome" --json "$OUT/encoder_timing_overheads.json"
+OMP_NUM_THREADS=1 python benchmarks/encoder_timing_paths.py --world worlds/default --model vit-b16 --limit 1 --max-panoramas 2 --repeats 1 --threads 1 --lsh-cache paper --methods base,kext,kext+thresholds,kext+lsh $PREV39 --previous-methods kext+thresholds,kext+lsh --json "$OUT/encoder_timing_overheads_vit_b16.json"
 # the cache designs on the train houses and the hit-rate ceiling (issue 19)
 avln eval --world worlds/default --threads 1 --methods base --split val_seen --json "$OUT/base_val_seen.json"
 python benchmarks/cache_curves.py --world worlds/default --trajectories "$OUT/base_val_seen.episodes.jsonl" --json "$OUT/cache_curves.json"
