@@ -82,7 +82,9 @@ def main() -> None:
     args = ap.parse_args()
     root = Path(args.page)
     total, files, parts = folder_size(root)
-    run = json.loads((root / "index.html").read_text().split("window.AVLN_RUN=", 1)[1].split(";</script>", 1)[0])
+    from avln.report.page import page_data
+
+    run = page_data((root / "index.html").read_text())
     import os
 
     out = {"page": str(root), "load_average_1min": round(os.getloadavg()[0], 2), "episodes": len(run["episodes"]), "methods": len(run["labels"]),

@@ -14,7 +14,7 @@ from avln.cli import main
 from avln.episodes import EpisodeRecord, record_from_row, record_to_row
 from avln.evaluation import episode_row
 from avln.report import data as D
-from avln.report.page import write_page
+from avln.report.page import chunk_data, page_data, write_page
 
 STATUS = ("full", "exited", "cached", "masked")
 
@@ -117,10 +117,8 @@ def test_page_files_and_data(tiny_run, tmp_path):
     first2 = list(rows["base"])[:2]
     observed = {(r["scan"], v) for label in rows for e, r in rows[label].items() if e in first2 for v in r["viewpoints"]}
     assert info.sprites == len(observed) == len(list((tmp_path / "p" / "thumbs").rglob("*.jpg")))
-    chunk = (tmp_path / "p" / "data" / "ep_0.js").read_text()
-    assert chunk.startswith("AVLN.chunk(0,")
-    payload = json.loads(chunk[len("AVLN.chunk(0,"):-3])
-    assert list(payload) == first2
+    k, payload = chunk_data((tmp_path / "p" / "data" / "ep_0.js").read_text())
+    assert k == 0 and list(payload) == first2
     for eid, ep in payload.items():
         for label, run in ep["runs"].items():
             assert [s["s"] for s in run["steps"]] == rows[label][eid]["view_status"]
@@ -140,8 +138,8 @@ def test_old_episode_rows_still_make_a_page(tiny_run, tmp_path, capsys):
     old.with_suffix(".episodes.jsonl").write_text("\n".join(lines) + "\n")
     assert main(["report", str(old), "--out", str(tmp_path / "op"), "--no-thumbnails"]) == 0
     assert capsys.readouterr().out.strip() == str(tmp_path / "op" / "index.html")
-    chunk = (tmp_path / "op" / "data" / "ep_0.js").read_text()
-    assert '"steps":null' in chunk
+    _, payload = chunk_data((tmp_path / "op" / "data" / "ep_0.js").read_text())
+    assert all(run["steps"] is None for ep in payload.values() for run in ep["runs"].values())
     assert main(["report", str(tmp_path / "missing.json")]) == 2
     assert "not found" in capsys.readouterr().err
 
@@ -264,7 +262,7 @@ def test_analysis_of_the_first_step(tiny_run, tiny_world, tmp_path):
     eid = next(e for e, r in rows[method].items() if "1" in r["view_status"][0])  # exits at its first step
     info = write_page(tiny_run, tmp_path / "a", episodes=eid, thumbnails=False, world=tiny_world, analysis=eid)
     html = (tmp_path / "a" / "index.html").read_text()
-    page = json.loads(html.split("window.AVLN_RUN=", 1)[1].split(";</script>", 1)[0])
+    page = page_data(html)
     a = page["analysis"][eid]
     (d,) = a["deltas"]
     assert d["label"] == method and d["visual"] > 0 and d["language"] == 0.0  # k-extension zeroes views

@@ -116,11 +116,13 @@
       el("td", { text: p.SR && p.SR.discordant !== undefined ? String(p.SR.discordant) : "-" })));
     }
   }
-  function epLink(id) {
-    const a = el("a", { class: "ep-link", "data-ep": id, text: id });
-    a.addEventListener("click", () => go({ ep: id, step: 0 }));
-    return a;
-  }
+  function esc(s) { return String(s).replace(/[&<>"]/g, c => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c])); }
+  function epLinkHtml(id, body) { return `<a class="ep-link" data-ep="${esc(id)}">${body === undefined ? esc(id) : body}</a>`; }
+  function epLink(id) { const a = el("a", { class: "ep-link", "data-ep": id, text: id }); return a; }
+  document.addEventListener("click", e => {  // every episode link, wherever it is (lists are long: one handler)
+    const a = e.target.closest && e.target.closest("a.ep-link");
+    if (a) go({ ep: a.dataset.ep, step: 0 });
+  });
   function drawDiscordant() {
     const d = document.getElementById("discordant");
     const labels = Object.keys(R.discordant);
@@ -129,10 +131,10 @@
       const x = R.discordant[label];
       for (const kind of ["lost", "gained"]) {
         const ids = x[kind];
-        const line = el("div", { class: "disc", "data-method": label, "data-kind": kind },
-          el("b", { text: `${label} ${kind} ${ids.length}` }));
-        ids.forEach(id => line.append(id in epIndex ? epLink(id) : el("span", { class: "note", text: id + " " })));
-        if (!ids.length) line.append(el("span", { class: "note", text: "none" }));
+        // collapsed: long lists are laid out only when opened
+        const line = el("details", { class: "disc", "data-method": label, "data-kind": kind });
+        line.innerHTML = `<summary><b>${esc(label)} ${kind} ${ids.length}</b></summary>` + (ids.length ? ids.map(id =>
+          id in epIndex ? epLinkHtml(id) : `<span class="note">${esc(id)} </span>`).join("") : '<span class="note">none</span>');
         d.append(line);
       }
     }
@@ -145,12 +147,11 @@
     if (!sel.options.length) R.labels.forEach(l => sel.append(el("option", { value: l, text: l })));
     sel.addEventListener("change", () => go({ m: sel.value }));
     document.getElementById("filter").addEventListener("change", renderList);
-    renderList();
   }
   function renderList() {
     const box = document.getElementById("eplist"), f = document.getElementById("filter").value;
     const m = state.m, mi = R.labels.indexOf(m), bi = R.labels.indexOf(R.base);
-    box.replaceChildren();
+    const parts = [];
     for (const [id, , , sr] of R.episodes) {
       if (f !== "all" && bi >= 0 && mi >= 0) {
         const b = sr[bi], o = sr[mi];
@@ -158,13 +159,18 @@
         if (f === "gained" && !(b === "0" && o === "1")) continue;
         if (f === "differ" && b === o) continue;
       }
-      const a = epLink(id);
-      a.textContent = "";
-      a.append(id + " ");
-      [...sr].forEach((c, i) => a.append(el("span", { class: c === "1" ? "sr1" : "sr0", title: R.labels[i], text: c === "1" ? "\u25CF" : "\u25CB" })));
-      if (id === state.ep) a.classList.add("current");
-      box.append(a);
+      // success / failure per method in table order, as text (one node per row: the list holds every episode)
+      const marks = [...sr].map(c => c === "1" ? "\u25CF" : c === "0" ? "\u25CB" : "-").join("");
+      parts.push(epLinkHtml(id, `${esc(id)} ${marks}`));
     }
+    box.innerHTML = parts.join("");
+    markCurrent();
+  }
+  function markCurrent() {
+    const box = document.getElementById("eplist");
+    box.querySelectorAll("a.current").forEach(a => a.classList.remove("current"));
+    const a = state.ep === null ? null : box.querySelector(`a[data-ep="${CSS.escape(state.ep)}"]`);
+    if (a) a.classList.add("current");
   }
 
   /* ---------------------------------------------------------------- chunks */
@@ -306,7 +312,7 @@
     cols.append(drawColumn(ep, base, si, atDiff));
     if (other !== base) cols.append(drawColumn(ep, other, si, atDiff));
     drawAnalysis(ep.id);
-    document.querySelectorAll("#eplist a.ep-link").forEach(a => a.classList.toggle("current", a.dataset.ep === state.ep));
+    markCurrent();
     box.dataset.ready = `${state.ep}|${state.m}|${state.step}`;
     if (window.AVLN_FIRST_MS === undefined) window.AVLN_FIRST_MS = performance.now();  // load time, measured
   }

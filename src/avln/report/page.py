@@ -19,8 +19,8 @@ from .images import THUMB, write_plan, write_sprites
 #: Okabe & Ito's colour-blind-safe palette: view statuses, then one colour per method
 STATUS_COLOURS = {"full": "#0072B2", "exited": "#E69F00", "cached": "#009E73", "masked": "#555555"}
 METHOD_COLOURS = ("#000000", "#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442")
-#: episodes per data chunk: one chunk is what opening an episode loads
-CHUNK = 24
+#: episodes per data chunk: one chunk is what opening an episode loads (12 episodes of 8 methods: ~80 KB)
+CHUNK = 12
 
 
 @dataclass
@@ -46,9 +46,22 @@ def _finite(value):
     return value
 
 
-def _script_json(value) -> str:
-    """JSON safe inside ``<script>`` (no ``</script>`` can end it early)."""
-    return json.dumps(_finite(value), separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
+def _script_string(value) -> str:
+    """``value`` as JSON in a JavaScript string literal for ``JSON.parse`` (browsers parse a large JSON
+    string faster than the same object literal), safe inside ``<script>`` (no ``</script>`` ends it early)."""
+    return json.dumps(json.dumps(_finite(value), separators=(",", ":"), allow_nan=False)).replace("</", "<\\/")
+
+
+def page_data(index_html: str) -> dict:
+    """The data a page's ``index.html`` carries (what :func:`write_page` assembled), read back."""
+    literal = index_html.split("window.AVLN_RUN=JSON.parse(", 1)[1].split(");</script>", 1)[0]
+    return json.loads(json.loads(literal))
+
+
+def chunk_data(chunk_js: str) -> tuple[int, dict]:
+    """(index, episodes) of a ``data/ep_<k>.js`` chunk, read back."""
+    head, rest = chunk_js.split(",JSON.parse(", 1)
+    return int(head.removeprefix("AVLN.chunk(")), json.loads(json.loads(rest.rsplit("));", 1)[0]))
 
 
 def _asset(name: str) -> str:
@@ -136,7 +149,7 @@ def write_page(run_json: str | Path, out: str | Path | None = None, episodes: st
                 for n in rr["obs"]:
                     if n >= 0:
                         wanted[(si, n)] = None
-        (out / "data" / f"ep_{nchunks}.js").write_text(f"AVLN.chunk({nchunks},{_script_json(payload)});\n")
+        (out / "data" / f"ep_{nchunks}.js").write_text(f"AVLN.chunk({nchunks},JSON.parse({_script_string(payload)}));\n")
         nchunks += 1
 
     sprites = 0
@@ -206,7 +219,7 @@ def render_html(page: dict) -> str:
 <div><div class="steps" id="steps"></div><div class="legend" id="status-legend"></div>
 <div class="cols" id="cols"></div></div></div>
 <div id="analysis"></div></div></div>
-<script>window.AVLN_RUN={_script_json(page)};</script>
+<script>window.AVLN_RUN=JSON.parse({_script_string(page)});</script>
 <script>{_asset('page.js')}</script>
 </body></html>
 """
