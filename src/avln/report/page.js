@@ -88,12 +88,15 @@
     const front = P.filter(p => p.frontier).sort((a, b) => a.GMACs - b.GMACs);
     if (front.length > 1) s.append(svg("polyline", { points: front.map(p => `${X(p.GMACs)},${Y(p.SR)}`).join(" "),
       fill: "none", stroke: "#777", "stroke-width": 1.5, "stroke-dasharray": "5 3", class: "frontier" }));
+    // labels alternate above and below their points in GMACs order, so neighbours do not overprint
+    const order = P.map((p, i) => i).filter(i => P[i].text).sort((a, b) => P[a].GMACs - P[b].GMACs);
+    const below = new Set(order.filter((_, k) => k % 2 === 1));
     P.forEach((p, i) => {
       const c = methodColour(p.label), g = svg("g", { class: "point", "data-label": p.label });
       if (p.lo !== null) g.append(svg("line", { x1: X(p.GMACs), x2: X(p.GMACs), y1: Y(p.lo), y2: Y(p.hi), stroke: c, "stroke-width": 1.5 }));
       g.append(svg("circle", { cx: X(p.GMACs), cy: Y(p.SR), r: p.frontier ? 5 : 4, fill: p.frontier ? c : "#fff", stroke: c, "stroke-width": 2 }));
       if (p.text) {
-        const t = svg("text", { x: X(p.GMACs) + 7, y: Y(p.SR) - 5 - (i % 2) * 10, "font-size": 10, fill: "#222" });
+        const t = svg("text", { x: X(p.GMACs) + 7, y: Y(p.SR) + (below.has(i) ? 14 : -6), "font-size": 10, fill: "#222" });
         t.textContent = p.text; g.append(t);
       }
       const tip = svg("title", {}); tip.textContent = `${p.label}: SR ${p.SR.toFixed(1)} [${fmt(p.lo, 1)}, ${fmt(p.hi, 1)}]` +
