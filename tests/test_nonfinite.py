@@ -95,3 +95,27 @@ def test_a_run_reports_its_nonfinite_views_and_warns(tiny_world, tiny_checkpoint
     assert sum(r.nonfinite_inputs for r in records) == steps
     err = capsys.readouterr().err
     assert err.count("warning") == 1 and "NaN/Inf" in err
+
+
+def test_exit_check_macs_count_the_checks_the_vit_makes(monkeypatch):
+    """The encoder prices exactly the similarity checks the budgeted batch runs: views that may exit
+    (threshold < 1), after each block from min_layers until they leave; navigable views are never checked."""
+    from avln.mechanisms.early_exit import ExitConfig
+    from avln.models.vit import VisionTransformer
+
+    vit = vit_tiny(img_size=32).eval()
+    checked = []
+    original = VisionTransformer._exit_check
+
+    def counting(self, new, old, movable, *args, **kwargs):
+        checked.append(int(movable))
+        return original(self, new, old, movable, *args, **kwargs)
+
+    monkeypatch.setattr(VisionTransformer, "_exit_check", counting)
+    for aggressiveness, min_layers in ((0.02, 1), (0.2, 3), (9e-4, 1)):
+        enc = AdaptivePanoramaEncoder(vit, AdaptiveConfig(kext=KExtConfig(3), exit=ExitConfig(
+            aggressiveness=aggressiveness, min_layers=min_layers)))
+        checked.clear()
+        res = enc.encode(_images(1), [3, 14, 27])
+        # the overhead is the exit checks alone here (no cache)
+        assert res.overhead_macs == sum(checked) * enc.cost.exit_check_macs(), (aggressiveness, min_layers)

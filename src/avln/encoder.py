@@ -103,6 +103,15 @@ class PanoramaResult:
         return {s.name.lower(): int((self.status == s).sum()) for s in ViewStatus}
 
 
+def exit_checks(layers: np.ndarray, thresholds: np.ndarray, min_layers: int, depth: int) -> int:
+    """How many MuE similarity checks the budgeted batch makes: only views that may exit (threshold < 1) are
+    checked, after each block from ``min_layers`` until they leave (no check after the last block)."""
+    layers = np.asarray(layers, dtype=np.int64)
+    may_exit = np.asarray(thresholds) < 1.0
+    per_view = np.minimum(layers, depth - 1) - (min_layers - 1)
+    return int(np.clip(per_view, 0, None)[may_exit].sum())
+
+
 class AdaptivePanoramaEncoder:
     """Encode 36-view panoramas with the mechanisms in ``config``; keeps the episode's LSH cache.
 
@@ -248,11 +257,9 @@ class AdaptivePanoramaEncoder:
             features[todo] = feats.float()
             layers[todo] = exit_layers
             status[todo] = np.where(exit_layers < self.backbone.depth, ViewStatus.EXITED, ViewStatus.FULL)
-            if self.config.exit is not None and bool((thresholds[todo] < 1.0).any()):
-                # one similarity check per active view after every block but the last (none are made
-                # when no view may exit)
-                checks = sum(block_rows[self.config.exit.min_layers - 1 : self.backbone.depth - 1])
-                overhead += checks * self.cost.exit_check_macs()
+            if self.config.exit is not None:
+                overhead += exit_checks(exit_layers, thresholds[todo], self.config.exit.min_layers,
+                                        self.backbone.depth) * self.cost.exit_check_macs()
             if cache is not None:
                 for j, v in enumerate(todo):
                     eid = cache.insert(keys[v], probes[v], features[v])

@@ -721,7 +721,7 @@ PAPER_BASE_GMACS = 4763.0
 def reference_base_note(report: dict) -> list[str]:
     """A line under the table for a run with reference-fidelity rows: its base per trajectory in the
     reference's convention, priced as ViT-B/16 at 224 px, beside the paper's 4763 GMACs."""
-    base = next((r for r in report["results"] if r["method"] == "base"
+    base = next((r for r in report["results"] if r.get("method") == "base"
                  and (r.get("params") or {}).get("fidelity") == "reference"), None)
     if base is None:
         return []
