@@ -1,6 +1,6 @@
 """The markdown tables of README.md / benchmarks/README.md, printed from the saved `avln eval` results.
 
-    python benchmarks/tables.py benchmarks/results/eval_k_sweep.json [--style sweep|main|lsh|mue|timed|tasks|robustness|cache|agents|continuous]
+    python benchmarks/tables.py benchmarks/results/eval_k_sweep.json [--style sweep|main|lsh|mue|timed|tasks|robustness|cache|agents|continuous|fidelity]
 
 Tables in the READMEs are pasted from this output, each with the command that prints it beside it;
 tests/test_readme_tables.py re-runs those commands and fails when a README table differs from its JSON.
@@ -45,6 +45,24 @@ def main_table(rows: list[dict], base: dict | None) -> list[str]:
         out.append(f"| {r['label']} | {r['SR']:.1f} | {r['SPL']:.1f} | {r['nDTW']:.1f} | {r['GMACs']:.1f} | "
                    f"{r['GMACs_vit_b16_equiv']:.0f} | {ref['GMACs'] / r['GMACs']:.2f}x | {drop:.1f}% | {_paired(r)} | "
                    f"{_views(r)} | {_hit(r)} | {_fidelity(r)} |")
+    return out
+
+
+def fidelity(rows: list[dict], base: dict | None) -> list[str]:
+    """Both fidelities side by side (``avln eval --fidelity reference,avln``), paired against one base: each
+    row's encoder GMACs in its own fidelity's convention, the reference's panorama after STOP apart, and the
+    reduction with it folded in as the reference counts a trajectory."""
+    ref = base or rows[0]
+    out = ["| method | fidelity | SR | SR - base, paired [95% CI] | GMACs/traj. | + after STOP | MACs reduction | "
+           "with the panorama after STOP | views/step full/exited/cached/masked | cache hit | hit fidelity median / p10 |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        fid = (r.get("params") or {}).get("fidelity", "avln")
+        stop = r.get("GMACs_after_stop") or 0.0
+        with_stop = r.get("GMACs_reduction_with_stop")
+        out.append(f"| {r['method']} | {fid} | {r['SR']:.1f} | {_paired(r)} | {r['GMACs']:.1f} | "
+                   f"{'-' if fid != 'reference' else f'{stop:.1f}'} | {ref['GMACs'] / r['GMACs']:.2f}x | "
+                   f"{'-' if with_stop is None else f'{with_stop:.2f}x'} | {_views(r)} | {_hit(r)} | {_fidelity(r)} |")
     return out
 
 
@@ -184,7 +202,8 @@ def continuous(methods: dict[str, dict], base: dict | None, agent: str = "ce") -
 
 
 STYLES = {"sweep": sweep, "main": main_table, "lsh": lsh, "mue": mue, "timed": timed, "tasks": tasks,
-          "robustness": robustness, "cache": cache, "agents": agents, "continuous": continuous}
+          "robustness": robustness, "cache": cache, "agents": agents, "continuous": continuous,
+          "fidelity": fidelity}
 AGENTS_HEADER = ["| agent | method | SR | SPL | GMACs/traj. | MACs reduction | SR - base, paired [95% CI] | cache hit | hit fidelity median / p10 |",
                  "|---|---|---|---|---|---|---|---|---|"]
 TASK_HEADER = ["| task | method | SR | SR - base, paired [95% CI] | GMACs/traj. | MACs reduction | cache hit | hit fidelity median / p10 |",

@@ -535,12 +535,7 @@ class Evaluator:
                 r["SR_drop_relative"] = (base["SR"] - r["SR"]) / base["SR"] if base["SR"] else None
                 if r.get("wall_ms_per_step") and base.get("wall_ms_per_step"):
                     r["wall_speedup"] = base["wall_ms_per_step"] / r["wall_ms_per_step"]
-        for r in results:  # the reference's own per-trajectory count: decisions + the panorama after STOP
-            same = next((b for b in results if b["method"] == "base"
-                         and b["params"].get("fidelity") == r["params"].get("fidelity")), None)
-            if r["params"].get("fidelity") == "reference" and same is not None:
-                r["GMACs_reduction_with_stop"] = ratio(same["GMACs"] + same["GMACs_after_stop"],
-                                                       r["GMACs"] + r["GMACs_after_stop"])
+        add_reduction_with_stop(results)
         return {
             "config": {**asdict(cfg), "params": asdict(cfg.params)},
             "agent": self.meta,
@@ -551,6 +546,17 @@ class Evaluator:
             "episodes": episodes,
             "chosen": None if self.calibrated is None else self.calibrated.source,
         }
+
+
+def add_reduction_with_stop(results: Sequence[dict]) -> None:
+    """``GMACs_reduction_with_stop`` of each reference-fidelity row: the reference's own per-trajectory count
+    (the decisions' panoramas + the one after STOP) against the base of the same fidelity."""
+    for r in results:
+        same = next((b for b in results if b.get("method") == "base"
+                     and b["params"].get("fidelity") == r["params"].get("fidelity")), None)
+        if r["params"].get("fidelity") == "reference" and same is not None:
+            r["GMACs_reduction_with_stop"] = ratio(same["GMACs"] + same["GMACs_after_stop"],
+                                                   r["GMACs"] + r["GMACs_after_stop"])
 
 
 def ratio(base: float, other: float) -> float | None:
