@@ -64,7 +64,8 @@ def canonical_label(row: dict) -> str:
     known = {f.name for f in fields(MethodParams)}
     params = {k: v for k, v in row.get("params", {}).items() if k in known}
     p = MethodParams(**params)
-    rel = [f for f in relevant_params(row["method"]) if getattr(p, f) is not None]
+    rel = [f for f in relevant_params(row["method"]) if getattr(p, f) is not None
+           and not (f == "fidelity" and p.fidelity == MethodParams().fidelity)]  # named only when not avln's
     if "kext" in row["method"].split("+") and p.kext_mode != MethodParams().kext_mode and "kext_mode" not in rel:
         rel.append("kext_mode")  # random views are another method than k-extension's neighbours
     if not rel:

@@ -68,7 +68,7 @@ def test_cache_serves_identical_views_and_refuses_dissimilar_ones():
     other = np.zeros_like(img)
     other[..., :8, :] = 255
     _, oflat = cache.keys_for(other)
-    cos = float(torch.nn.functional.cosine_similarity(flat[0], oflat[0], dim=0))
+    cos = float(torch.nn.functional.cosine_similarity(flat[0].float(), oflat[0].float(), dim=0))  # raw RGB rows are uint8
     assert cos < 0.85
     assert cache.lookup(keys[0], oflat[0]) is None
     assert cache.stats.lookups == 3 and cache.stats.hits == 1
