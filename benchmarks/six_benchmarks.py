@@ -88,7 +88,8 @@ def calibrated_row(data: dict) -> dict | None:
     from avln.evaluation import relevant_params
 
     p = data.get("config", {}).get("params", {})
-    keys = [k for k in relevant_params(rows[0]["label"].split("[")[0]) if p.get(k) is not None]
+    keys = [k for k in relevant_params(rows[0]["label"].split("[")[0]) if p.get(k) is not None
+            and not (k == "fidelity" and p[k] == "avln")]  # fidelity named only when it is not avln's
     return {**rows[0], "label": rows[0]["label"].split("[")[0] + "[" + ",".join(f"{k}={p[k]}" for k in keys) + "]"}
 
 
