@@ -12,7 +12,7 @@ from __future__ import annotations
 import importlib
 from typing import Callable
 
-from .graph import DataError
+from .errors import DataError
 from .interfaces import AgentBundle, AgentContext
 from .registry import Registry
 

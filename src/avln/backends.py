@@ -171,7 +171,7 @@ class _CheckedPatchEmbed(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         if x.shape[-2:] != (self.img_size, self.img_size):
-            from .graph import DataError
+            from .errors import DataError
 
             raise DataError(f"expected images of {self.img_size}x{self.img_size}, got {tuple(x.shape[-2:])}")
         return self.inner(x)

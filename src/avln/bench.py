@@ -17,7 +17,7 @@ import torch
 from tqdm import tqdm
 
 from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder
-from .graph import DataError
+from .errors import DataError
 from .mechanisms.early_exit import ExitConfig
 from .mechanisms.kext import KExtConfig
 from .mechanisms.tome import ToMeConfig

@@ -37,7 +37,7 @@ from typing import Callable, Iterable, Sequence
 from tqdm import tqdm
 
 from .evaluation import EvalConfig, Evaluator, MethodParams, ratio
-from .graph import DataError, MissingDataError
+from .errors import DataError, MissingDataError
 from .plots import SRComputePlot, pareto_front, plot_sr_vs_compute
 from .registry import Registry
 

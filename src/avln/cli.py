@@ -7,7 +7,7 @@ import argparse
 import importlib
 import sys
 
-from .graph import DataError
+from .errors import DataError
 
 #: Command modules, in the order ``avln --help`` lists them.
 COMMAND_MODULES = ("stats", "bench", "world", "train", "eval", "report", "calibrate", "robustness", "features")

@@ -96,7 +96,7 @@ def resolve_agent(args: argparse.Namespace, methods) -> tuple[str, dict[str, str
     wrapped to read the file (``avln.features_io.features_factory``; ``methods`` it cannot give are refused)."""
     agent, options = args.agent, dict(args.agent_option)
     if getattr(args, "cost_model", None) and not getattr(args, "features", None):
-        from .graph import DataError
+        from .errors import DataError
 
         raise DataError("--cost-model prices the views of a --features file; without one the backbone is priced itself")
     if getattr(args, "features", None):

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from .graph import DataError
+from .errors import DataError
 
 if TYPE_CHECKING:
     from .distributed import Group

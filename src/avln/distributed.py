@@ -176,7 +176,7 @@ def launch(fn: Callable[[Any, "Group | None"], int], args: Any, procs: int = 1, 
     1, no torchrun: ``group`` None), as one rank of torchrun's group, or on ``procs`` local ranks (this
     process is rank 0; each rank gets ``threads`` torch threads, default an equal share of the cores).
     ``fn`` must be a module-level function and ``args`` picklable (the ranks are spawned)."""
-    from .graph import DataError
+    from .errors import DataError
 
     if procs < 1:
         raise DataError(f"--procs must be >= 1, got {procs}")

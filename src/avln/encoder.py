@@ -199,7 +199,7 @@ class AdaptivePanoramaEncoder:
         t0 = time.perf_counter()
         if not isinstance(images, np.ndarray) or images.dtype != np.uint8 or images.ndim != 4 or images.shape[0] != NUM_VIEWS or images.shape[-1] != 3:
             got = f"{images.shape} {images.dtype}" if isinstance(images, np.ndarray) else type(images).__name__
-            from .graph import DataError  # what a panorama source delivered
+            from .errors import DataError  # what a panorama source delivered
 
             raise DataError(f"expected a panorama of uint8 images (36, H, W, 3), got {got}")
         if bank is not None and self.config.tome is not None and self.config.tome.r > 0:

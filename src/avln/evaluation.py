@@ -29,7 +29,7 @@ from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder, ViewStatus
 from .episodes import (EncoderObserver, EpisodeRecord, GraphEnv, ImageTransform, record_from_row, record_to_row,
                        run_episodes, total_cache_stats)
 from .geometry import navigable_views
-from .graph import DataError
+from .errors import DataError
 from .mechanisms.early_exit import ExitConfig
 from .mechanisms.kext import KExtConfig
 from .mechanisms.lsh import DEFAULT_PRESET, LSHConfig
@@ -93,7 +93,7 @@ def method_mechanisms(name: str) -> set[str]:
     if "all" in parts:
         parts = (parts - {"all"}) | {"kext", "thresholds", "lsh"}
     bad = parts - set(MECHANISMS)
-    from .graph import DataError  # a method name is user input (``avln eval --methods``)
+    from .errors import DataError  # a method name is user input (``avln eval --methods``)
 
     if bad or not parts:
         raise DataError(f"unknown method {name!r}: use base, all or '+'-joined {MECHANISMS}")

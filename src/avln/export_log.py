@@ -31,7 +31,7 @@ from typing import Callable, Iterable, Iterator
 import numpy as np
 
 from .geometry import NUM_VIEWS
-from .graph import DataError
+from .errors import DataError
 from .resume import _differences, log_header, normalise, read_log
 
 #: the header's marker (its value is :data:`avln.resume.FORMAT`; the header also records the avln version, and

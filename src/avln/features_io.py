@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Mapping, Se
 import numpy as np
 
 from .geometry import CAMERA_VFOV, NUM_VIEWS
-from .graph import DataError, MissingDataError
+from .errors import DataError, MissingDataError
 
 if TYPE_CHECKING:
     from .distributed import Group

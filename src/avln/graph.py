@@ -16,21 +16,8 @@ from typing import Iterable
 
 import numpy as np
 
+from .errors import DataError, MissingDataError  # noqa: F401  (re-exported: callers import them from here)
 from .geometry import Candidate, navigable_candidates, navigable_views
-
-
-class DataError(ValueError):
-    """Bad or missing input data; the message names the file and the item.
-
-    Everything a user typed or pointed at (a file, a directory, a name, a value) that is wrong raises this,
-    and ``avln`` prints it as a one-line error (exit status 2); any other exception is a bug and keeps its
-    traceback. A ``ValueError``, so callers that catch bad values keep working.
-    """
-
-
-class MissingDataError(DataError, FileNotFoundError):
-    """An input file or directory that does not exist (also a ``FileNotFoundError``, for callers that
-    catch that)."""
 
 
 @dataclass

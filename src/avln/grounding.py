@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .geometry import NUM_HEADINGS, NUM_VIEWS
-from .graph import DataError
+from .errors import DataError
 from .interfaces import Action, EpisodeStart, ObjectCandidate, StepObservation, Stop
 
 #: per-object geometry: box (x0, y0, x1, y1), centre (2), area, distance / 3 m, view row one-hot (3)

@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .graph import DataError
+from .errors import DataError
 
 if TYPE_CHECKING:
     from .evaluation import MethodParams

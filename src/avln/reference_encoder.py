@@ -53,7 +53,7 @@ from torch import Tensor
 from .compute import Convention, ViTCost
 from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder, PanoramaResult, ViewStatus
 from .geometry import NUM_VIEWS, view_mask
-from .graph import DataError
+from .errors import DataError
 from .mechanisms.early_exit import NEVER_EXIT, ExitConfig
 from .mechanisms.kext import view_rank
 from .mechanisms.lsh import CacheStats, SimHash

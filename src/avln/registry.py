@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Generic, TypeVar, overload
 
-from .graph import DataError
+from .errors import DataError
 
 T = TypeVar("T")
 _MISSING = object()

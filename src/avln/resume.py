@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING, Callable
 
 from . import __version__
 from .episodes import EpisodeRecord, record_from_row, record_to_row
-from .graph import DataError
+from .errors import DataError
 
 if TYPE_CHECKING:
     from .distributed import Group

@@ -30,7 +30,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.signal import fftconvolve
 
-from .graph import DataError
+from .errors import DataError
 from .registry import Registry
 
 __all__ = [

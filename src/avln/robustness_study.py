@@ -33,7 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .evaluation import COMBINATIONS, EvalConfig, Evaluator, ImageTransform, MethodParams, method_mechanisms
-from .graph import DataError, MissingDataError
+from .errors import DataError, MissingDataError
 from .mechanisms.lsh import DEFAULT_PRESET, PRESETS
 from .robustness import CORRUPTIONS, DENOISERS, SEVERITIES, CorruptionConfig, corruption_figure, denoise
 

@@ -158,7 +158,7 @@ def _open_world(world_dir, options: dict):
 def _open_mattersim(world_dir, options: dict):
     import os
 
-    from .graph import DataError
+    from .errors import DataError
 
     size = int(options.get("size", 224))
     try:
@@ -183,7 +183,7 @@ def _open_mattersim(world_dir, options: dict):
 
 
 def _open_habitat(world_dir, options: dict):
-    from .graph import DataError
+    from .errors import DataError
 
     size = int(options.get("size", 224))
     try:

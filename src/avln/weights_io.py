@@ -27,7 +27,7 @@ from typing import Any, Mapping
 import torch
 from torch import Tensor
 
-from .graph import DataError, MissingDataError
+from .errors import DataError, MissingDataError
 
 #: value types a weights-only load may rebuild beyond torch's own allow-list: ``TorchVersion`` is a ``str``
 #: subclass that older avln files stored in their metadata (the grounding heads' ``meta['torch']``)

@@ -17,7 +17,7 @@ from typing import Any, Mapping
 import torch
 from torch import Tensor
 
-from ..graph import DataError, MissingDataError
+from ..errors import DataError, MissingDataError
 from ..models.vit import VisionTransformer, ViTConfig, load_timm_state_dict
 from .model import AgentConfig, NavAgent
 from ..text import Tokenizer

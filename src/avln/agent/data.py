@@ -15,7 +15,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from ..geometry import NUM_VIEWS
-from ..graph import DataError, MissingDataError
+from ..errors import DataError, MissingDataError
 from ..interfaces import LabelledPanoramaSource
 
 

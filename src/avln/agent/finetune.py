@@ -23,7 +23,7 @@ from functools import partial
 from pathlib import Path
 import torch
 
-from ..graph import DataError
+from ..errors import DataError
 from .checkpoint import install, write_card  # noqa: F401  (where the fine-tunes' card writer was)
 from .train_config import AgentTrainConfig
 

@@ -12,7 +12,7 @@ from typing import Sequence
 
 import torch
 
-from ..graph import DataError, MissingDataError
+from ..errors import DataError, MissingDataError
 from ..weights_io import load_torch_file
 from .cli_args import agent_config_from_args, feature_layers
 from .data_parallel import train_data_parallel

@@ -27,7 +27,7 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from ..cli_common import DEFAULT_WORLD
-from ..graph import DataError
+from ..errors import DataError
 from ..weights_io import load_torch_file
 from ..models.vit import IMAGENET_MEAN, IMAGENET_STD, VisionTransformer, vit_tiny
 from .data import (IGNORE, LabelSpec, PanoramaSource, check_no_held_out_houses, house_seeds, infer_label_specs,

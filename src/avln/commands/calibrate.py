@@ -85,7 +85,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..distributed import launch
-    from ..graph import DataError
+    from ..errors import DataError
 
     if getattr(args, "resume", False) and not args.out:
         raise DataError("--resume continues the partial log of a report: give the same --json OUT as the run it "

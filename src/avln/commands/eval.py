@@ -156,7 +156,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
         refuse_eval_options(args)
     from ..distributed import env_world, launch
-    from ..graph import DataError
+    from ..errors import DataError
 
     procs = getattr(args, "procs", 1)
     if args.continuous:
@@ -173,7 +173,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
         return ce.run(args)
     if not Path(args.world).is_dir():
-        from ..graph import MissingDataError
+        from ..errors import MissingDataError
 
         raise MissingDataError(f"world {args.world} not found: build it with `avln world build --out {args.world}`")
     if getattr(args, "report", None) is not None and not args.out:

@@ -86,7 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_convert(args: argparse.Namespace) -> int:
-    from ..graph import DataError
+    from ..errors import DataError
     from ..weights_io import convert_to_safetensors, is_safetensors
 
     if not is_safetensors(args.out):
@@ -100,7 +100,7 @@ def run_convert(args: argparse.Namespace) -> int:
 def scan_list(world: Path, split: str | None, scans: tuple[str, ...] | None) -> list[str]:
     """The scans to export: ``--scans``, else those of ``--split``, else every scan of the data directory
     (``connectivity/scans.txt``, else every ``*_connectivity.json``), as HAMT's precompute walks them."""
-    from ..graph import DataError
+    from ..errors import DataError
 
     if scans:
         return list(scans)
@@ -135,7 +135,7 @@ def run_export(args: argparse.Namespace) -> int:
     from ..distributed import env_world, launch
     from ..evaluation import method_config
     from ..features_io import export_chunk, refuse_cache
-    from ..graph import MissingDataError
+    from ..errors import MissingDataError
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -167,7 +167,7 @@ def _export(args: argparse.Namespace, group: "Group | None") -> int:
 
     from ..device import resolve_device
     from ..features_io import Preprocessing, backbone_from_weights, export_features, scan_viewpoints
-    from ..graph import DataError
+    from ..errors import DataError
     from ..models.vit import IMAGENET_MEAN, IMAGENET_STD, preprocess as default_preprocess
     from ..sources import ResizedPanoramas, open_source
 

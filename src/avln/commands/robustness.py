@@ -55,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def study_config(args: argparse.Namespace):
     """StudyConfig from parsed arguments; raises DataError (exit 2) for values out of range."""
     from ..evaluation import MethodParams
-    from ..graph import DataError
+    from ..errors import DataError
     from ..robustness_study import StudyConfig
 
     overrides = {k: v for k, v in (("k", args.k), ("aggressiveness", args.aggressiveness),

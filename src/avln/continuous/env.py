@@ -17,7 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from ..geometry import view_elevation, view_heading
-from ..graph import DataError, MissingDataError
+from ..errors import DataError, MissingDataError
 
 try:
     from ..world.continuous import Action, ContinuousConfig, ContinuousEnv, Pose

@@ -31,7 +31,7 @@ import torch
 from tqdm import tqdm
 
 from ..cli_common import DEFAULT_WORLD
-from ..graph import DataError
+from ..errors import DataError
 from ..mechanisms.lsh import PRESETS
 from ..metrics import success_metrics
 from ..registry import Registry

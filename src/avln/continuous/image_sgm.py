@@ -109,7 +109,7 @@ def save_image_sgm(path: str | Path, m: ImageSGM) -> None:
 
 
 def load_image_sgm(path: str | Path = DEFAULT_IMAGE_SGM) -> ImageSGM:
-    from ..graph import MissingDataError
+    from ..errors import MissingDataError
     from .occupancy import RadialGrid
 
     if not Path(path).is_file():

@@ -183,7 +183,7 @@ def load_duet(path: str | Path | None = None, map_location: str | torch.device =
 def _load_agent_only(path: Path, map_location) -> DuetModels:
     from ..agent.checkpoint import _float_state, _format_of
     from ..bank import vit_fingerprint
-    from ..graph import DataError
+    from ..errors import DataError
 
     from ..weights_io import load_torch_file
 

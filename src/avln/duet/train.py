@@ -194,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     if cfg.readout != "off":
-        from ..graph import DataError
+        from ..errors import DataError
 
         raise DataError("--readout is not supported by the DUET-like agent")
     torch.set_num_threads(cfg.threads * cfg.procs)

@@ -20,7 +20,7 @@ from typing import Iterable, Literal
 import numpy as np
 
 from ..geometry import NUM_ELEVATIONS, NUM_HEADINGS, NUM_VIEWS, view_mask
-from ..graph import DataError
+from ..errors import DataError
 from ..registry import Registry
 
 KextMode = Literal["index", "angular", "random"]

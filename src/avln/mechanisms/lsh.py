@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..graph import DataError
+from ..errors import DataError
 from ..registry import Registry
 
 Metric = Literal["cosine", "ssim", "vit1", "ncc"]

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..graph import DataError
+from ..errors import DataError
 
 
 @dataclass(frozen=True)

@@ -61,7 +61,7 @@ class PatchEmbed(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         if x.shape[-2:] != (self.img_size, self.img_size):
-            from ..graph import DataError  # views of another size: a world or source that does not fit the model
+            from ..errors import DataError  # views of another size: a world or source that does not fit the model
 
             raise DataError(f"expected images of {self.img_size}x{self.img_size}, got {tuple(x.shape[-2:])}")
         return self.proj(x).flatten(2).transpose(1, 2)

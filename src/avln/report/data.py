@@ -17,7 +17,7 @@ from typing import Iterable, Mapping, Sequence
 
 from ..episodes import VIEW_STATUS_NAMES, unpack_view_status
 from ..geometry import NUM_VIEWS
-from ..graph import DataError
+from ..errors import DataError
 
 #: result columns of the run table: (key, header, decimals); ``cache.`` keys read the result's cache entry
 TABLE_COLUMNS = (("label", "method", None), ("episodes", "episodes", 0), ("SR", "SR", 1), ("SPL", "SPL", 1),

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from ..graph import DataError
+from ..errors import DataError
 from . import data as D
 from .images import THUMB, write_plan, write_sprites
 

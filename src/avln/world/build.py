@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..graph import DataError
+from ..errors import DataError
 from ..registry import Registry
 from .furniture import COLOURS, OBJECT_CATEGORIES, ROOM_TYPES
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..graph import DataError
+from ..errors import DataError
 from .furniture import KINDS, ROOM_FURNITURE
 from .textures import WALL_KINDS, TextureSpec
 

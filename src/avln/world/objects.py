@@ -27,7 +27,7 @@ import numpy as np
 
 from ..atomic import atomic_write_text
 from ..geometry import CAMERA_VFOV, NUM_VIEWS, view_elevation, view_heading
-from ..graph import DataError
+from ..errors import DataError
 from .furniture import OBJECT_CATEGORIES
 
 FORMAT = "avln-objects"

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import CAMERA_VFOV, NUM_VIEWS, view_elevation, view_heading
-from ..graph import DataError
+from ..errors import DataError
 from .furniture import COLOURS, OBJECT_CATEGORIES, ROOM_TYPES
 from .house import House
 from .mjcf import house_mjcf

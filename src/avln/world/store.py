@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry import NUM_VIEWS
-from ..graph import DataError
+from ..errors import DataError
 from .furniture import COLOURS, OBJECT_CATEGORIES, ROOM_TYPES
 from .textures import FLOOR_KINDS, WALL_KINDS
 
