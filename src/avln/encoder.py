@@ -103,6 +103,22 @@ class PanoramaResult:
         return {s.name.lower(): int((self.status == s).sum()) for s in ViewStatus}
 
 
+def check_panorama(images) -> None:
+    """What a panorama source must deliver: uint8 (36, H, W, 3); anything else is the source's error."""
+    if not isinstance(images, np.ndarray) or images.dtype != np.uint8 or images.ndim != 4 \
+            or images.shape[0] != NUM_VIEWS or images.shape[-1] != 3:
+        from .errors import DataError
+
+        got = f"{images.shape} {images.dtype}" if isinstance(images, np.ndarray) else type(images).__name__
+        raise DataError(f"expected a panorama of uint8 images (36, H, W, 3), got {got}")
+
+
+def nonfinite_rows(features) -> int:
+    """Rows (views) of a (N, ...) tensor or array that hold a NaN or Inf."""
+    t = torch.as_tensor(features)
+    return int((~torch.isfinite(t)).reshape(len(t), -1).any(1).sum()) if t.numel() else 0
+
+
 def exit_checks(layers: np.ndarray, thresholds: np.ndarray, min_layers: int, depth: int) -> int:
     """How many MuE similarity checks the budgeted batch makes: only views that may exit (threshold < 1) are
     checked, after each block from ``min_layers`` until they leave (no check after the last block)."""
@@ -197,11 +213,7 @@ class AdaptivePanoramaEncoder:
         encoding (tested) at a fraction of the time. Images are still needed by the LSH cache.
         """
         t0 = time.perf_counter()
-        if not isinstance(images, np.ndarray) or images.dtype != np.uint8 or images.ndim != 4 or images.shape[0] != NUM_VIEWS or images.shape[-1] != 3:
-            got = f"{images.shape} {images.dtype}" if isinstance(images, np.ndarray) else type(images).__name__
-            from .errors import DataError  # what a panorama source delivered
-
-            raise DataError(f"expected a panorama of uint8 images (36, H, W, 3), got {got}")
+        check_panorama(images)
         if bank is not None and self.config.tome is not None and self.config.tome.r > 0:
             raise ValueError("a feature bank holds the unmerged backbone's states: token merging runs online")
         keep, nav, thresholds = self.plan(navigable)
@@ -268,7 +280,7 @@ class AdaptivePanoramaEncoder:
             # a probed view that was then encoded reused its block 1; the probes of cache hits were extra work
             probe_views = int(len(kept) - len(todo))
             overhead += probe_views * self.cost.first_layer_macs()
-        nonfinite_outputs = int((~torch.isfinite(features)).any(1).sum())
+        nonfinite_outputs = nonfinite_rows(features)
         return PanoramaResult(features, status, layers, thresholds, int(overhead), block_rows,
                               time.perf_counter() - t0, probe_views, hit_ids, entry_ids,
                               self._nonfinite_inputs, nonfinite_outputs)

@@ -196,9 +196,10 @@ class StepCost:
 
 
 def nonfinite_views(features: np.ndarray) -> int:
-    """Rows (views) of a (36, D) feature array that hold a NaN or Inf."""
-    arr = np.asarray(features)
-    return int((~np.isfinite(arr)).reshape(len(arr), -1).any(1).sum()) if arr.size else 0
+    """Rows (views) of a (36, D) feature array that hold a NaN or Inf (:func:`avln.encoder.nonfinite_rows`)."""
+    from .encoder import nonfinite_rows
+
+    return nonfinite_rows(features)
 
 
 #: where a cache hit's entry was seen: the same view of the same viewpoint (a revisit), the same view index at
@@ -273,13 +274,8 @@ class EncoderObserver:
     def observe(self, ep: EpisodeState) -> tuple[np.ndarray, StepCost]:
         from .encoder import ViewStatus
 
-        scan, vp = ep.start.scan, ep.viewpoint
-        images = self.panorama(scan, vp)
-        if self.transform is not None:
-            images = self.transform(images, (ep.start.episode_id, ep.decisions))
-        enc, cost = self.encoder, self.encoder.cost
-        entry = None if self.bank is None else self.bank.get(scan, vp)
-        res = enc.encode(images, navigable_views(ep.candidates), bank=entry, cache=self._caches.get(ep.start.episode_id))
+        cost = self.encoder.cost
+        images, entry, res = self._encode(ep)
         fidelity, provenance, sources = self._hits(ep, images, res, entry)
         step = StepCost(
             macs_paper=res.macs(cost, "paper"), macs_full=res.macs(cost, "full"),
@@ -297,6 +293,12 @@ class EncoderObserver:
         cache; (0, 0) for avln's encoders, which count one panorama per decision."""
         if not getattr(self.encoder, "counts_after_stop", False):
             return 0, 0
+        res = self._encode(ep)[2]
+        return res.macs(self.encoder.cost, "paper"), res.equivalent_macs(self.b16)
+
+    def _encode(self, ep: EpisodeState):
+        """(images, bank entry, PanoramaResult) of the episode's current viewpoint, through the transform,
+        the bank and the episode's cache."""
         scan, vp = ep.start.scan, ep.viewpoint
         images = self.panorama(scan, vp)
         if self.transform is not None:
@@ -304,7 +306,7 @@ class EncoderObserver:
         entry = None if self.bank is None else self.bank.get(scan, vp)
         res = self.encoder.encode(images, navigable_views(ep.candidates), bank=entry,
                                   cache=self._caches.get(ep.start.episode_id))
-        return res.macs(self.encoder.cost, "paper"), res.equivalent_macs(self.b16)
+        return images, entry, res
 
     def _hits(self, ep: EpisodeState, images: np.ndarray, res, entry
               ) -> tuple[tuple[float, ...], tuple[str, ...], tuple[tuple[int, int], ...]]:

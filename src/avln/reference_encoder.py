@@ -51,7 +51,8 @@ import torch
 from torch import Tensor
 
 from .compute import Convention, ViTCost
-from .encoder import AdaptiveConfig, AdaptivePanoramaEncoder, PanoramaResult, ViewStatus
+from .encoder import (AdaptiveConfig, AdaptivePanoramaEncoder, PanoramaResult, ViewStatus, check_panorama,
+                      nonfinite_rows)
 from .geometry import NUM_VIEWS, view_mask
 from .errors import DataError
 from .mechanisms.early_exit import NEVER_EXIT, ExitConfig
@@ -118,10 +119,8 @@ class ReferenceConfig:
 def reference_config(method: str, k: int = DEFAULT_K, aggressiveness: float = 9e-4, lsh_threshold: float = 0.85,
                      mue_threshold: float = 0.99) -> ReferenceConfig:
     """The reference mode of one of avln's method names (``all`` -> ``efficient``)."""
-    parts = sorted(p for p in method.split("+") if p)
-    name = "+".join(p for p in ("kext", "thresholds", "lsh", "mue") if p in parts) or method
-    if method in MODE_OF_METHOD:
-        name = method
+    parts = set(method.split("+"))
+    name = method if method in MODE_OF_METHOD else "+".join(p for p in ("kext", "thresholds", "lsh", "mue") if p in parts)
     if name not in MODE_OF_METHOD:
         raise DataError(f"method {method!r} has no reference-code counterpart (the reference runs "
                         f"{', '.join(MODE_OF_METHOD)})")
@@ -139,12 +138,11 @@ class ReferenceCache:
 
     ``stats`` follows :class:`avln.mechanisms.lsh.CacheStats` so a run's report reads it as avln's cache's;
     hashing and comparisons are not counted as compute in the reference's convention, so ``hash_macs`` and
-    ``compare_macs`` stay 0 (the MACs they would cost are in ``would_cost_macs``, for avln's convention)."""
+    ``compare_macs`` stay 0."""
 
     config: ReferenceConfig
     hasher: SimHash | None = None
     stats: CacheStats = field(default_factory=CacheStats)
-    would_cost_macs: int = 0
 
     def __post_init__(self) -> None:
         if self.hasher is None:
@@ -155,12 +153,12 @@ class ReferenceCache:
         self.buckets: dict[int, list[int]] = {}
         self.vectors: list[Tensor] = []  # unit-norm flat inputs, one per entry
         self.values: list[Tensor | None] = []  # features, filled once the entry's view is encoded
+        self.bytes = 0  # held by ``vectors`` (the running total behind ``stats.peak_bytes``)
 
     def __len__(self) -> int:
         return len(self.vectors)
 
     def key(self, flat: Tensor) -> int:
-        self.would_cost_macs += flat.numel() * self.hasher.bits
         return self.hasher.keys(flat[None])[0]
 
     def lookup(self, key: int, unit: Tensor) -> int | None:
@@ -170,7 +168,6 @@ class ReferenceCache:
         if not ids:
             return None
         sims = (torch.stack([self.vectors[i] for i in ids]).double() @ unit.double())
-        self.would_cost_macs += len(ids) * unit.numel()
         # the earliest entry within TIE of the best: the reference breaks ties by a set's arbitrary order, and
         # the same image inserted twice must not be told apart by the rounding of two dot products
         best = int(torch.nonzero(sims >= sims.max() - TIE)[0])
@@ -185,7 +182,8 @@ class ReferenceCache:
         self.vectors.append(unit)
         self.values.append(None)
         self.stats.inserts += 1
-        self.stats.peak_bytes = max(self.stats.peak_bytes, sum(v.numel() * v.element_size() for v in self.vectors))
+        self.bytes += unit.numel() * unit.element_size()
+        self.stats.peak_bytes = max(self.stats.peak_bytes, self.bytes)
         return entry
 
 
@@ -226,17 +224,9 @@ class ReferencePanoramaEncoder(AdaptivePanoramaEncoder):
             self.skipped_feature = backbone.cls_feature(tokens).float().cpu()[0]
 
     def new_cache(self) -> ReferenceCache | None:
-        if self.cache is None:
-            return None
-        cache = ReferenceCache(self.reference, self.cache.hasher)
-        return cache
-
-    def absorb_stats(self, cache) -> None:
-        if cache is None or self.cache is None or cache is self.cache:
-            return
-        for name in ("lookups", "hits", "inserts"):
-            setattr(self.cache.stats, name, getattr(self.cache.stats, name) + getattr(cache.stats, name))
-        self.cache.stats.peak_bytes = max(self.cache.stats.peak_bytes, cache.stats.peak_bytes)
+        """An empty cache for one episode, sharing this encoder's hyperplanes (``absorb_stats`` is the base
+        encoder's: the cache keeps the same :class:`CacheStats`)."""
+        return None if self.cache is None else ReferenceCache(self.reference, self.cache.hasher)
 
     def plan(self, navigable):
         """(window mask, navigable mask, thresholds): W, N and T(R) (1.0 for navigable views and for modes
@@ -259,10 +249,7 @@ class ReferencePanoramaEncoder(AdaptivePanoramaEncoder):
     @torch.inference_mode()
     def encode(self, images: np.ndarray, navigable, bank=None, cache=None) -> ReferencePanoramaResult:
         t0 = time.perf_counter()
-        if not isinstance(images, np.ndarray) or images.dtype != np.uint8 or images.ndim != 4 \
-                or images.shape[0] != NUM_VIEWS or images.shape[-1] != 3:
-            got = f"{images.shape} {images.dtype}" if isinstance(images, np.ndarray) else type(images).__name__
-            raise DataError(f"expected a panorama of uint8 images (36, H, W, 3), got {got}")
+        check_panorama(images)
         cfg = self.reference
         self._nonfinite_inputs = 0
         window, nav, thresholds = self.plan(navigable)
@@ -317,7 +304,7 @@ class ReferencePanoramaEncoder(AdaptivePanoramaEncoder):
                 cache.values[int(entry_ids[v])] = features[v].clone()
             for v in np.flatnonzero(status == ViewStatus.CACHED):
                 features[v] = cache.values[int(hit_ids[v])]
-        nonfinite_outputs = int((~torch.isfinite(features)).any(1).sum())
+        nonfinite_outputs = nonfinite_rows(features)
         return ReferencePanoramaResult(features, status, layers, thresholds, 0, block_rows,
                                        time.perf_counter() - t0, 0, hit_ids, entry_ids,
                                        self._nonfinite_inputs, nonfinite_outputs)
@@ -344,16 +331,10 @@ class ReferencePanoramaEncoder(AdaptivePanoramaEncoder):
         layers = np.full(NUM_VIEWS, exit_at, dtype=np.int64)
         status = np.full(NUM_VIEWS, ViewStatus.EXITED if exit_at < depth else ViewStatus.FULL, dtype=np.int64)
         mue_thr = np.full(NUM_VIEWS, self.reference.mue_threshold, dtype=np.float32)
-        nonfinite_outputs = int((~torch.isfinite(features)).any(1).sum())
+        nonfinite_outputs = nonfinite_rows(features)
         return ReferencePanoramaResult(features, status, layers, mue_thr, 0, [NUM_VIEWS] * exit_at,
                                        time.perf_counter() - t0, 0, nonfinite_inputs=self._nonfinite_inputs,
                                        nonfinite_outputs=nonfinite_outputs)
-
-
-def paper_trajectory_macs(panorama_macs: list[int], after_stop_macs: int, agent_macs: int = 0) -> int:
-    """A trajectory as the reference counts it: every decision's panorama, the panorama encoded after STOP
-    (one more than the decisions), and the agent's own MACs."""
-    return int(sum(panorama_macs)) + int(after_stop_macs) + int(agent_macs)
 
 
 def vit_b16_panorama_gmacs() -> float:
@@ -365,5 +346,5 @@ def vit_b16_panorama_gmacs() -> float:
 
 
 __all__ = ["REFERENCE_MODES", "MODE_OF_METHOD", "ReferenceConfig", "ReferenceCache", "ReferencePanoramaEncoder",
-           "ReferencePanoramaResult", "reference_config", "reference_k", "rank_thresholds", "paper_trajectory_macs",
+           "ReferencePanoramaResult", "reference_config", "reference_k", "rank_thresholds",
            "vit_b16_panorama_gmacs"]

@@ -72,17 +72,6 @@ def load_safetensors(path: str | Path) -> dict[str, Tensor]:
         raise DataError(f"{path}: not a readable .safetensors file ({type(exc).__name__}: {_first_line(exc)})") from exc
 
 
-def safetensors_metadata(path: str | Path) -> dict[str, str]:
-    """The string metadata of a ``.safetensors`` file (``{}`` if it has none)."""
-    from safetensors import safe_open
-
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            return dict(f.metadata() or {})
-    except Exception as exc:  # noqa: BLE001 - safetensors raises its own error types
-        raise DataError(f"{path}: not a readable .safetensors file ({type(exc).__name__}: {_first_line(exc)})") from exc
-
-
 def load_torch_file(path: str | Path, *, trust: bool = False, what: str = "checkpoint",
                     map_location: str | torch.device = "cpu") -> Any:
     """The object stored in ``path`` without executing code from it (see the module docstring).
