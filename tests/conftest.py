@@ -10,8 +10,8 @@ from typing import Callable
 
 import pytest
 
-from tiny_setup import (build_few_paths_world, build_tiny_world, copy_world, need_rendering, tree_digest,
-                        untrained_checkpoint, walks)
+from tiny_setup import (build_few_paths_world, build_tiny_world, copy_world, need_rendering, one_torch_thread,
+                        tree_digest, untrained_checkpoint, walks)
 
 try:  # MuJoCo fixes its GL backend when imported: choose it as avln does (MUJOCO_GL: egl, else osmesa) before a
     # test module's importorskip("mujoco") imports it with none, which would leave this process unable to render
@@ -19,6 +19,13 @@ try:  # MuJoCo fixes its GL backend when imported: choose it as avln does (MUJOC
 except ModuleNotFoundError as exc:
     if exc.name != "mujoco":
         raise
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for the module's tests (:func:`tiny_setup.one_torch_thread`)."""
+    with one_torch_thread():
+        yield
 
 
 @pytest.fixture(scope="session")

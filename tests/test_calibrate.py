@@ -9,7 +9,6 @@ import math
 
 import numpy as np
 import pytest
-import torch
 from matplotlib.image import imread
 
 import avln.evaluation as evaluation
@@ -289,16 +288,7 @@ SPACE = dict(k_values=(1, 2, 4, BASE_K), a_values=(0.0, 0.009, 0.022), lsh_value
 
 
 @pytest.fixture(scope="module")
-def _fast_cpu():
-    """One torch thread (shared machine: oversubscription is ~20x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="module")
-def checkpoint(_fast_cpu, tiny_world, tmp_path_factory):
+def checkpoint(one_thread, tiny_world, tmp_path_factory):
     """An untrained agent that walks and succeeds on some but not all instructions, so SR budgets could bind."""
     return untrained_checkpoint(tiny_world, tmp_path_factory.mktemp("ckpt") / "ref.pt", limit=LIMIT,
                                 accept=lambda s: s["panoramas_per_trajectory"] > 2 and 0 < s["SR"] < 100)
@@ -370,7 +360,7 @@ def test_cli_searches_tome_r_with_the_real_encoder(tiny_world, checkpoint, tmp_p
     assert report["chosen"]["label"] == merged["label"] and "--tome-r 2" in report["chosen"]["eval_command"]
 
 
-def test_calibrate_any_agent_and_reproduce_with_avln_eval(_fast_cpu, tiny_world, tmp_path, monkeypatch, capsys):
+def test_calibrate_any_agent_and_reproduce_with_avln_eval(one_thread, tiny_world, tmp_path, monkeypatch, capsys):
     """--agent: the README's user agent (its own ViT) is calibrated through the same harness, and the chosen
     setting's command names the agent, so avln eval reproduces its numbers."""
     from avln.cli import main

@@ -6,7 +6,6 @@ import json
 
 import h5py
 import pytest
-import torch
 
 from avln.cli import main
 from avln.compute import named_cost_model
@@ -15,9 +14,7 @@ pytest.importorskip("mujoco")
 
 
 @pytest.fixture(scope="module")
-def files(tiny_world, tiny_checkpoint, tmp_path_factory):
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+def files(one_thread, tiny_world, tiny_checkpoint, tmp_path_factory):
     root = tmp_path_factory.mktemp("feature_cost")
     exported = root / "avln.hdf5"
     assert main(["features", "export", "--world", str(tiny_world), "--checkpoint", str(tiny_checkpoint),
@@ -26,8 +23,7 @@ def files(tiny_world, tiny_checkpoint, tmp_path_factory):
     with h5py.File(exported, "r") as src, h5py.File(hamt, "w") as dst:
         for key in src:
             dst[key] = src[key][...]
-    yield {"avln": exported, "hamt": hamt}
-    torch.set_num_threads(threads)
+    return {"avln": exported, "hamt": hamt}
 
 
 def _eval(world, ckpt, features, out, *extra):

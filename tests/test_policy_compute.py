@@ -13,6 +13,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from avln.geometry import Candidate
 from avln.interfaces import EpisodeStart, Jump, Move, StepObservation
 from avln.policy_compute import MACs, PolicyCounter, module_macs, policy_modules
+from tiny_setup import one_torch_thread
 
 
 def _drive(agent, img_dim: int, decisions: int = 3) -> None:
@@ -102,14 +103,10 @@ def test_rules_of_the_count():
 def test_every_eval_row_reports_the_agents_macs(tiny_world, tiny_checkpoint):
     from avln.evaluation import EvalConfig, Evaluator, markdown_table
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_torch_thread():
         ev = Evaluator(EvalConfig(str(tiny_world), split="val_unseen", methods=("base", "kext"), limit=3,
                                   checkpoint=str(tiny_checkpoint)), progress=False)
         report = ev.run()
-    finally:
-        torch.set_num_threads(threads)
     for r in report["results"]:
         assert r["GMACs_agent"] > 0 and r["GMACs_total"] == pytest.approx(r["GMACs"] + r["GMACs_agent"])
         eps = report["episodes"][r["label"]]

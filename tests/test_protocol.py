@@ -6,21 +6,12 @@ import json
 import shutil
 
 import pytest
-import torch
 
 from avln.cli import main
 from avln.protocol import CHOSEN_FORMAT, split_fingerprint, split_role, world_fingerprint
 
 #: k = 35 with exits and cache off encodes what base does: always within any budget (one run to search)
 SMALL = ["--k-values", "35", "--a-values", "0", "--lsh-values", "off", "--limit", "3", "--no-progress"]
-
-
-@pytest.fixture(scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

@@ -40,12 +40,8 @@ LIMIT, STEPS = 2, 3
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _fast_cpu():
-    """One torch thread (the machine is shared; oversubscribed threads are ~20x slower here)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _fast_cpu(one_thread):
+    """Every test of the module on one torch thread (conftest's ``one_thread``)."""
 
 
 @pytest.fixture(scope="module")

@@ -5,8 +5,9 @@ once, through these functions)."""
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import torch
 
@@ -102,9 +103,7 @@ def untrained_checkpoint(world: Path, path: Path, accept: Callable[[dict], bool]
     save_reference(path, vit, agent(0), {"note": "untrained, for tests", "seed": 0}, fp16=False)
     if accept is None:
         return path
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_torch_thread():
         probe = Evaluator(EvalConfig(str(world), split="val_seen", limit=limit, checkpoint=str(path)), progress=False)
         for seed in seeds:
             probe.agent = ReferenceAgent(agent(seed))
@@ -112,9 +111,19 @@ def untrained_checkpoint(world: Path, path: Path, accept: Callable[[dict], bool]
             if accept(summary):
                 save_reference(path, vit, probe.agent.model, {"note": "untrained, for tests", "seed": seed}, fp16=False)
                 break
+    return path
+
+
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """One torch thread inside the block, the previous count restored after it (the machine is shared:
+    oversubscribed threads run ~20x slower here)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
     finally:
         torch.set_num_threads(threads)
-    return path
 
 
 def run_keeping_partial_log(argv: list[str]) -> None:
